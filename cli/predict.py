@@ -1,0 +1,124 @@
+"""`sixd predict IMAGE --obj NAME --bbox x,y,w,h --camera FILE | --K fx,fy,cx,cy`."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import cv2
+import numpy as np
+import typer
+from rich.table import Table
+
+from sixd_infer.errors import SixdError
+
+from .main import app, console, run_guarded
+
+
+def parse_floats(text: str, n: int, option: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.replace(" ", "").split(",") if v != ""]
+    except ValueError:
+        raise SixdError(f"{option} must be {n} comma-separated numbers, got {text!r}") from None
+    if len(vals) != n:
+        raise SixdError(f"{option} must be {n} comma-separated numbers, got {text!r}")
+    return vals
+
+
+def intrinsics(K_text: Optional[str], camera: Optional[Path], image_path: Path) -> np.ndarray:
+    """K (3,3) from --K fx,fy,cx,cy or --camera (BOP camera.json, scene_camera entry or file)."""
+    if K_text and camera:
+        raise SixdError("give either --K or --camera, not both")
+    if K_text:
+        fx, fy, cx, cy = parse_floats(K_text, 4, "--K")
+        return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], float)
+    if camera:
+        from sixd_infer.bop import load_camera
+        im_id = int(image_path.stem) if image_path.stem.isdigit() else None
+        return load_camera(camera, im_id=im_id)
+    raise SixdError("no intrinsics: give --K fx,fy,cx,cy or --camera camera.json")
+
+
+def read_image(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise SixdError(f"image {path} not found")
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise SixdError(f"cannot read image {path}: not an image file OpenCV can decode")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, seed, no_diffusion, steps,
+             samples, device, threads):
+    from sixd_infer.bundle import find_bundle
+    from sixd_infer.estimator import PoseEstimator
+    from sixd_infer.objects import resolve_obj
+    from sixd_infer.overlay import draw_pose
+
+    oid = resolve_obj(obj) if obj is not None else None
+    if oid is None and model is None:
+        raise SixdError("give --obj NAME (e.g. duck) or --model BUNDLE_DIR")
+    if bbox is None:
+        raise SixdError("no box: give --bbox x,y,w,h in px (this command has no detector yet)")
+    bb = parse_floats(bbox, 4, "--bbox")
+    img = read_image(image)
+    K = intrinsics(K_text, camera, image)
+    est = PoseEstimator.from_bundle(find_bundle(model if model else str(oid), model_dir), threads=threads,
+                                    device=device)
+    if oid is not None and est.obj_id != oid:
+        raise SixdError(f"bundle {est.bundle.path} is for object {est.obj_id}, not {oid}")
+    pose = est.predict(img, K, bb, diffusion=not no_diffusion, steps=steps, samples=samples, seed=seed)
+    show(pose)
+    d = pose.to_dict()
+    d["image"] = str(image)
+    d["model"] = str(est.bundle.path)
+    if out:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(d, indent=1))
+        console.print(f"pose written to {out}")
+    if overlay:
+        vis = draw_pose(cv2.cvtColor(img, cv2.COLOR_RGB2BGR), pose.R, pose.t, K, est.bundle.manifest["bbox_3d"],
+                        0.5 * est.diameter, keypoints_2d=pose.keypoints_2d, label=f"{pose.obj_name} {pose.score:.2f}")
+        x, y, w, h = (int(round(v)) for v in bb)
+        cv2.rectangle(vis, (x, y), (x + w - 1, y + h - 1), (200, 200, 200), 1)
+        overlay.parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(overlay), vis):
+            raise SixdError(f"cannot write overlay {overlay}: use a .png or .jpg path in a writable folder")
+        console.print(f"overlay written to {overlay}")
+    if not pose.success:
+        raise SixdError(f"no pose: {pose.reason}")
+
+
+def show(pose) -> None:
+    t = Table(title=f"{pose.obj_name} (obj {pose.obj_id})", show_header=False)
+    R = pose.R
+    t.add_row("R", "\n".join("  ".join(f"{v:+.5f}" for v in row) for row in R))
+    t.add_row("t (mm)", "  ".join(f"{v:.2f}" for v in pose.t))
+    t.add_row("score", f"{pose.score:.3f}")
+    t.add_row("PnP", f"{pose.pnp_path}, {pose.n_inliers} inliers, RMSE {pose.rmse_px:.2f} px"
+              + ("" if pose.spread_px is None else f", sample spread {pose.spread_px:.2f} px"))
+    t.add_row("time (ms)", ", ".join(f"{k} {v:.1f}" for k, v in pose.timings_ms.items()))
+    console.print(t)
+
+
+@app.command()
+def predict(
+    image: Path = typer.Argument(..., help="RGB image (png/jpg)."),
+    obj: Optional[str] = typer.Option(None, "--obj", help="Object: name (duck), id (9) or obj_000009."),
+    bbox: Optional[str] = typer.Option(None, "--bbox", help="Box x,y,w,h in px."),
+    K: Optional[str] = typer.Option(None, "--K", help="Intrinsics fx,fy,cx,cy in px."),
+    camera: Optional[Path] = typer.Option(None, "--camera", help="BOP camera.json or scene_camera entry."),
+    model: Optional[str] = typer.Option(None, "--model", help="Bundle folder (default: found by --obj)."),
+    model_dir: Optional[Path] = typer.Option(None, "--model-dir", help="Extra folder of bundles."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Write the pose as JSON."),
+    overlay: Optional[Path] = typer.Option(None, "--overlay", help="Write an overlay image."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the diffusion samples."),
+    no_diffusion: bool = typer.Option(False, "--no-diffusion", help="Heatmap argmax only (paper Variant A)."),
+    steps: Optional[int] = typer.Option(None, "--steps", help="DDIM steps (default: bundle's)."),
+    samples: Optional[int] = typer.Option(None, "--samples", help="Sample sets M (default: bundle's)."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    threads: int = typer.Option(2, "--threads", help="onnxruntime threads."),
+):
+    """6D pose of one known object in a photo, given its box and the camera intrinsics."""
+    run_guarded(_predict, image, obj, bbox, K, camera, model, model_dir, out, overlay, seed, no_diffusion, steps,
+                samples, device, threads)

@@ -1,0 +1,149 @@
+"""Torch-side commands: `sixd synth`, `sixd train`, `sixd export` (need the [train] extra)."""
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+from typing import List, Optional
+
+import numpy as np
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from sixd_infer.errors import SixdError
+
+from .main import app, console, run_guarded
+
+
+def _need_train_extra():
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise SixdError("this command needs the training extra: pip install 'sixd[train]'") from None
+
+
+def _progress() -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                    TimeElapsedColumn(), TimeRemainingColumn(), console=console)
+
+
+def object_meta(models_dir: Path, obj_id: int) -> dict:
+    """Name, diameter (mm), symmetries and 3D box of an object from a BOP models_info.json."""
+    from sixd_infer.objects import obj_name
+    info_path = models_dir / "models_info.json"
+    if not info_path.is_file():
+        raise SixdError(f"{info_path} not found: --models-dir must be a BOP models folder")
+    info = json.loads(info_path.read_text()).get(str(obj_id))
+    if info is None:
+        raise SixdError(f"object {obj_id} is not in {info_path}")
+    return {"obj_id": obj_id, "obj_name": obj_name(obj_id), "diameter": float(info["diameter"]),
+            "symmetries_discrete": info.get("symmetries_discrete", []),
+            "symmetries_continuous": info.get("symmetries_continuous", []),
+            "bbox_3d": {k: float(info[k]) for k in ("min_x", "min_y", "min_z", "size_x", "size_y", "size_z")},
+            "model_path": str(models_dir / f"obj_{obj_id:06d}.ply")}
+
+
+@app.command()
+def synth(
+    models_dir: Path = typer.Argument(..., help="BOP models folder (obj_XXXXXX.ply, mm)."),
+    obj: List[str] = typer.Option(..., "--obj", help="Object(s) to render; repeat for several."),
+    n: int = typer.Option(1000, "--n", help="Number of images."),
+    out: Path = typer.Option(..., "--out", help="Output dataset root (BOP format)."),
+    seed: int = typer.Option(0, "--seed"),
+    scene_id: int = typer.Option(0, "--scene-id"),
+    per_image: int = typer.Option(1, "--per-image", help="Objects per image (from --obj, with repeats)."),
+    distractors: int = typer.Option(3, "--distractors", help="Max distractor shapes per image."),
+    backend: str = typer.Option("auto", "--backend", help="auto, gl (moderngl EGL) or numpy."),
+):
+    """Render synthetic training images in BOP format (rgb, depth, mask_visib, scene_gt*, camera)."""
+    def go():
+        _need_train_extra()
+        from sixd_infer.objects import resolve_obj
+        from sixd_models.synth import generate
+        ids = [resolve_obj(o) for o in obj]
+        if n < 1:
+            raise SixdError("--n must be >= 1")
+        with _progress() as pg:
+            task = pg.add_task("synth", total=n, info="")
+            generate(models_dir, ids, n, out, seed=seed, scene_id=scene_id, objects_per_image=(1, per_image),
+                     n_distractors=(0, distractors), backend=backend,
+                     progress=lambda i, tot: pg.update(task, completed=i))
+        console.print(f"{n} images written under {out}")
+    run_guarded(go)
+
+
+@app.command()
+def train(
+    data: List[Path] = typer.Argument(..., help="Dataset roots with BOP scenes (from `sixd synth`)."),
+    obj: str = typer.Option(..., "--obj"),
+    models_dir: Path = typer.Option(..., "--models-dir", help="BOP models folder (PLY + models_info.json)."),
+    out: Path = typer.Option(..., "--out", help="Run folder: checkpoints, keypoints, log.jsonl."),
+    config: str = typer.Option("small", "--config", help="paper, small, tiny or a JSON file."),
+    stage: str = typer.Option("all", "--stage", help="1, 2 or all."),
+    stage1_iters: Optional[int] = typer.Option(None, "--stage1-iters"),
+    stage2_iters: Optional[int] = typer.Option(None, "--stage2-iters"),
+    batch: Optional[int] = typer.Option(None, "--batch"),
+    lr: Optional[float] = typer.Option(None, "--lr"),
+    threads: int = typer.Option(2, "--threads"),
+    seed: int = typer.Option(0, "--seed"),
+):
+    """Train the initializer (stage 1) and the denoiser (stage 2); resumes from the run folder."""
+    def go():
+        _need_train_extra()
+        from sixd_infer.objects import resolve_obj
+        from sixd_models import train as tr
+        from sixd_models.config import TrainConfig, get_config
+        from sixd_models.keypoints import surface_keypoints
+        from sixd_models.render import load_mesh
+        oid = resolve_obj(obj)
+        cfg = get_config(config)
+        tc = TrainConfig(threads=threads, seed=seed)
+        kw = {k: v for k, v in dict(stage1_iters=stage1_iters, stage2_iters=stage2_iters, batch_size=batch, lr=lr).items()
+              if v is not None}
+        tc = replace(tc, **kw)
+        meta = object_meta(models_dir, oid)
+        meta["recipe"] = {"config": cfg.name, "data": [str(d) for d in data], "hardware": _hardware()}
+        out.mkdir(parents=True, exist_ok=True)
+        kp_path = out / "keypoints.json"
+        if kp_path.exists():
+            kp = np.array(json.loads(kp_path.read_text()))
+        else:
+            mesh = load_mesh(Path(meta["model_path"]))
+            kp = surface_keypoints(mesh.vertices, mesh.faces, cfg.n_keypoints, seed=seed)
+            kp_path.write_text(json.dumps(kp.round(5).tolist()))
+        with _progress() as pg:
+            tasks = {}
+
+            def cb(st, i, total, loss):
+                if st not in tasks:
+                    tasks[st] = pg.add_task(st, total=total, info="")
+                pg.update(tasks[st], completed=i, info=f"loss {loss:.4f}")
+            if stage in ("1", "all"):
+                tr.stage1(out, data, oid, kp, cfg, tc, meta, progress=cb)
+            if stage in ("2", "all"):
+                tr.stage2(out, data, tc, progress=cb)
+        console.print(f"checkpoints in {out}")
+    run_guarded(go)
+
+
+def _hardware() -> str:
+    import os
+    import platform
+    return f"{platform.machine()} {os.cpu_count()} cores, {platform.processor() or 'cpu'}"
+
+
+@app.command("export")
+def export_cmd(
+    checkpoint: Path = typer.Argument(..., help="stage2.pt from `sixd train`."),
+    out: Path = typer.Option(..., "--out", help="Bundle folder to write."),
+    accuracy: Optional[Path] = typer.Option(None, "--accuracy", help="JSON of measured accuracy for the manifest."),
+):
+    """Export three ONNX graphs + manifest; fails if onnxruntime does not reproduce torch (1e-4)."""
+    def go():
+        _need_train_extra()
+        from sixd_export.onnx_export import export_bundle
+        acc = json.loads(accuracy.read_text()) if accuracy else None
+        m = export_bundle(checkpoint, out, accuracy=acc)
+        worst = max(v for r in m["parity_max_abs_diff"].values() for v in r.values())
+        console.print(f"bundle for {m['obj_name']} written to {out} (parity max abs diff {worst:.1e})")
+    run_guarded(go)

@@ -1,0 +1,1 @@
+"""sixd export: ONNX graphs + bundle manifest."""

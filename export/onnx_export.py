@@ -1,0 +1,129 @@
+"""Export a trained checkpoint to a model bundle: three ONNX graphs + manifest, with a parity check.
+
+Graphs (no random ops; the runtime feeds noise in):
+  initializer: roi (B,3,R,R) float32 RGB [0,1] -> heatmaps (B,N,h,h), f_app (B,C,s,s)
+  encoder:     f_app (B,C,s,s) -> f_enc (B,T,d)
+  step:        d_k (B,M,N,2), k (B,) float32, f_enc (B,T,d) -> d0_hat (B,M,N,2)
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sixd_infer.bundle import MANIFEST, BUNDLE_FORMAT, BUNDLE_VERSION
+from sixd_infer.diffusion import schedule_metadata
+from sixd_infer.errors import SixdError
+from sixd_models.train import load_checkpoint, models_from_checkpoint
+
+PARITY_TOL = 1e-4
+
+
+class ExportError(SixdError):
+    """The exported graphs do not reproduce torch."""
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _export(module, args, path: Path, inputs, outputs, dynamic) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(module, args, str(path), dynamo=False, input_names=inputs, output_names=outputs,
+                          dynamic_axes=dynamic, opset_version=17, do_constant_folding=True)
+
+
+def example_inputs(cfg, batch: int, m: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """Random inputs of the three graphs at a batch size (B ROIs, M sample sets)."""
+    g = np.random.default_rng(seed)
+    return {"roi": g.random((batch, 3, cfg.roi_size, cfg.roi_size), dtype=np.float32),
+            "d_k": g.uniform(-1, 1, (batch, m, cfg.n_keypoints, 2)).astype(np.float32),
+            "k": g.integers(1, cfg.diffusion_steps + 1, batch).astype(np.float32)}
+
+
+def parity(init, den, out_dir: Path, cfg, batches=(1, 3), m: int | None = None) -> dict:
+    """Max abs difference torch vs onnxruntime on heatmaps, f_app, f_enc and one step, per batch size."""
+    import onnxruntime as ort
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 2
+    sess = {n: ort.InferenceSession(str(out_dir / f"{n}.onnx"), so, providers=["CPUExecutionProvider"])
+            for n in ("initializer", "encoder", "step")}
+    m = m or cfg.n_samples
+    report = {}
+    for b in batches:
+        x = example_inputs(cfg, b, m, seed=b)
+        with torch.no_grad():
+            hm, f_app = init(torch.from_numpy(x["roi"]))
+            f_enc = den.encoder(f_app)
+            d0 = den.step(torch.from_numpy(x["d_k"]), torch.from_numpy(x["k"]), f_enc)
+        o_hm, o_f = sess["initializer"].run(None, {"roi": x["roi"]})
+        (o_enc,) = sess["encoder"].run(None, {"f_app": f_app.numpy()})
+        (o_d0,) = sess["step"].run(None, {"d_k": x["d_k"], "k": x["k"], "f_enc": f_enc.numpy()})
+        report[str(b)] = {"heatmaps": float(np.abs(o_hm - hm.numpy()).max()),
+                          "f_app": float(np.abs(o_f - f_app.numpy()).max()),
+                          "f_enc": float(np.abs(o_enc - f_enc.numpy()).max()),
+                          "step": float(np.abs(o_d0 - d0.numpy()).max())}
+    return report
+
+
+def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None, export_batch: int = 2) -> dict:
+    """Write initializer.onnx, encoder.onnx, step.onnx and manifest.json; fail if parity > 1e-4."""
+    checkpoint, out_dir = Path(checkpoint), Path(out_dir)
+    if not checkpoint.is_file():
+        raise SixdError(f"checkpoint {checkpoint} not found: train with `sixd train` first")
+    ck = load_checkpoint(checkpoint)
+    if "denoiser" not in ck:
+        raise SixdError(f"{checkpoint} is a stage-1 checkpoint; export needs stage2.pt (run stage 2 of `sixd train`)")
+    cfg, init, den = models_from_checkpoint(ck)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    x = example_inputs(cfg, export_batch, max(2, cfg.n_samples))
+    roi = torch.from_numpy(x["roi"])
+    with torch.no_grad():
+        _, f_app = init(roi)
+        f_enc = den.encoder(f_app)
+    _export(init, (roi,), out_dir / "initializer.onnx", ["roi"], ["heatmaps", "f_app"],
+            {"roi": {0: "B"}, "heatmaps": {0: "B"}, "f_app": {0: "B"}})
+    _export(den.encoder, (f_app,), out_dir / "encoder.onnx", ["f_app"], ["f_enc"],
+            {"f_app": {0: "B"}, "f_enc": {0: "B"}})
+    _export(den.step, (torch.from_numpy(x["d_k"]), torch.from_numpy(x["k"]), f_enc), out_dir / "step.onnx",
+            ["d_k", "k", "f_enc"], ["d0_hat"],
+            {"d_k": {0: "B", 1: "M"}, "k": {0: "B"}, "f_enc": {0: "B"}, "d0_hat": {0: "B", 1: "M"}})
+    rep = parity(init, den, out_dir, cfg)
+    worst = max(v for r in rep.values() for v in r.values())
+    if not worst <= PARITY_TOL:
+        for n in ("initializer", "encoder", "step"):
+            (out_dir / f"{n}.onnx").unlink(missing_ok=True)
+        raise ExportError(f"ONNX parity check failed: max abs diff {worst:.2e} > {PARITY_TOL:.0e} ({rep})")
+    meta = ck["meta"]
+    manifest = {
+        "format": BUNDLE_FORMAT, "version": BUNDLE_VERSION,
+        "obj_id": int(ck["obj_id"]), "obj_name": meta.get("obj_name", str(ck["obj_id"])),
+        "units": "mm",
+        "keypoints_3d": np.asarray(ck["keypoints_3d"]).round(5).tolist(),
+        "diameter": float(meta["diameter"]),
+        "symmetries_discrete": meta.get("symmetries_discrete", []),
+        "symmetries_continuous": meta.get("symmetries_continuous", []),
+        "bbox_3d": meta["bbox_3d"],
+        "roi_size": cfg.roi_size, "heatmap_size": cfg.heatmap_size, "feat_size": cfg.feat_size,
+        "pad_ratio": cfg.pad_ratio, "n_keypoints": cfg.n_keypoints,
+        "feat_channels": int(f_app.shape[1]), "d_model": cfg.d_model,
+        "moc": {"n_kernels": cfg.n_kernels, "n_iter": cfg.moc_iters},
+        "diffusion": {**schedule_metadata(cfg.diffusion_steps, cfg.clip), "ddim_steps": cfg.ddim_steps,
+                      "n_samples": cfg.n_samples},
+        "graphs": {n: {"file": f"{n}.onnx", "sha256": _sha256(out_dir / f"{n}.onnx")}
+                   for n in ("initializer", "encoder", "step")},
+        "parity_max_abs_diff": rep,
+        "model_config": ck["model_cfg"],
+        "recipe": {"train_cfg": ck["train_cfg"], "stage1_train_cfg": ck.get("stage1_train_cfg"),
+                   "stage1_iters": ck.get("stage1_iters"), "stage2_iters": ck["iteration"],
+                   "stage1_wall_s": round(ck.get("stage1_wall_s", 0.0), 1), "stage2_wall_s": round(ck.get("wall_s", 0.0), 1),
+                   "n_train_instances": ck.get("n_instances"), **meta.get("recipe", {})},
+        "accuracy": accuracy or {},
+    }
+    (out_dir / MANIFEST).write_text(json.dumps(manifest, indent=1))
+    return manifest

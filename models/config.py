@@ -1,0 +1,106 @@
+"""Model and training configurations as plain data (dataclasses, JSON-serialisable).
+
+Presets: ``paper`` (the 6D-Diff paper's sizes), ``small`` (CPU training, the shipped models) and
+``tiny`` (tests). ``get_config(name_or_path)`` accepts a preset name or a JSON file.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Network and method sizes.
+
+    roi_size: ROI side R in px; heatmaps are R/4 x R/4; f_app is R/16 x R/16 x widths[-1].
+    """
+
+    name: str = "small"
+    roi_size: int = 128
+    n_keypoints: int = 32
+    pad_ratio: float = 1.5              # ROI side = pad_ratio * max(bbox w, h)
+    blocks: tuple[int, ...] = (1, 1, 1, 1)
+    widths: tuple[int, ...] = (32, 64, 128, 256)
+    deconv_channels: int = 64
+    d_model: int = 128
+    n_heads: int = 4
+    enc_layers: int = 2
+    dec_layers: int = 2
+    ff_dim: int = 256
+    n_kernels: int = 9                  # U, Cauchy kernels per keypoint
+    moc_iters: int = 15
+    diffusion_steps: int = 100          # K
+    ddim_steps: int = 10
+    n_samples: int = 5                  # M
+    clip: float = 1.5                   # |d| clip in normalised ROI coords, train and test
+    heatmap_sigma: float = 1.0          # Gaussian target sigma, heatmap cells
+
+    @property
+    def heatmap_size(self) -> int:
+        return self.roi_size // 4
+
+    @property
+    def feat_size(self) -> int:
+        return self.roi_size // 16
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings for both stages."""
+
+    batch_size: int = 32
+    stage1_iters: int = 6000
+    stage2_iters: int = 3000
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    stage2_samples: int = 5             # M samples per ROI in the diffusion loss
+    checkpoint_every: int = 250
+    log_every: int = 25
+    min_visib_fract: float = 0.3
+    dzi_scale: float = 0.25             # dynamic zoom-in: side *= 1 +- dzi_scale
+    dzi_shift: float = 0.25             # centre shift, fraction of the box size
+    seed: int = 0
+    threads: int = 2
+
+
+PRESETS: dict[str, ModelConfig] = {
+    "paper": ModelConfig(
+        name="paper", roi_size=256, n_keypoints=128, blocks=(3, 4, 6, 3),
+        widths=(64, 128, 256, 512), deconv_channels=256, d_model=128, n_heads=8,
+        enc_layers=3, dec_layers=3, ff_dim=512,
+    ),
+    "small": ModelConfig(),
+    "tiny": ModelConfig(
+        name="tiny", roi_size=64, n_keypoints=8, widths=(8, 16, 16, 32), deconv_channels=16,
+        d_model=32, n_heads=2, enc_layers=1, dec_layers=1, ff_dim=64, n_kernels=3, moc_iters=5,
+        diffusion_steps=20, ddim_steps=4, n_samples=3,
+    ),
+}
+
+
+def get_config(name_or_path: str) -> ModelConfig:
+    """A preset by name, or a ModelConfig from a JSON file (keys override the ``small`` preset)."""
+    if name_or_path in PRESETS:
+        return PRESETS[name_or_path]
+    path = Path(name_or_path)
+    if not path.is_file():
+        from sixd_infer.errors import SixdError
+        raise SixdError(f"unknown config {name_or_path!r}: use one of {sorted(PRESETS)} or a JSON file")
+    return config_from_dict(json.loads(path.read_text()))
+
+
+def config_from_dict(d: dict) -> ModelConfig:
+    names = {f.name for f in fields(ModelConfig)}
+    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names}
+    return replace(PRESETS["small"], **kw)
+
+
+def train_config_from_dict(d: dict) -> TrainConfig:
+    names = {f.name for f in fields(TrainConfig)}
+    return TrainConfig(**{k: v for k, v in d.items() if k in names})
+
+
+def to_dict(cfg) -> dict:
+    return asdict(cfg)

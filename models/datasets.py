@@ -1,0 +1,116 @@
+"""Training ROIs from BOP-format scenes: dynamic zoom-in crops, projected keypoints, heatmap targets."""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from sixd_infer.errors import SixdError
+from sixd_infer.roi import dynamic_zoom_in, roi_from_bbox
+
+from .config import ModelConfig, TrainConfig
+
+
+@dataclass
+class Instance:
+    image: Path
+    K: np.ndarray        # (3,3)
+    R: np.ndarray        # (3,3) model -> camera
+    t: np.ndarray        # (3,) mm
+    bbox: np.ndarray     # (4,) visible-part box [x, y, w, h] px
+
+
+def scene_dirs(root: Path) -> list[Path]:
+    """Every folder under root that holds a scene_gt.json (a BOP scene)."""
+    return sorted(p.parent for p in Path(root).rglob("scene_gt.json"))
+
+
+def load_instances(roots, obj_id: int, min_visib: float = 0.3) -> list[Instance]:
+    """All annotated instances of obj_id with visib_fract >= min_visib under the given roots."""
+    out = []
+    for root in roots:
+        for sd in scene_dirs(Path(root)):
+            gt = json.loads((sd / "scene_gt.json").read_text())
+            info = json.loads((sd / "scene_gt_info.json").read_text())
+            cam = json.loads((sd / "scene_camera.json").read_text())
+            for im, anns in gt.items():
+                img = sd / "rgb" / f"{int(im):06d}.png"
+                if not img.exists():
+                    img = img.with_suffix(".jpg")
+                K = np.array(cam[im]["cam_K"], dtype=np.float64).reshape(3, 3)
+                for a, inf in zip(anns, info[im]):
+                    if a["obj_id"] != obj_id or inf["visib_fract"] < min_visib or inf["bbox_visib"][2] <= 1:
+                        continue
+                    out.append(Instance(img, K, np.array(a["cam_R_m2c"], float).reshape(3, 3),
+                                        np.array(a["cam_t_m2c"], float), np.array(inf["bbox_visib"], float)))
+    if not out:
+        raise SixdError(f"no training instances of object {obj_id} under {list(map(str, roots))}: "
+                        "generate data with `sixd synth` first")
+    return out
+
+
+def project(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pinhole projection (N,3) mm -> (N,2) px."""
+    x = points @ R.T + t
+    uv = x @ K.T
+    return uv[:, :2] / uv[:, 2:3]
+
+
+def gaussian_heatmaps(kp_norm: np.ndarray, h: int, sigma: float) -> np.ndarray:
+    """(N,2) normalised ROI coords -> (N,h,h) Gaussian targets with peak 1, sigma in cells."""
+    c = (kp_norm + 1.0) / 2.0 * h - 0.5                     # cell coordinates
+    g = np.arange(h, dtype=np.float32)
+    gx = np.exp(-((g[None, :] - c[:, :1]) ** 2) / (2 * sigma ** 2))
+    gy = np.exp(-((g[None, :] - c[:, 1:]) ** 2) / (2 * sigma ** 2))
+    return (gy[:, :, None] * gx[:, None, :]).astype(np.float32)
+
+
+def color_jitter(roi: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Random brightness, contrast, per-channel gain and saturation on a (R,R,3) uint8 ROI."""
+    x = roi.astype(np.float32)
+    gray = x.mean(axis=2, keepdims=True)
+    x = gray + (x - gray) * rng.uniform(0.6, 1.4)
+    x = (x - x.mean()) * rng.uniform(0.7, 1.3) + x.mean() + rng.uniform(-30, 30)
+    x = x * rng.uniform(0.85, 1.15, size=3)
+    return np.clip(x, 0, 255).astype(np.uint8)
+
+
+class RoiSampler:
+    """Random training batches: ROI (B,3,R,R) in [0,1], heatmaps (B,N,h,h), keypoints (B,N,2) normalised."""
+
+    def __init__(self, instances: list[Instance], keypoints_3d: np.ndarray, cfg: ModelConfig,
+                 tcfg: TrainConfig, cache_images: bool = True):
+        self.inst, self.kp3d, self.cfg, self.tcfg = instances, keypoints_3d, cfg, tcfg
+        self.cache: dict[Path, np.ndarray] = {}
+        self.cache_images = cache_images
+
+    def image(self, path: Path) -> np.ndarray:
+        img = self.cache.get(path)
+        if img is None:
+            bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise SixdError(f"cannot read training image {path}")
+            img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            if self.cache_images:
+                self.cache[path] = img
+        return img
+
+    def sample(self, batch: int, rng: np.random.Generator, augment: bool = True) -> dict:
+        cfg, R = self.cfg, self.cfg.roi_size
+        rois = np.empty((batch, R, R, 3), np.uint8)
+        kps = np.empty((batch, cfg.n_keypoints, 2), np.float32)
+        for b, i in enumerate(rng.integers(0, len(self.inst), batch)):
+            it = self.inst[i]
+            if augment:
+                roi = dynamic_zoom_in(it.bbox, R, rng, cfg.pad_ratio, self.tcfg.dzi_scale, self.tcfg.dzi_shift)
+            else:
+                roi = roi_from_bbox(it.bbox, R, cfg.pad_ratio)
+            crop = roi.crop(self.image(it.image))
+            rois[b] = color_jitter(crop, rng) if augment else crop
+            kps[b] = roi.image_to_norm(project(self.kp3d, it.R, it.t, it.K))
+        heat = np.stack([gaussian_heatmaps(k, cfg.heatmap_size, cfg.heatmap_sigma) for k in kps])
+        x = rois.astype(np.float32).transpose(0, 3, 1, 2) / 255.0
+        return {"roi": np.ascontiguousarray(x), "heatmaps": heat, "keypoints": kps}

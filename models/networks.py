@@ -1,0 +1,207 @@
+"""Torch networks of 6D-Diff in plain torch.nn: the initializer and the transformer denoiser.
+
+Initializer (paper Sec. 3.2): ResNet backbone (layer4 at stride 1, dilation 2) -> f_app
+(B, C, R/16, R/16); two stride-2 deconvolutions + 1x1 conv -> N heatmaps (B, N, R/4, R/4).
+Denoiser M_diff (paper Sec. 3.4): 1x1 conv C -> d + 2D sinusoidal encoding -> transformer
+encoder (run once per ROI) -> f_enc (B, T, d); decoder over N keypoint tokens + one step token
+with cross-attention to f_enc -> d0_hat (B, M, N, 2) (x0 parameterisation, normalised ROI coords).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from .config import ModelConfig
+
+# ImageNet statistics; the graphs take RGB in [0, 1] and normalise inside.
+MEAN = (0.485, 0.456, 0.406)
+STD = (0.229, 0.224, 0.225)
+
+
+class BasicBlock(nn.Module):
+    """ResNet basic block (He et al., CVPR 2016)."""
+
+    def __init__(self, cin: int, cout: int, stride: int = 1, dilation: int = 1):
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, stride, padding=dilation, dilation=dilation, bias=False)
+        self.bn1 = nn.BatchNorm2d(cout)
+        self.conv2 = nn.Conv2d(cout, cout, 3, 1, padding=dilation, dilation=dilation, bias=False)
+        self.bn2 = nn.BatchNorm2d(cout)
+        self.down = None
+        if stride != 1 or cin != cout:
+            self.down = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+
+    def forward(self, x):
+        idt = x if self.down is None else self.down(x)
+        y = F.relu(self.bn1(self.conv1(x)))
+        return F.relu(self.bn2(self.conv2(y)) + idt)
+
+
+class Backbone(nn.Module):
+    """ResNet-18/34-style backbone; output stride 16 (layer4 dilated). (B,3,R,R) -> (B,C,R/16,R/16)."""
+
+    def __init__(self, blocks, widths):
+        super().__init__()
+        w0 = widths[0]
+        self.stem = nn.Sequential(nn.Conv2d(3, w0, 7, 2, 3, bias=False), nn.BatchNorm2d(w0),
+                                  nn.ReLU(inplace=True), nn.MaxPool2d(3, 2, 1))
+        layers, cin = [], w0
+        for i, (n, w) in enumerate(zip(blocks, widths)):
+            stride = 1 if i in (0, 3) else 2
+            dil = 2 if i == 3 else 1
+            blk = [BasicBlock(cin, w, stride, dil)] + [BasicBlock(w, w, 1, dil) for _ in range(n - 1)]
+            layers.append(nn.Sequential(*blk))
+            cin = w
+        self.layers = nn.Sequential(*layers)
+        self.out_channels = cin
+
+    def forward(self, x):
+        return self.layers(self.stem(x))
+
+
+class Initializer(nn.Module):
+    """ROI (B,3,R,R) RGB in [0,1] -> heatmaps (B,N,R/4,R/4), f_app (B,C,R/16,R/16)."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.backbone = Backbone(cfg.blocks, cfg.widths)
+        c, dc = self.backbone.out_channels, cfg.deconv_channels
+        self.head = nn.Sequential(
+            nn.ConvTranspose2d(c, dc, 4, 2, 1, bias=False), nn.BatchNorm2d(dc), nn.ReLU(inplace=True),
+            nn.ConvTranspose2d(dc, dc, 4, 2, 1, bias=False), nn.BatchNorm2d(dc), nn.ReLU(inplace=True),
+            nn.Conv2d(dc, cfg.n_keypoints, 1),
+        )
+        self.register_buffer("mean", torch.tensor(MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, roi):
+        f_app = self.backbone((roi - self.mean) / self.std)
+        return self.head(f_app), f_app
+
+
+def sinusoid(pos: torch.Tensor, dim: int) -> torch.Tensor:
+    """Transformer sinusoidal embedding (Vaswani et al. 2017): (...,) -> (..., dim)."""
+    half = dim // 2
+    freq = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32, device=pos.device) / half)
+    ang = pos.float().unsqueeze(-1) * freq
+    return torch.cat([torch.sin(ang), torch.cos(ang)], dim=-1)
+
+
+def positional_encoding_2d(h: int, w: int, dim: int) -> torch.Tensor:
+    """2D sinusoidal encoding (DETR style): (h*w, dim), half the channels for y, half for x."""
+    ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    return torch.cat([sinusoid(ys.flatten(), dim // 2), sinusoid(xs.flatten(), dim // 2)], dim=-1)
+
+
+class Attention(nn.Module):
+    """Multi-head attention written with matmuls (exports to plain ONNX ops)."""
+
+    def __init__(self, d: int, heads: int):
+        super().__init__()
+        self.h, self.dh = heads, d // heads
+        self.q = nn.Linear(d, d)
+        self.kv = nn.Linear(d, 2 * d)
+        self.o = nn.Linear(d, d)
+
+    def forward(self, x, mem):
+        b, n, d = x.shape
+        m = mem.shape[1]
+        q = self.q(x).reshape(b, n, self.h, self.dh).transpose(1, 2)
+        kv = self.kv(mem).reshape(b, m, 2, self.h, self.dh).permute(2, 0, 3, 1, 4)
+        att = torch.softmax(q @ kv[0].transpose(-1, -2) / math.sqrt(self.dh), dim=-1)
+        return self.o((att @ kv[1]).transpose(1, 2).reshape(b, n, d))
+
+
+class EncoderLayer(nn.Module):
+    def __init__(self, d: int, heads: int, ff: int):
+        super().__init__()
+        self.n1, self.att = nn.LayerNorm(d), Attention(d, heads)
+        self.n2 = nn.LayerNorm(d)
+        self.ff = nn.Sequential(nn.Linear(d, ff), nn.GELU(), nn.Linear(ff, d))
+
+    def forward(self, x):
+        y = self.n1(x)
+        x = x + self.att(y, y)
+        return x + self.ff(self.n2(x))
+
+
+class DecoderLayer(nn.Module):
+    """Self-attention among one sample's tokens, cross-attention to the ROI's f_enc, MLP."""
+
+    def __init__(self, d: int, heads: int, ff: int):
+        super().__init__()
+        self.n1, self.self_att = nn.LayerNorm(d), Attention(d, heads)
+        self.n2, self.cross = nn.LayerNorm(d), Attention(d, heads)
+        self.n3 = nn.LayerNorm(d)
+        self.ff = nn.Sequential(nn.Linear(d, ff), nn.GELU(), nn.Linear(ff, d))
+
+    def forward(self, x, f_enc):
+        # x: (B, M, L, d) tokens of M sample sets; f_enc: (B, T, d), shared by the M sets.
+        b, m, l, d = x.shape
+        y = self.n1(x).reshape(b * m, l, d)
+        x = x + self.self_att(y, y).reshape(b, m, l, d)
+        x = x + self.cross(self.n2(x).reshape(b, m * l, d), f_enc).reshape(b, m, l, d)
+        return x + self.ff(self.n3(x))
+
+
+class Encoder(nn.Module):
+    """f_app (B,C,s,s) -> f_enc (B, s*s, d)."""
+
+    def __init__(self, cfg: ModelConfig, in_channels: int):
+        super().__init__()
+        self.proj = nn.Conv2d(in_channels, cfg.d_model, 1)
+        self.register_buffer("pos", positional_encoding_2d(cfg.feat_size, cfg.feat_size, cfg.d_model),
+                             persistent=False)
+        self.layers = nn.ModuleList(EncoderLayer(cfg.d_model, cfg.n_heads, cfg.ff_dim)
+                                    for _ in range(cfg.enc_layers))
+        self.norm = nn.LayerNorm(cfg.d_model)
+
+    def forward(self, f_app):
+        x = self.proj(f_app).flatten(2).transpose(1, 2) + self.pos
+        for layer in self.layers:
+            x = layer(x)
+        return self.norm(x)
+
+
+class Step(nn.Module):
+    """One denoiser evaluation: d_k (B,M,N,2), k (B,) float, f_enc (B,T,d) -> d0_hat (B,M,N,2)."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        d = cfg.d_model
+        self.d = d
+        self.inp = nn.Linear(2, d)
+        self.kp_embed = nn.Parameter(torch.randn(cfg.n_keypoints, d) * 0.02)
+        self.t_mlp = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, d))
+        self.layers = nn.ModuleList(DecoderLayer(d, cfg.n_heads, cfg.ff_dim) for _ in range(cfg.dec_layers))
+        self.norm = nn.LayerNorm(d)
+        self.out = nn.Linear(d, 2)
+
+    def forward(self, d_k, k, f_enc):
+        b, m, n, _ = d_k.shape
+        kp = self.inp(d_k) + self.kp_embed                               # (B,M,N,d)
+        tk = self.t_mlp(sinusoid(k, self.d)).view(b, 1, 1, self.d).expand(b, m, 1, self.d)
+        x = torch.cat([tk, kp], dim=2)                                   # (B,M,N+1,d)
+        for layer in self.layers:
+            x = layer(x, f_enc)
+        return self.out(self.norm(x[:, :, 1:]))
+
+
+class Denoiser(nn.Module):
+    """M_diff = Encoder (once per ROI) + Step (once per reverse step)."""
+
+    def __init__(self, cfg: ModelConfig, in_channels: int):
+        super().__init__()
+        self.encoder = Encoder(cfg, in_channels)
+        self.step = Step(cfg)
+
+    def forward(self, d_k, k, f_app):
+        return self.step(d_k, k, self.encoder(f_app))
+
+
+def build(cfg: ModelConfig) -> tuple[Initializer, Denoiser]:
+    init = Initializer(cfg)
+    return init, Denoiser(cfg, init.backbone.out_channels)

@@ -1,0 +1,400 @@
+"""Synthetic BOP-format training data: rendered objects on random backgrounds.
+
+`generate` writes one BOP scene folder `out_dir/train/{scene_id:06d}/` (rgb/, depth/, mask_visib/,
+scene_camera.json, scene_gt.json, scene_gt_info.json) and `out_dir/camera.json`.
+Each image depends only on (seed, scene_id, im_id), so runs are reproducible and can be split.
+
+Realism levers, sampled per image: procedural backgrounds (multi-scale value noise, gradients,
+stripes, checkers, random rectangles / ellipses / polygons / lines; or photos from a folder),
+random light direction / ambient / diffuse, per-object colour jitter and specular, random
+distractor shapes (boxes, spheres, cylinders, capsules, cones), some placed between the camera and an
+object to occlude it, Gaussian blur, sensor noise, brightness / contrast / white-balance jitter.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from sixd_infer.errors import SixdError
+
+from .render import Light, Material, Mesh, load_mesh, make_renderer, mask_bbox, mesh_from_trimesh
+
+# LM-O / LINEMOD camera, 640 x 480.
+LMO_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+LMO_SIZE = (640, 480)
+
+_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+_IMG_EXT = (".jpg", ".jpeg", ".png", ".bmp", ".webp")
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """(3,3) rotation uniform on SO(3) (normalised Gaussian quaternion, Shoemake 1992)."""
+    q = rng.standard_normal(4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+# ----------------------------------------------------------------------------------- backgrounds
+
+
+class BackgroundSampler:
+    """Random (H,W,3) uint8 RGB backgrounds: procedural, or photos from `image_dir` (half the time)."""
+
+    def __init__(self, width: int, height: int, image_dir=None):
+        self.W, self.H = int(width), int(height)
+        self.w, self.h = max(2, self.W // 4), max(2, self.H // 4)  # procedural base resolution
+        ys, xs = np.mgrid[0:self.h, 0:self.w].astype(np.float32) * 4
+        self.xs, self.ys = xs, ys
+        self.files = []
+        if image_dir is not None:
+            d = Path(image_dir)
+            if not d.is_dir():
+                raise SixdError(f"background folder not found: {d}")
+            self.files = sorted(str(p) for p in d.rglob("*") if p.suffix.lower() in _IMG_EXT)
+            if not self.files:
+                raise SixdError(f"no images ({', '.join(_IMG_EXT)}) in background folder {d}")
+
+    def _colors(self, rng, n):
+        return rng.random((n, 3)).astype(np.float32)
+
+    def value_noise(self, rng, octaves=None) -> np.ndarray:
+        """(H/4,W/4) float32 in [0,1]: sum of bicubic-upsampled random grids (value noise, fBm)."""
+        octaves = octaves or int(rng.integers(1, 5))
+        base = int(rng.integers(2, 12))
+        acc = np.zeros((self.h, self.w), np.float32)
+        amp, tot = 1.0, 0.0
+        for o in range(octaves):
+            c = base * 2 ** o
+            g = rng.random((max(2, c * self.H // self.W), c)).astype(np.float32)
+            acc += amp * cv2.resize(g, (self.w, self.h), interpolation=cv2.INTER_CUBIC)
+            tot += amp
+            amp *= float(rng.uniform(0.35, 0.7))
+        acc /= tot
+        lo, hi = acc.min(), acc.max()
+        return (acc - lo) / max(hi - lo, 1e-6)
+
+    def _pattern(self, rng) -> np.ndarray:
+        """(H/4,W/4) float32 in [0,1]: gradient, stripes or checkers along a random direction (periods
+        in full-resolution px)."""
+        a = rng.uniform(0, np.pi)
+        u = np.float32(np.cos(a)) * self.xs + np.float32(np.sin(a)) * self.ys
+        kind = rng.integers(3)
+        if kind == 0:
+            return (u - u.min()) / max(float(u.max() - u.min()), 1e-6)
+        period = float(rng.uniform(16, 160))
+        if kind == 1:
+            s = 0.5 + 0.5 * np.sin(u * np.float32(2 * np.pi / period))
+            return s if rng.random() < 0.5 else (s > 0.5).astype(np.float32)
+        w = -np.float32(np.sin(a)) * self.xs + np.float32(np.cos(a)) * self.ys
+        return ((np.floor(u / period) + np.floor(w / period)) % 2).astype(np.float32)
+
+    def procedural(self, rng) -> np.ndarray:
+        """Base texture made at 1/4 resolution and upsampled (cheap, smooth), then sharp shapes."""
+        kind = rng.integers(4)
+        c = self._colors(rng, 3)
+        if kind == 0:  # flat colour
+            img = np.broadcast_to(c[0], (self.h, self.w, 3))
+        elif kind == 1:  # coloured value noise (2 colours) or per-channel noise
+            if rng.random() < 0.5:
+                n = self.value_noise(rng)[:, :, None]
+                img = c[0] * (1 - n) + c[1] * n
+            else:
+                img = np.stack([self.value_noise(rng) for _ in range(3)], -1)
+        else:  # gradient / stripes / checkers
+            p = self._pattern(rng)[:, :, None]
+            img = c[0] * (1 - p) + c[1] * p
+        if rng.random() < 0.5:  # shading-like modulation
+            m = self.value_noise(rng, octaves=2)[:, :, None]
+            img = img * (1 - 0.5 * float(rng.random()) * m)
+        img = np.clip(img * 255, 0, 255).astype(np.uint8)
+        img = cv2.resize(img, (self.W, self.H), interpolation=cv2.INTER_LINEAR)
+        self._shapes(rng, img, int(rng.integers(0, 25)))
+        return img
+
+    def _shapes(self, rng, img, n):
+        """Draw n random filled rectangles / ellipses / polygons / thick lines in place."""
+        W, H = self.W, self.H
+        for _ in range(n):
+            col = tuple(int(x) for x in rng.integers(0, 256, 3))
+            k = rng.integers(4)
+            cx, cy = int(rng.integers(0, W)), int(rng.integers(0, H))
+            s = int(rng.integers(8, max(W, H) // 3))
+            if k == 0:
+                cv2.rectangle(img, (cx - s // 2, cy - s // 3), (cx + s // 2, cy + s // 3), col, -1)
+            elif k == 1:
+                cv2.ellipse(img, (cx, cy), (s // 2, max(2, int(s * rng.uniform(0.2, 0.6)))),
+                            float(rng.uniform(0, 180)), 0, 360, col, -1)
+            elif k == 2:
+                pts = (np.array([cx, cy]) + rng.integers(-s, s, (int(rng.integers(3, 7)), 2))).astype(np.int32)
+                cv2.fillPoly(img, [pts], col)
+            else:
+                cv2.line(img, (cx, cy), (int(rng.integers(0, W)), int(rng.integers(0, H))), col, int(rng.integers(1, 12)))
+
+    def photo(self, rng) -> np.ndarray:
+        path = self.files[int(rng.integers(len(self.files)))]
+        im = cv2.imread(path, cv2.IMREAD_COLOR)
+        if im is None:
+            raise SixdError(f"cannot read background image {path}")
+        h, w = im.shape[:2]
+        s = rng.uniform(0.5, 1.0)  # random crop with the output aspect ratio
+        cw = max(1, int(min(w, h * self.W / self.H) * s))
+        ch = max(1, int(cw * self.H / self.W))
+        x0, y0 = int(rng.integers(0, w - cw + 1)), int(rng.integers(0, h - ch + 1))
+        im = cv2.resize(im[y0:y0 + ch, x0:x0 + cw], (self.W, self.H), interpolation=cv2.INTER_AREA)
+        if rng.random() < 0.5:
+            im = im[:, ::-1]
+        return np.ascontiguousarray(im[:, :, ::-1])
+
+    def __call__(self, rng) -> np.ndarray:
+        if self.files and rng.random() < 0.5:
+            return self.photo(rng)
+        return self.procedural(rng)
+
+
+# ------------------------------------------------------------------------------------ distractors
+
+
+def distractor_library(rng: np.random.Generator, n: int = 32) -> list[Mesh]:
+    """n random primitive meshes (box, sphere/ellipsoid, cylinder, capsule, cone) with max extent 1
+    (scale them through R), colours uniform or two-tone, meant to be tinted by Material.color_gain."""
+    import trimesh
+
+    out = []
+    for i in range(n):
+        k = i % 5
+        if k == 0:
+            tm = trimesh.creation.box(extents=rng.uniform(0.2, 1.0, 3))
+        elif k == 1:
+            tm = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
+            tm.apply_scale(rng.uniform(0.4, 1.0, 3))
+        elif k == 2:
+            tm = trimesh.creation.cylinder(radius=rng.uniform(0.1, 0.5), height=rng.uniform(0.3, 1.0), sections=24)
+        elif k == 3:
+            tm = trimesh.creation.capsule(height=rng.uniform(0.2, 0.6), radius=rng.uniform(0.1, 0.25), count=[12, 12])
+        else:
+            tm = trimesh.creation.cone(radius=rng.uniform(0.2, 0.5), height=rng.uniform(0.4, 1.0), sections=24)
+        tm.apply_translation(-tm.bounds.mean(0))
+        tm.apply_scale(1.0 / tm.extents.max())
+        mesh = mesh_from_trimesh(tm, color=(1.0, 1.0, 1.0), flat=k in (0, 2, 4), name=f"distractor{i}")
+        if rng.random() < 0.5:  # two-tone split by a random plane
+            c2 = rng.uniform(0.2, 1.0, 3).astype(np.float32)
+            side = mesh.vertices @ rng.standard_normal(3).astype(np.float32) > 0
+            mesh.colors[side] = c2
+        out.append(mesh)
+    return out
+
+
+# ------------------------------------------------------------------------------------- generator
+
+
+def _sample_light(rng) -> Light:
+    d = rng.standard_normal(3)
+    d[2] = -abs(d[2]) - 0.3  # towards the camera side
+    return Light(direction=tuple(d / np.linalg.norm(d)), ambient=float(rng.uniform(0.15, 0.55)),
+                 diffuse=float(rng.uniform(0.4, 1.0)))
+
+
+def _sample_material(rng) -> Material:
+    gain = rng.uniform(0.8, 1.2) * (1 + rng.normal(0, 0.06, 3))
+    spec = float(rng.uniform(0.0, 0.35)) if rng.random() < 0.5 else 0.0
+    return Material(color_gain=tuple(np.clip(gain, 0.3, 2.0)), specular=spec, shininess=float(rng.uniform(5, 60)))
+
+
+def _translation_for(rng, K, W, H, z, margin, mesh: Mesh, R):
+    """t (3,) mm so that the mesh bbox centre is at depth z and projects inside the image
+    (uniform in [margin, size - margin] px)."""
+    u = rng.uniform(margin * W, (1 - margin) * W - 1)
+    v = rng.uniform(margin * H, (1 - margin) * H - 1)
+    c = np.linalg.solve(K, np.array([u, v, 1.0])) * z
+    return c - R @ mesh.center
+
+
+def _postprocess(rng, img: np.ndarray, noise_bank: np.ndarray) -> np.ndarray:
+    """Blur, brightness / contrast / white balance (one LUT) and Gaussian noise on (H,W,3) uint8."""
+    H, W = img.shape[:2]
+    if rng.random() < 0.6:
+        img = cv2.GaussianBlur(img, (0, 0), float(rng.uniform(0.3, 1.4)))
+    a = rng.uniform(0.75, 1.25) * rng.uniform(0.92, 1.08, 3)
+    b = rng.uniform(-25, 25)
+    lut = np.clip(np.arange(256)[:, None] * a[None, :] + b, 0, 255).astype(np.uint8).reshape(256, 1, 3)
+    img = cv2.LUT(img, lut)
+    sigma = float(rng.uniform(0, 7))
+    if sigma > 0.3:
+        oy, ox = int(rng.integers(0, noise_bank.shape[0] - H + 1)), int(rng.integers(0, noise_bank.shape[1] - W + 1))
+        out = cv2.scaleAdd(noise_bank[oy:oy + H, ox:ox + W], sigma, img.astype(np.float32))
+        img = np.clip(out, 0, 255, out=out).astype(np.uint8)
+    return img
+
+
+def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int = 0, K=None,
+             width: int = 640, height: int = 480, dist_range_mm=(500.0, 1300.0), objects_per_image=(1, 1),
+             n_distractors=(0, 3), backend: str = "auto", scene_id: int = 0, progress=None,
+             backgrounds_dir=None, min_visib_fract: float = 0.1, center_margin: float = 0.05) -> dict:
+    """Render n_images synthetic BOP images of the objects obj_ids (BOP ids, models_dir/obj_XXXXXX.ply).
+
+    K: (3,3) intrinsics (default LM-O), image width x height px. dist_range_mm: (min, max) depth of
+    the object centre, mm. objects_per_image, n_distractors: inclusive (min, max) counts; targets are
+    drawn from obj_ids with replacement. backend: 'auto' | 'gl' | 'numpy'. progress: callable
+    (done, total) or None. backgrounds_dir: optional folder of photos used for half the backgrounds.
+    min_visib_fract: resample a scene (up to 10 times) while some target is less visible than this.
+    center_margin: object centres project into [margin, 1 - margin] x image size.
+
+    Writes out_dir/camera.json and out_dir/train/{scene_id:06d}/ (BOP layout; depth uint16 mm,
+    depth_scale 1). scene_gt_info: bbox_obj from the full silhouette (may extend past the image),
+    px_count_all = full-silhouette pixels inside the image, bbox_visib / px_count_visib from
+    mask_visib, visib_fract = px_count_visib / px_count_all.
+    Returns {"scene_dir", "n_images", "n_instances", "seconds", "images_per_s"}."""
+    obj_ids = [int(o) for o in obj_ids]
+    if not obj_ids:
+        raise SixdError("no objects given; pass at least one BOP object id")
+    if n_images < 1:
+        raise SixdError(f"n_images must be >= 1, got {n_images}")
+    lo, hi = (int(x) for x in objects_per_image)
+    dlo, dhi = (int(x) for x in n_distractors)
+    if not (1 <= lo <= hi) or not (0 <= dlo <= dhi):
+        raise SixdError(f"bad count ranges objects_per_image={objects_per_image}, n_distractors={n_distractors}")
+    zmin, zmax = (float(x) for x in dist_range_mm)
+    if not (0 < zmin <= zmax):
+        raise SixdError(f"bad dist_range_mm {dist_range_mm}; give (min, max) in mm, min > 0")
+    K = LMO_K.copy() if K is None else np.asarray(K, np.float64).reshape(3, 3)
+    W, H = int(width), int(height)
+    models_dir = Path(models_dir)
+    meshes = {o: load_mesh(models_dir / f"obj_{o:06d}.ply") for o in sorted(set(obj_ids))}
+
+    out_dir = Path(out_dir)
+    scene_dir = out_dir / "train" / f"{scene_id:06d}"
+    for sub in ("rgb", "depth", "mask_visib"):
+        (scene_dir / sub).mkdir(parents=True, exist_ok=True)
+    with open(out_dir / "camera.json", "w") as f:
+        json.dump({"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": 1.0, "fx": float(K[0, 0]),
+                   "fy": float(K[1, 1]), "height": H, "width": W}, f, indent=2)
+
+    renderer = make_renderer(W, H, backend)
+    g = np.random.default_rng([seed, scene_id, 1_000_003])
+    library = distractor_library(g)
+    noise_bank = g.standard_normal((H + 64, W + 64, 3)).astype(np.float32)
+    backgrounds = BackgroundSampler(W, H, backgrounds_dir)
+
+    scene_camera, scene_gt, scene_gt_info = {}, {}, {}
+    n_inst = 0
+    t0 = time.time()
+    pool = ThreadPoolExecutor(max_workers=2)
+    pending = []
+    try:
+        for im_id in range(n_images):
+            rng = np.random.default_rng([seed, scene_id, im_id])
+            for _attempt in range(10):
+                targets = _sample_targets(rng, meshes, obj_ids, lo, hi, K, W, H, zmin, zmax, center_margin)
+                distractors = _sample_distractors(rng, library, targets, dlo, dhi, K, W, H, zmin, zmax)
+                light = _sample_light(rng)
+                objs = [(meshes[o], R, t, m) for o, R, t, m in targets] + distractors
+                out = renderer.render(objs, K, light)
+                infos = []
+                for i, (o, R, t, _) in enumerate(targets):
+                    visib = out.inst == i
+                    _, n_all, bbox_obj = renderer.full_mask_stats(meshes[o], R, t, K, inst=out.inst, index=i)
+                    n_vis = int(visib.sum())
+                    infos.append({"bbox_obj": bbox_obj, "bbox_visib": mask_bbox(visib), "px_count_all": n_all,
+                                  "px_count_valid": n_vis, "px_count_visib": n_vis,
+                                  "visib_fract": float(min(1.0, n_vis / n_all)) if n_all > 0 else 0.0})
+                if min(x["visib_fract"] for x in infos) >= min_visib_fract:
+                    break
+            img = backgrounds(rng)
+            fg = out.inst >= 0
+            img[fg] = out.rgb[fg]
+            img = _postprocess(rng, img, noise_bank)
+            depth = np.clip(np.rint(out.depth), 0, 65535).astype(np.uint16)
+            name = f"{im_id:06d}"
+            jobs = [(scene_dir / "rgb" / f"{name}.png", np.ascontiguousarray(img[:, :, ::-1])),
+                    (scene_dir / "depth" / f"{name}.png", depth)]
+            jobs += [(scene_dir / "mask_visib" / f"{name}_{i:06d}.png", (out.inst == i).astype(np.uint8) * 255)
+                     for i in range(len(targets))]
+            pending.append(pool.submit(_write_pngs, jobs))
+            if len(pending) > 8:
+                pending.pop(0).result()
+            scene_camera[str(im_id)] = {"cam_K": [float(x) for x in K.reshape(-1)], "depth_scale": 1.0}
+            scene_gt[str(im_id)] = [{"cam_R_m2c": [float(x) for x in R.reshape(-1)],
+                                     "cam_t_m2c": [float(x) for x in t], "obj_id": int(o)} for o, R, t, _ in targets]
+            scene_gt_info[str(im_id)] = infos
+            n_inst += len(targets)
+            if progress is not None:
+                progress(im_id + 1, n_images)
+        for p in pending:
+            p.result()
+    finally:
+        pool.shutdown(wait=True)
+        renderer.close()
+    for fname, d in (("scene_camera.json", scene_camera), ("scene_gt.json", scene_gt),
+                     ("scene_gt_info.json", scene_gt_info)):
+        _write_json(scene_dir / fname, d)
+    dt = time.time() - t0
+    return {"scene_dir": str(scene_dir), "n_images": n_images, "n_instances": n_inst, "seconds": dt,
+            "images_per_s": n_images / max(dt, 1e-9)}
+
+
+def _sample_targets(rng, meshes, obj_ids, lo, hi, K, W, H, zmin, zmax, margin):
+    """[(obj_id, R (3,3), t (3,) mm, Material)]; centres kept apart to limit interpenetration."""
+    k = int(rng.integers(lo, hi + 1))
+    out, centres = [], []
+    for _ in range(k):
+        o = int(obj_ids[int(rng.integers(len(obj_ids)))])
+        mesh = meshes[o]
+        for _try in range(30):
+            R = random_rotation(rng)
+            t = _translation_for(rng, K, W, H, rng.uniform(zmin, zmax), margin, mesh, R)
+            c = R @ mesh.center + t
+            if all(np.linalg.norm(c - c2) > 0.8 * (mesh.radius + r2) for c2, r2 in centres):
+                break
+        centres.append((c, mesh.radius))
+        out.append((o, R, t, _sample_material(rng)))
+    return out
+
+
+def _sample_distractors(rng, library, targets, lo, hi, K, W, H, zmin, zmax):
+    """[(mesh, s * R, t, Material)]: random primitives of size s mm; about half are occluders put
+    in front of a target, partly covering it."""
+    out = []
+    for _ in range(int(rng.integers(lo, hi + 1))):
+        mesh = library[int(rng.integers(len(library)))]
+        R = random_rotation(rng)
+        mat = Material(color_gain=tuple(rng.uniform(0.05, 1.0, 3)), specular=float(rng.uniform(0, 0.3)),
+                       shininess=float(rng.uniform(5, 60)))
+        if rng.random() < 0.5:  # occluder in front of a target
+            _, Rt, tt, _ = targets[int(rng.integers(len(targets)))]
+            ct = tt  # close enough to the object centre for placement
+            z = ct[2] * rng.uniform(0.45, 0.85)
+            p = K @ ct
+            r_px = 100.0 * K[0, 0] / ct[2]
+            u, v = p[:2] / p[2] + rng.normal(0, 0.7 * r_px, 2)
+            s = rng.uniform(40, 120) * z / ct[2]
+        else:
+            z = rng.uniform(0.6 * zmin, 1.3 * zmax)
+            u, v = rng.uniform(0, W), rng.uniform(0, H)
+            s = rng.uniform(40, 220)
+        t = np.linalg.solve(K, np.array([u, v, 1.0])) * z
+        out.append((mesh, s * R, t, mat))
+    return out
+
+
+def _write_pngs(jobs):
+    for path, arr in jobs:
+        if not cv2.imwrite(str(path), arr, _PNG):
+            raise SixdError(f"cannot write {path}")
+
+
+def _write_json(path: Path, d: dict):
+    tmp = path.with_suffix(".json.tmp")
+    with open(tmp, "w") as f:
+        f.write("{\n" + ",\n".join(f"  {json.dumps(k)}: {json.dumps(v)}" for k, v in d.items()) + "\n}\n")
+    os.replace(tmp, path)

@@ -1,0 +1,45 @@
+"""Overlays: projected 3D bounding box, axes and keypoints of a pose, drawn with OpenCV."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def box_corners(bbox_3d: dict) -> np.ndarray:
+    """(8,3) mm corners from a models_info-style box {min_x, min_y, min_z, size_x, size_y, size_z}."""
+    lo = np.array([bbox_3d["min_x"], bbox_3d["min_y"], bbox_3d["min_z"]], float)
+    sz = np.array([bbox_3d["size_x"], bbox_3d["size_y"], bbox_3d["size_z"]], float)
+    return np.array([lo + sz * np.array([i, j, k]) for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+
+
+_EDGES = [(0, 1), (0, 2), (1, 3), (2, 3), (4, 5), (4, 6), (5, 7), (6, 7), (0, 4), (1, 5), (2, 6), (3, 7)]
+
+
+def project(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(N,3) mm -> (N,2) px, pinhole."""
+    x = np.asarray(points, float) @ np.asarray(R, float).T + np.asarray(t, float).reshape(1, 3)
+    uv = x @ np.asarray(K, float).T
+    return uv[:, :2] / np.maximum(uv[:, 2:3], 1e-9)
+
+
+def draw_pose(image_bgr: np.ndarray, R, t, K, bbox_3d: dict, axis_len: float, color=(0, 255, 0),
+              keypoints_2d: np.ndarray | None = None, label: str | None = None) -> np.ndarray:
+    """Draw box edges, RGB axes (x red, y green, z blue) and keypoints on a BGR image copy."""
+    img = image_bgr.copy()
+    if np.asarray(t, float).reshape(-1)[2] <= 0:
+        return img
+    c = project(box_corners(bbox_3d), R, t, K)
+    for a, b in _EDGES:
+        cv2.line(img, tuple(np.round(c[a]).astype(int)), tuple(np.round(c[b]).astype(int)), color, 2, cv2.LINE_AA)
+    ax = project(np.array([[0, 0, 0], [axis_len, 0, 0], [0, axis_len, 0], [0, 0, axis_len]], float), R, t, K)
+    o = tuple(np.round(ax[0]).astype(int))
+    for i, col in ((1, (0, 0, 255)), (2, (0, 255, 0)), (3, (255, 0, 0))):
+        cv2.line(img, o, tuple(np.round(ax[i]).astype(int)), col, 2, cv2.LINE_AA)
+    if keypoints_2d is not None:
+        for p in np.asarray(keypoints_2d):
+            if np.all(np.isfinite(p)):
+                cv2.circle(img, tuple(np.round(p).astype(int)), 2, (0, 255, 255), -1, cv2.LINE_AA)
+    if label:
+        cv2.putText(img, label, (int(c[:, 0].min()), max(12, int(c[:, 1].min()) - 5)), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.45, color, 1, cv2.LINE_AA)
+    return img

@@ -1,0 +1,498 @@
+"""PnP for the runtime: a fast RANSAC path, a Progressive-X-style fallback, and multi-instance PnP.
+
+numpy + cv2 only. Conventions: x_cam = R @ x_model + t, t in mm, pixels (u, v) as in OpenCV.
+
+    res = solve_pnp(points_2d, points_3d, K, samples_2d=samples)     # PoseResult
+    poses = solve_multi(points_2d, points_3d, K, max_instances=3)    # list[PoseResult]
+
+Data problems (fewer than 4 points, NaN, collinear points, K with a zero focal length, a pose
+that fails the checks) never raise: they give ``PoseResult(success=False, path="failed",
+reason=...)``. Invalid *parameters* (threshold <= 0, ...) are caller bugs and raise SixdError.
+
+References: Barath & Matas, "Progressive-X: Efficient, Anytime, Multi-Model Fitting Algorithm",
+ICCV 2019 (propose -> validate -> optimise, Tanimoto similarity of preference vectors);
+Torr & Zisserman, "MLESAC", CVIU 2000 (the truncated-quadratic MSAC cost).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .errors import SixdError
+
+# Defaults chosen by measurement (benchmarks/bench_pnp.py --sweep, synthetic LM-O-like poses,
+# N=128, 1-2 px noise, 0-60 % outliers): AP3P minimal samples were as accurate as EPnP/SQPnP
+# after LM refinement and the fastest per call; 4 px threshold; RANSAC stops adaptively at
+# confidence 0.999, so the iteration cap only matters for hopeless inputs.
+MINIMAL_SOLVER = cv2.SOLVEPNP_AP3P
+THRESHOLD_PX = 4.0
+FAST_ITERATIONS = 300
+FALLBACK_ITERATIONS = 300
+MULTI_ITERATIONS = 3000
+CONFIDENCE = 0.999
+_LM_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-14)
+
+
+@dataclass
+class PoseResult:
+    """One PnP estimate.
+
+    R (3,3) float64 model->camera; t (3,) mm. When no pose could be computed at all, R = I and
+    t = 0; when a pose was computed but failed the checks it is kept (success False) for
+    inspection. ``inliers`` (N,) bool over the input keypoints (for the fallback: keypoints with
+    at least one of their correspondences, mean or sample, within the threshold); ``n_inliers``
+    its count; ``rmse_px`` the RMS reprojection error over the correspondences the pose was
+    refined on; ``spread_px`` the spread of the M sample sets (median over keypoints of the RMS
+    distance of a keypoint's samples to their mean), None without samples.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    success: bool
+    path: str  # "fast" | "fallback" | "failed"
+    n_inliers: int
+    inliers: np.ndarray
+    rmse_px: float
+    reason: str = ""
+    spread_px: float | None = None
+
+
+# ----------------------------------------------------------------------------------------------
+# Geometry helpers
+
+
+def project(points_3d: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pinhole projection u = K (R X + t) / z. points_3d (N,3) mm -> (N,2) px (inf behind the camera)."""
+    X = np.asarray(points_3d, np.float64) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(1, 3)
+    uvw = X @ np.asarray(K, np.float64).T
+    z = uvw[:, 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = uvw[:, :2] / z
+    uv[(z[:, 0] <= 0) | ~np.isfinite(uv).all(axis=1)] = np.inf
+    return uv
+
+
+def rotation_error_deg(R1: np.ndarray, R2: np.ndarray) -> float:
+    """Geodesic angle between two rotations, degrees: arccos((tr(R1^T R2) - 1) / 2)."""
+    c = (np.trace(np.asarray(R1, np.float64).T @ np.asarray(R2, np.float64)) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def _residuals(points_2d, points_3d, R, t, K) -> np.ndarray:
+    """Reprojection error per correspondence, px (inf for points behind the camera)."""
+    return np.linalg.norm(project(points_3d, R, t, K) - points_2d, axis=1)
+
+
+def _msac_cost(res: np.ndarray, thr: float) -> float:
+    """MSAC cost (Torr & Zisserman 2000): sum_i min(r_i^2, thr^2)."""
+    return float(np.minimum(res, thr) @ np.minimum(res, thr))
+
+
+def _preference(res: np.ndarray, thr: float) -> np.ndarray:
+    """Soft preference of each point for a model: 1 - min(r, thr)^2 / thr^2, in [0, 1].
+
+    It is the MSAC cost turned into a vote (1 - cost/thr^2), so scoring and validation agree.
+    """
+    return 1.0 - np.minimum(res, thr) ** 2 / thr**2
+
+
+def _tanimoto(p: np.ndarray, q: np.ndarray) -> float:
+    """Tanimoto similarity <p,q> / (|p|^2 + |q|^2 - <p,q>) of two preference vectors (Progressive-X)."""
+    pq = float(p @ q)
+    den = float(p @ p + q @ q) - pq
+    return pq / den if den > 0 else 0.0
+
+
+def _degenerate_reason(points_2d: np.ndarray, points_3d: np.ndarray) -> str:
+    """'' when the correspondences can determine a pose; else why not (rank tests, rel. 1e-6)."""
+    if len(points_3d) < 4:
+        return f"need at least 4 correspondences, got {len(points_3d)}"
+    if len(np.unique(points_3d, axis=0)) < 4:
+        return "fewer than 4 distinct 3D points"
+    s3 = np.linalg.svd(points_3d - points_3d.mean(axis=0), compute_uv=False)
+    if s3[0] <= 1e-9 or s3[1] <= 1e-6 * s3[0]:
+        return "3D points are collinear (degenerate)"
+    s2 = np.linalg.svd(points_2d - points_2d.mean(axis=0), compute_uv=False)
+    if s2[0] <= 1e-9 or s2[1] <= 1e-6 * s2[0]:
+        return "2D points are collinear (degenerate: the 3D points' plane passes through the camera centre)"
+    return ""
+
+
+def _check_inputs(points_2d, points_3d, K, samples_2d):
+    """Arrays as float64 plus '' or the reason they cannot be used (never raises)."""
+    try:
+        p2 = np.asarray(points_2d, np.float64)
+        p3 = np.asarray(points_3d, np.float64)
+        Km = np.asarray(K, np.float64)
+        smp = None if samples_2d is None else np.asarray(samples_2d, np.float64)
+    except (TypeError, ValueError) as e:
+        return None, None, None, None, f"inputs are not numeric arrays ({e})"
+    if p2.ndim != 2 or p2.shape[1] != 2:
+        return p2, p3, Km, smp, f"points_2d must be (N, 2), got {p2.shape}"
+    if p3.ndim != 2 or p3.shape[1] != 3:
+        return p2, p3, Km, smp, f"points_3d must be (N, 3), got {p3.shape}"
+    if len(p2) != len(p3):
+        return p2, p3, Km, smp, f"{len(p2)} 2D points but {len(p3)} 3D points"
+    if Km.shape != (3, 3) or not np.isfinite(Km).all():
+        return p2, p3, Km, smp, "K must be a finite 3x3 matrix"
+    if Km[0, 0] <= 0 or Km[1, 1] <= 0 or Km[2, 2] == 0 or np.any(Km[2, :2] != 0):
+        return p2, p3, Km, smp, f"K is not a valid intrinsics matrix (fx={Km[0, 0]}, fy={Km[1, 1]}, K[2]={Km[2].tolist()})"
+    if Km[2, 2] != 1.0:
+        Km = Km / Km[2, 2]
+    if not (np.isfinite(p2).all() and np.isfinite(p3).all()):
+        return p2, p3, Km, smp, "points contain NaN or inf"
+    if smp is not None:
+        if smp.ndim == 2 and smp.shape == p2.shape:
+            smp = smp[None]
+        if smp.ndim != 3 or smp.shape[1:] != p2.shape:
+            return p2, p3, Km, smp, f"samples_2d must be (M, {len(p2)}, 2), got {smp.shape}"
+        if not np.isfinite(smp).all():
+            return p2, p3, Km, smp, "samples_2d contains NaN or inf"
+    return p2, p3, Km, smp, _degenerate_reason(p2, p3)
+
+
+def _sample_spread(samples: np.ndarray | None) -> float | None:
+    """Median over keypoints of the RMS distance of the M samples to their mean, px."""
+    if samples is None or len(samples) < 2:
+        return None if samples is None else 0.0
+    d2 = ((samples - samples.mean(axis=0, keepdims=True)) ** 2).sum(axis=2)  # (M, N)
+    return float(np.median(np.sqrt(d2.mean(axis=0))))
+
+
+# ----------------------------------------------------------------------------------------------
+# Building blocks on cv2
+
+
+def _ransac(p2, p3, K, thr, iterations, flags=MINIMAL_SOLVER, confidence=CONFIDENCE):
+    """cv2.solvePnPRansac -> (R, t) or None. The final inlier fit is cv2's (EPnP for P3P/AP3P)."""
+    if len(p3) < 4:
+        return None
+    try:
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            np.ascontiguousarray(p3), np.ascontiguousarray(p2), K, None, iterationsCount=int(iterations),
+            reprojectionError=float(thr), confidence=confidence, flags=flags)
+    except cv2.error:
+        return None
+    if not ok or inl is None or not np.isfinite(rvec).all() or not np.isfinite(tvec).all():
+        return None
+    return cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+
+
+def _refine_lm(p2, p3, K, R, t):
+    """cv2.solvePnPRefineLM (Levenberg-Marquardt on the squared reprojection error) from (R, t)."""
+    if len(p3) < 4:
+        return R, t
+    rvec = cv2.Rodrigues(np.asarray(R, np.float64))[0]
+    tvec = np.asarray(t, np.float64).reshape(3, 1).copy()
+    try:
+        rvec, tvec = cv2.solvePnPRefineLM(np.ascontiguousarray(p3), np.ascontiguousarray(p2), K, None,
+                                          rvec, tvec, _LM_CRITERIA)
+    except cv2.error:
+        return R, t
+    if not (np.isfinite(rvec).all() and np.isfinite(tvec).all()):
+        return R, t
+    return cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+
+
+def _refine_on_inliers(p2, p3, K, R, t, thr, rounds=2):
+    """LM on the inliers of (R, t), re-selecting inliers after each round (stops when stable).
+
+    Returns R, t, residuals (all points), inlier mask.
+    """
+    res = _residuals(p2, p3, R, t, K)
+    inl = res < thr
+    for _ in range(rounds):
+        if inl.sum() < 4:
+            break
+        R2, t2 = _refine_lm(p2[inl], p3[inl], K, R, t)
+        res2 = _residuals(p2, p3, R2, t2, K)
+        if _msac_cost(res2, thr) > _msac_cost(res, thr):  # LM must not make the robust cost worse
+            break
+        R, t, res = R2, t2, res2
+        new = res < thr
+        if np.array_equal(new, inl):
+            break
+        inl = new
+    return R, t, res, res < thr
+
+
+def _pose_problem(R, t, p2_inl, p3_inl, K, rmse, n_inl, min_inliers, max_rmse, diameter_mm) -> str:
+    """'' when the pose passes the checks, else the reason (failure detection of the fast path)."""
+    if R is None or not (np.isfinite(R).all() and np.isfinite(t).all()):
+        return "no finite pose"
+    if n_inl < min_inliers:
+        return f"too few inliers ({n_inl} < {min_inliers})"
+    if not np.isfinite(rmse) or rmse > max_rmse:
+        return f"reprojection RMSE {rmse:.2f} px over {max_rmse:.2f} px"
+    z = p3_inl @ R[2] + t[2]
+    if t[2] <= 0 or np.any(z <= 0):
+        return "object behind the camera"
+    if _degenerate_reason(p2_inl, p3_inl):
+        return "inliers are degenerate: " + _degenerate_reason(p2_inl, p3_inl)
+    if diameter_mm is not None and diameter_mm > 0:
+        f = 0.5 * (K[0, 0] + K[1, 1])
+        if t[2] < diameter_mm:
+            return f"implausibly near: depth {t[2]:.1f} mm < the object's diameter {diameter_mm:.1f} mm"
+        size_px = f * diameter_mm / t[2]
+        extent_px = float(np.linalg.norm(np.ptp(p2_inl, axis=0)))
+        if size_px < 0.5 * extent_px or size_px < 1.0:
+            return (f"implausibly far: depth {t[2]:.0f} mm makes the object {size_px:.1f} px wide "
+                    f"but its inliers span {extent_px:.1f} px")
+    return ""
+
+
+def _no_pose(n: int, reason: str, spread=None) -> PoseResult:
+    return PoseResult(np.eye(3), np.zeros(3), False, "failed", 0, np.zeros(n, bool), float("inf"), reason, spread)
+
+
+# ----------------------------------------------------------------------------------------------
+# Single instance
+
+
+def solve_pnp(points_2d, points_3d, K, samples_2d=None, threshold_px: float = THRESHOLD_PX,
+              diameter_mm: float | None = None, *, min_inliers: int = 6, min_inlier_ratio: float = 0.25,
+              max_rmse_px: float | None = None, iterations: int = FAST_ITERATIONS,
+              fallback_iterations: int = FALLBACK_ITERATIONS, flags: int = MINIMAL_SOLVER,
+              use_fallback: bool = True) -> PoseResult:
+    """Pose of one object from N 2D-3D correspondences.
+
+    points_2d (N,2) px (the mean keypoints), points_3d (N,3) mm, K (3,3); samples_2d (M,N,2) px,
+    the individual diffusion sample sets, used by the fallback and for ``spread_px``.
+    Fast path: cv2.solvePnPRansac (``flags`` minimal solver, ``threshold_px``) + LM on inliers.
+    It fails when inliers < max(min_inliers, min_inlier_ratio*N), inlier RMSE > max_rmse_px
+    (default 0.6 * threshold: a uniform scatter inside the threshold disc has RMSE 0.71 *
+    threshold), the object is behind the camera, nearer than its diameter or too far to span its
+    inliers, or the output is not finite. Then the Progressive-X-style fallback runs (see
+    ``_fallback``). Never raises for bad data.
+    """
+    if not (np.isfinite(threshold_px) and threshold_px > 0):
+        raise SixdError(f"threshold_px must be a positive number of pixels, got {threshold_px}")
+    p2, p3, K, smp, problem = _check_inputs(points_2d, points_3d, K, samples_2d)
+    n = 0 if p2 is None or p2.ndim != 2 else len(p2)
+    if problem:
+        return _no_pose(n, problem)
+    spread = _sample_spread(smp)
+    thr = float(threshold_px)
+    max_rmse = 0.6 * thr if max_rmse_px is None else float(max_rmse_px)
+    need = max(int(min_inliers), int(np.ceil(min_inlier_ratio * n)), 4)
+    try:
+        fast = _fast(p2, p3, K, thr, iterations, flags)
+        R, t, res, inl = fast if fast is not None else (None, None, None, np.zeros(n, bool))
+        rmse = float(np.sqrt(np.mean(res[inl] ** 2))) if inl.any() else float("inf")
+        why = _pose_problem(R, t, p2[inl], p3[inl], K, rmse, int(inl.sum()), need, max_rmse, diameter_mm)
+        if not why:
+            return PoseResult(R, t, True, "fast", int(inl.sum()), inl, rmse, "", spread)
+        if not use_fallback:
+            return _failed(R, t, inl, rmse, "fast path: " + why, spread)
+        fb = _fallback(p2, p3, K, smp, thr, fallback_iterations, flags, prior=None if R is None else (R, t))
+        if fb is None:
+            return _failed(R, t, inl, rmse, f"fast path: {why}; fallback: no hypothesis", spread)
+        Rf, tf, inl_kp, rmse_f, p2u, p3u, inl_u = fb
+        why_f = _pose_problem(Rf, tf, p2u[inl_u], p3u[inl_u], K, rmse_f, int(inl_kp.sum()), need, max_rmse,
+                              diameter_mm)
+        if not why_f:
+            return PoseResult(Rf, tf, True, "fallback", int(inl_kp.sum()), inl_kp, rmse_f, "", spread)
+        return _failed(Rf, tf, inl_kp, rmse_f, f"fast path: {why}; fallback: {why_f}", spread)
+    except (cv2.error, np.linalg.LinAlgError) as e:  # defensive: cv2 can throw on odd numerics
+        return _no_pose(n, f"numerical failure in PnP: {e}".splitlines()[0], spread)
+
+
+def _failed(R, t, inl, rmse, reason, spread) -> PoseResult:
+    if R is None or not (np.isfinite(R).all() and np.isfinite(t).all()):
+        R, t = np.eye(3), np.zeros(3)
+    return PoseResult(np.asarray(R, np.float64), np.asarray(t, np.float64), False, "failed", int(inl.sum()),
+                      inl, float(rmse), reason, spread)
+
+
+def _fast(p2, p3, K, thr, iterations, flags):
+    """RANSAC + LM on inliers; (R, t, residuals, inlier mask) or None."""
+    hyp = _ransac(p2, p3, K, thr, iterations, flags)
+    if hyp is None:
+        return None
+    return _refine_on_inliers(p2, p3, K, *hyp, thr)
+
+
+def _fallback(p2, p3, K, samples, thr, iterations, flags, prior=None):
+    """Progressive-X-style single-instance fallback.
+
+    Correspondences: the N mean keypoints plus the M*N sample keypoints (all paired with their
+    3D keypoint). Hypotheses: the fast path's pose (``prior``), RANSAC on each sample set alone,
+    and RANSAC on the union. Each is scored on all correspondences with the MSAC cost; the best
+    is refined by LM on its inliers. Returns (R, t, keypoint inlier mask (N,), RMSE over the
+    refined-on correspondences, union 2D, union 3D, union inlier mask) or None.
+    """
+    n = len(p2)
+    sets = [p2] if samples is None else [p2, *samples]
+    p2u = np.concatenate(sets, axis=0)
+    p3u = np.tile(p3, (len(sets), 1))
+    hyps = [] if prior is None else [prior]
+    for s in sets[1:]:
+        h = _ransac(s, p3, K, thr, iterations, flags)
+        if h is not None:
+            hyps.append(h)
+    h = _ransac(p2u, p3u, K, thr, 4 * iterations, flags)
+    if h is not None:
+        hyps.append(h)
+    if not hyps:
+        return None
+    costs = [_msac_cost(_residuals(p2u, p3u, R, t, K), thr) for R, t in hyps]
+    R, t = hyps[int(np.argmin(costs))]
+    R, t, res, inl_u = _refine_on_inliers(p2u, p3u, K, R, t, thr, rounds=3)
+    rmse = float(np.sqrt(np.mean(res[inl_u] ** 2))) if inl_u.any() else float("inf")
+    inl_kp = inl_u.reshape(len(sets), n).any(axis=0)
+    return R, t, inl_kp, rmse, p2u, p3u, inl_u
+
+
+# ----------------------------------------------------------------------------------------------
+# Several instances from one correspondence set (Progressive-X style: propose -> validate -> optimise)
+
+
+@dataclass
+class _Model:
+    R: np.ndarray
+    t: np.ndarray
+    res: np.ndarray  # (N,) residuals px on all points
+
+
+def _hull_contains(hull_pts: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(Q,) bool: q (Q,2) inside or on the convex hull of hull_pts (H,2)."""
+    if len(hull_pts) < 3:
+        return np.zeros(len(q), bool)
+    h = cv2.convexHull(np.ascontiguousarray(hull_pts, np.float32), clockwise=False).reshape(-1, 2).astype(np.float64)
+    if len(h) < 3:
+        return np.zeros(len(q), bool)
+    a, b = h, np.roll(h, -1, axis=0)
+    cross = (b[:, 0] - a[:, 0])[None] * (q[:, 1:2] - a[:, 1][None]) - (b[:, 1] - a[:, 1])[None] * (q[:, 0:1] - a[:, 0][None])
+    return np.all(cross >= 0, axis=1) | np.all(cross <= 0, axis=1)
+
+
+def _assign(models: list[_Model], thr: float) -> np.ndarray:
+    """Label each point with the model that reprojects it best (-1: none within thr)."""
+    if not models:
+        return np.full(0, -1)
+    res = np.stack([m.res for m in models])
+    lab = np.argmin(res, axis=0)
+    lab[res[lab, np.arange(res.shape[1])] >= thr] = -1
+    return lab
+
+
+def _optimise(models, p2, p3, K, thr, rounds=5):
+    """Alternate: assign every point to its best model, refit each model by LM on its own points."""
+    lab = _assign(models, thr)
+    for _ in range(rounds):
+        for j, m in enumerate(models):
+            own = lab == j
+            if own.sum() >= 4:
+                R, t = _refine_lm(p2[own], p3[own], K, m.R, m.t)
+                res = _residuals(p2, p3, R, t, K)
+                if _msac_cost(res[own], thr) <= _msac_cost(m.res[own], thr):
+                    m.R, m.t, m.res = R, t, res
+        new = _assign(models, thr)
+        if np.array_equal(new, lab):
+            break
+        lab = new
+    return lab
+
+
+def solve_multi(points_2d, points_3d, K, max_instances: int = 5, threshold_px: float = THRESHOLD_PX, *,
+                min_inliers: int | None = None, max_similarity: float = 0.5, max_overlap: float = 0.5,
+                iterations: int = MULTI_ITERATIONS, max_rejections: int = 3,
+                flags: int = MINIMAL_SOLVER) -> list[PoseResult]:
+    """Up to ``max_instances`` poses of one object from one correspondence set (Progressive-X style).
+
+    points_2d (N,2) px, points_3d (N,3) mm, K (3,3). Loop:
+    propose -- RANSAC (``flags``, ``threshold_px``) on the points no current model explains, LM on
+    its inliers; validate -- reject it when it explains fewer than ``min_inliers`` new points
+    (then stop: no new instance), when the Tanimoto similarity of its preference vector to a kept
+    model's exceeds ``max_similarity`` (a duplicate), or when more than ``max_overlap`` of its
+    inlier pixels fall inside the image footprint (convex hull of the inlier pixels) of a kept
+    instance: one pixel sees one surface, so such a model (typically a symmetric flip) is a rival
+    explanation of the same object, not a second object -- the better supported of the two is
+    kept, the other stays a *rival* that still claims the points it explains best;
+    optimise -- reassign every point to the model (kept or rival) that reprojects it best and
+    refit each kept pose by LM on its own points, until the labels settle.
+    Stops after ``max_rejections`` rejections in a row. Returns PoseResults (path "multi"),
+    best supported first; ``inliers`` (N,) are the points assigned to that instance. [] when
+    nothing is found or the input is unusable (never raises for bad data).
+    """
+    if not (np.isfinite(threshold_px) and threshold_px > 0):
+        raise SixdError(f"threshold_px must be a positive number of pixels, got {threshold_px}")
+    if int(max_instances) < 1:
+        raise SixdError(f"max_instances must be >= 1, got {max_instances}")
+    p2, p3, K, _, problem = _check_inputs(points_2d, points_3d, K, None)
+    if problem:
+        return []
+    thr = float(threshold_px)
+    n = len(p2)
+    need = max(6, int(min_inliers) if min_inliers is not None else int(np.ceil(0.02 * n)))
+    kept: list[_Model] = []
+    rivals: list[_Model] = []
+    pool = np.ones(n, bool)  # points proposals may still be drawn from
+    rejections = 0
+    try:
+        while len(kept) < max_instances and rejections < max_rejections:
+            explained = np.zeros(n, bool)
+            for m in kept + rivals:
+                explained |= m.res < thr
+            cand = pool & ~explained
+            if cand.sum() < need:
+                break
+            hyp = _ransac(p2[cand], p3[cand], K, thr, iterations, flags)
+            if hyp is None:
+                break
+            R, t, _, _ = _refine_on_inliers(p2[cand], p3[cand], K, *hyp, thr)
+            prop = _Model(R, t, _residuals(p2, p3, R, t, K))
+            support = (prop.res < thr) & cand
+            _dbg('proposal', prop, support.sum(), (prop.res < thr).sum())
+            if support.sum() < need:
+                break  # no new instance
+            pref = _preference(prop.res, thr)
+            if any(_tanimoto(pref, _preference(m.res, thr)) > max_similarity for m in kept + rivals):
+                pool &= ~support
+                rejections += 1
+                _dbg('  rejected: similar', prop)
+                continue
+            lab = _assign(kept, thr) if kept else np.full(n, -1)
+            clash = None
+            for j in range(len(kept)):
+                inside = _hull_contains(p2[lab == j], p2[prop.res < thr])
+                if inside.size and inside.mean() > max_overlap:
+                    clash = j
+                    break
+            if clash is not None:
+                # one object, two explanations: keep the better supported, the other becomes a rival
+                if (prop.res < thr).sum() > (lab == clash).sum():
+                    kept[clash], prop = prop, kept[clash]
+                rivals.append(prop)
+                _dbg('  clash: rival', prop)
+                rejections += 1
+                _optimise(kept + rivals, p2, p3, K, thr)
+                continue
+            kept.append(prop)
+            _dbg('  kept', prop)
+            rejections = 0
+            _optimise(kept + rivals, p2, p3, K, thr)
+        if not kept:
+            return []
+        lab = _optimise(kept + rivals, p2, p3, K, thr)
+    except (cv2.error, np.linalg.LinAlgError):
+        return []
+    out = []
+    for j, m in enumerate(kept):
+        own = lab == j
+        if own.sum() < need:
+            continue
+        rmse = float(np.sqrt(np.mean(m.res[own] ** 2)))
+        out.append(PoseResult(m.R, m.t, True, "multi", int(own.sum()), own, rmse, "", None))
+    out.sort(key=lambda r: -r.n_inliers)
+    return out
+
+
+_DBG = None
+
+
+def _dbg(*a):
+    if _DBG is not None:
+        _DBG(*a)

@@ -1,0 +1,82 @@
+"""ROI crop by bounding box, training-time dynamic zoom-in, and the exact inverse map.
+
+An ROI is a square window of side S image px centred at (cx, cy), resized to R x R px:
+u_roi = (u - cx) * R / S + (R - 1) / 2 (same for v; OpenCV pixel-centre convention, so the
+window's outer edges cx -+ S/2 map to the ROI's outer pixel edges -0.5 and R - 0.5).
+Normalised ROI coordinates are n = (u_roi + 0.5) / R * 2 - 1 = 2 (u - cx) / S, in [-1, 1].
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Roi:
+    """Square ROI window: centre (cx, cy) px, side S px in the image; R px in the network."""
+
+    cx: float
+    cy: float
+    side: float
+    size: int
+
+    @property
+    def scale(self) -> float:
+        """ROI px per image px."""
+        return self.size / self.side
+
+    def affine(self) -> np.ndarray:
+        """(2,3) float64 map image px -> ROI px, for cv2.warpAffine."""
+        s, c = self.scale, (self.size - 1) / 2
+        return np.array([[s, 0.0, c - s * self.cx], [0.0, s, c - s * self.cy]])
+
+    def image_to_roi(self, uv: np.ndarray) -> np.ndarray:
+        """(..., 2) image px -> (..., 2) ROI px."""
+        return (np.asarray(uv, dtype=np.float64) - (self.cx, self.cy)) * self.scale + (self.size - 1) / 2
+
+    def roi_to_image(self, uv_roi: np.ndarray) -> np.ndarray:
+        """(..., 2) ROI px -> (..., 2) image px (exact inverse of image_to_roi)."""
+        return (np.asarray(uv_roi, dtype=np.float64) - (self.size - 1) / 2) / self.scale + (self.cx, self.cy)
+
+    def image_to_norm(self, uv: np.ndarray) -> np.ndarray:
+        """(..., 2) image px -> (..., 2) normalised ROI coords in [-1, 1] over the ROI."""
+        return (self.image_to_roi(uv) + 0.5) / self.size * 2.0 - 1.0
+
+    def norm_to_image(self, n: np.ndarray) -> np.ndarray:
+        """(..., 2) normalised ROI coords -> (..., 2) image px."""
+        return self.roi_to_image((np.asarray(n, dtype=np.float64) + 1.0) / 2.0 * self.size - 0.5)
+
+    def crop(self, image: np.ndarray) -> np.ndarray:
+        """(H,W,C) uint8 image -> (R,R,C) ROI, bilinear, zeros outside the image."""
+        return cv2.warpAffine(image, self.affine(), (self.size, self.size), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def roi_from_bbox(bbox_xywh, size: int, pad_ratio: float = 1.5) -> Roi:
+    """Square ROI around a box [x, y, w, h] px: side = pad_ratio * max(w, h).
+
+    The box covers pixels x .. x+w-1, so its centre is x + (w-1)/2 in pixel-centre coordinates.
+    """
+    x, y, w, h = (float(v) for v in bbox_xywh)
+    return Roi(cx=x + (w - 1) / 2, cy=y + (h - 1) / 2, side=pad_ratio * max(w, h, 1.0), size=int(size))
+
+
+def dynamic_zoom_in(bbox_xywh, size: int, rng: np.random.Generator, pad_ratio: float = 1.5,
+                    scale: float = 0.25, shift: float = 0.25) -> Roi:
+    """Training-time dynamic zoom-in (Li et al., CDPN, ICCV 2019): random shift and scale of the box.
+
+    Centre moves by up to +-shift * (w, h); the side is multiplied by a factor in [1-scale, 1+scale].
+    """
+    x, y, w, h = (float(v) for v in bbox_xywh)
+    base = roi_from_bbox(bbox_xywh, size, pad_ratio)
+    dx, dy = rng.uniform(-shift, shift, 2) * np.array([w, h])
+    f = rng.uniform(1 - scale, 1 + scale)
+    return Roi(cx=base.cx + dx, cy=base.cy + dy, side=base.side * f, size=int(size))
+
+
+def to_network_input(rois_rgb: np.ndarray) -> np.ndarray:
+    """(B,R,R,3) uint8 RGB -> (B,3,R,R) float32 in [0, 1] (normalisation happens in the graph)."""
+    x = np.asarray(rois_rgb, dtype=np.float32) / 255.0
+    return np.ascontiguousarray(x.transpose(0, 3, 1, 2))

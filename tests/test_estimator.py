@@ -1,0 +1,82 @@
+"""The torch-free runtime on a tiny trained bundle: predicts, is seeded, and rejects bad input."""
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sixd_infer.errors import SixdError
+
+K = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1]])
+
+
+@pytest.fixture(scope="module")
+def sample(tiny_data):
+    import cv2
+    sd = tiny_data / "train" / "000000"
+    info = json.loads((sd / "scene_gt_info.json").read_text())
+    img = cv2.cvtColor(cv2.imread(str(sd / "rgb" / "000000.png")), cv2.COLOR_BGR2RGB)
+    return img, info["0"][0]["bbox_visib"]
+
+
+def test_predict_shapes_and_determinism(tiny_bundle, sample):
+    from sixd_infer import PoseEstimator
+    est = PoseEstimator.from_bundle(tiny_bundle)
+    img, bb = sample
+    p1 = est.predict(img, K, bb, seed=5)
+    p2 = est.predict(img, K, bb, seed=5)
+    assert p1.R.shape == (3, 3) and p1.t.shape == (3,)
+    assert p1.keypoints_2d.shape == (8, 2) and p1.samples_2d.shape == (3, 8, 2)
+    assert np.array_equal(p1.keypoints_2d, p2.keypoints_2d)
+    for k in ("roi", "initializer", "moc", "encoder", "ddim", "pnp", "total"):
+        assert k in p1.timings_ms
+    if p1.success:
+        assert np.allclose(p1.R @ p1.R.T, np.eye(3), atol=1e-6)
+    nd = est.predict(img, K, bb, diffusion=False)
+    assert nd.samples_2d is None and nd.keypoints_2d.shape == (8, 2)
+
+
+@pytest.mark.parametrize("bad,msg", [
+    (dict(bbox=[10, 10, 0, 20]), "zero size"),
+    (dict(bbox=[1000, 10, 20, 20]), "outside"),
+    (dict(K=np.diag([0.0, 500.0, 1.0])), "focal"),
+])
+def test_bad_input_is_a_sixd_error(tiny_bundle, sample, bad, msg):
+    from sixd_infer import PoseEstimator
+    est = PoseEstimator.from_bundle(tiny_bundle)
+    img, bb = sample
+    kw = {"K": K, "bbox": bb, **bad}
+    with pytest.raises(SixdError, match=msg):
+        est.predict(img, kw["K"], kw["bbox"])
+
+
+def test_bundle_missing_or_mismatched_onnx(tiny_bundle, tmp_path):
+    from sixd_infer import PoseEstimator
+    b = tmp_path / "b"
+    shutil.copytree(tiny_bundle, b)
+    (b / "step.onnx").write_bytes(b"not onnx")
+    with pytest.raises(SixdError, match="does not match"):
+        PoseEstimator.from_bundle(b)
+    (b / "step.onnx").unlink()
+    with pytest.raises(SixdError, match="missing"):
+        PoseEstimator.from_bundle(b)
+
+
+def test_runtime_works_with_torch_unimportable(tiny_bundle, sample, tmp_path):
+    img, bb = sample
+    np.save(tmp_path / "img.npy", img)
+    code = f"""
+import sys
+sys.modules['torch'] = None          # any `import torch` now raises ImportError
+import numpy as np
+from sixd_infer import PoseEstimator
+est = PoseEstimator.from_bundle({str(tiny_bundle)!r})
+p = est.predict(np.load({str(tmp_path / 'img.npy')!r}), np.array({K.tolist()}), {list(bb)})
+assert 'torch' not in [m for m in sys.modules if sys.modules[m] is not None]
+print('OK', p.t.shape)
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "OK (3,)" in r.stdout

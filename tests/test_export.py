@@ -1,0 +1,39 @@
+"""Torch vs onnxruntime parity of the three graphs at two batch sizes; bundle manifest contents."""
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+
+def test_parity_two_batch_sizes(tiny_run, tiny_bundle):
+    from sixd_export.onnx_export import PARITY_TOL, parity
+    from sixd_models.train import load_checkpoint, models_from_checkpoint
+    cfg, init, den = models_from_checkpoint(load_checkpoint(tiny_run / "stage2.pt"))
+    rep = parity(init, den, tiny_bundle, cfg, batches=(1, 4), m=2)
+    assert set(rep) == {"1", "4"}
+    for r in rep.values():
+        assert set(r) == {"heatmaps", "f_app", "f_enc", "step"}
+        assert max(r.values()) <= PARITY_TOL
+
+
+def test_manifest_has_what_the_runtime_needs(tiny_bundle, lmo_root):
+    m = json.loads((tiny_bundle / "manifest.json").read_text())
+    info = json.loads((lmo_root / "models" / "models_info.json").read_text())["9"]
+    assert m["obj_id"] == 9 and m["obj_name"] == "duck"
+    assert abs(m["diameter"] - info["diameter"]) < 1e-6
+    kp = np.array(m["keypoints_3d"])
+    assert kp.shape == (m["n_keypoints"], 3)
+    lo = np.array([info["min_x"], info["min_y"], info["min_z"]])
+    hi = lo + np.array([info["size_x"], info["size_y"], info["size_z"]])
+    assert np.all(kp >= lo - 1.0) and np.all(kp <= hi + 1.0)     # on the model, in mm
+    assert m["diffusion"]["parameterisation"] == "x0" and m["diffusion"]["K"] == 20
+    assert m["heatmap_size"] * 4 == m["roi_size"]
+
+
+def test_export_refuses_stage1_checkpoint(tiny_run, tmp_path):
+    from sixd_export.onnx_export import export_bundle
+    from sixd_infer.errors import SixdError
+    with pytest.raises(SixdError, match="stage-1"):
+        export_bundle(tiny_run / "stage1.pt", tmp_path / "b")

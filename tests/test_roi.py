@@ -1,0 +1,48 @@
+"""ROI crop, dynamic zoom-in and the exact inverse map."""
+import numpy as np
+import pytest
+
+from sixd_infer.roi import Roi, dynamic_zoom_in, roi_from_bbox
+
+
+def test_roundtrip_image_roi_norm_exact():
+    rng = np.random.default_rng(0)
+    roi = roi_from_bbox([101.0, 57.0, 83.0, 61.0], 128, 1.5)
+    uv = rng.uniform(0, 640, (200, 2))
+    assert np.allclose(roi.roi_to_image(roi.image_to_roi(uv)), uv, atol=1e-9)
+    assert np.allclose(roi.norm_to_image(roi.image_to_norm(uv)), uv, atol=1e-9)
+
+
+def test_crop_keypoints_roundtrip_through_pixels():
+    """A bright pixel at a keypoint lands, after crop, where the forward map says; the inverse map
+    returns the original pixel exactly."""
+    img = np.zeros((480, 640, 3), np.uint8)
+    roi = Roi(cx=300.5, cy=200.5, side=128.0, size=128)     # scale 1: pixels map to pixels
+    pts = np.array([[270, 180], [320, 230], [300, 200]])
+    for u, v in pts:
+        img[v, u] = 255
+    crop = roi.crop(img)
+    r = roi.image_to_roi(pts)
+    for (ur, vr) in r:
+        assert crop[int(round(vr)), int(round(ur)), 0] == 255
+    found = np.argwhere(crop[..., 0] == 255)[:, ::-1]
+    back = roi.roi_to_image(found)
+    assert sorted(map(tuple, np.round(back).astype(int))) == sorted(map(tuple, pts))
+
+
+def test_norm_extent_and_centre():
+    roi = roi_from_bbox([0, 0, 64, 64], 64, 1.0)
+    assert np.allclose(roi.image_to_norm([roi.cx, roi.cy]), [0, 0])
+    # The ROI's outer pixel edges are at -1 and +1.
+    assert np.allclose(roi.image_to_norm([-0.5, roi.cy]), [-1, 0])
+    assert np.allclose(roi.image_to_norm([63.5, 63.5]), [1, 1])
+
+
+def test_dynamic_zoom_in_bounds():
+    rng = np.random.default_rng(1)
+    bb = [100, 100, 40, 80]
+    base = roi_from_bbox(bb, 128, 1.5)
+    for _ in range(100):
+        r = dynamic_zoom_in(bb, 128, rng, 1.5, scale=0.25, shift=0.25)
+        assert 0.75 * base.side - 1e-9 <= r.side <= 1.25 * base.side + 1e-9
+        assert abs(r.cx - base.cx) <= 10 + 1e-9 and abs(r.cy - base.cy) <= 20 + 1e-9
