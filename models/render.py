@@ -19,7 +19,7 @@ V the unit direction towards the camera, n the interpolated normal flipped to fa
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

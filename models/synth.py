@@ -30,7 +30,10 @@ from .render import Light, Material, Mesh, load_mesh, make_renderer, mask_bbox, 
 LMO_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 LMO_SIZE = (640, 480)
 
-_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+# Fast PNG settings (zlib level 1, SUB filter; Huffman-only for the noisy RGB): ~3x faster than defaults.
+_SUB = [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB] if hasattr(cv2, "IMWRITE_PNG_FILTER") else []
+_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1] + _SUB
+_PNG_RGB = _PNG + [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
 _IMG_EXT = (".jpg", ".jpeg", ".png", ".bmp", ".webp")
 
 
@@ -316,9 +319,9 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
             img = _postprocess(rng, img, noise_bank)
             depth = np.clip(np.rint(out.depth), 0, 65535).astype(np.uint16)
             name = f"{im_id:06d}"
-            jobs = [(scene_dir / "rgb" / f"{name}.png", np.ascontiguousarray(img[:, :, ::-1])),
-                    (scene_dir / "depth" / f"{name}.png", depth)]
-            jobs += [(scene_dir / "mask_visib" / f"{name}_{i:06d}.png", (out.inst == i).astype(np.uint8) * 255)
+            jobs = [(scene_dir / "rgb" / f"{name}.png", np.ascontiguousarray(img[:, :, ::-1]), _PNG_RGB),
+                    (scene_dir / "depth" / f"{name}.png", depth, _PNG)]
+            jobs += [(scene_dir / "mask_visib" / f"{name}_{i:06d}.png", (out.inst == i).astype(np.uint8) * 255, _PNG)
                      for i in range(len(targets))]
             pending.append(pool.submit(_write_pngs, jobs))
             if len(pending) > 8:
@@ -388,8 +391,8 @@ def _sample_distractors(rng, library, targets, lo, hi, K, W, H, zmin, zmax):
 
 
 def _write_pngs(jobs):
-    for path, arr in jobs:
-        if not cv2.imwrite(str(path), arr, _PNG):
+    for path, arr, params in jobs:
+        if not cv2.imwrite(str(path), arr, params):
             raise SixdError(f"cannot write {path}")
 
 

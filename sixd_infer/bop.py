@@ -614,21 +614,36 @@ def read_results(path: str | Path, check_times: bool = True) -> list[Estimate]:
     return [e for _, e in _parse_results_lines(text.splitlines(), path, check_times)]
 
 
+PROGRESS_MAGIC = "sixd-results-progress v1"
+
+
+def progress_path(path: str | Path) -> Path:
+    """The progress journal kept beside a results CSV while a run is unfinished."""
+    path = Path(path)
+    return path.with_name(path.name + ".progress")
+
+
 class ResultsWriter:
     """Appends rows to a BOP results CSV, one image at a time, crash-safe.
 
-    Each :meth:`write_image` writes all rows of one image in one write, then flushes and fsyncs,
-    so a run killed at any moment leaves complete images plus at most one half-written line.
+    :meth:`write_image` writes all rows of one image with one unbuffered write, fsyncs, then
+    appends ``scene im n_rows end_byte`` to a progress journal (``RESULTS.csv.progress``) and
+    fsyncs that. A run killed at any moment thus leaves a journal naming only images whose rows
+    are all on disk.
 
-    ``resume=True`` continues an existing file: a half-written last line (text after the last
-    newline) is cut off together with the other rows of its image (that image is redone), and
-    :attr:`done` holds the (scene_id, im_id) already complete, to be skipped. Images that got no
-    rows (no detection, failed poses) leave no trace and are redone. Without ``resume`` an existing
-    non-empty file is an error unless ``overwrite=True``.
+    ``resume=True`` continues an existing file: the CSV is cut back to the end of the last
+    journaled image (dropping a half-written line and any rows of an unfinished image, which is
+    then redone) and :attr:`done` holds the (scene_id, im_id) to skip, including images that got
+    no rows (no detection, failed poses). Without a journal (a file from elsewhere, or after
+    :meth:`finish`) text after the last newline is cut off together with the other rows of its
+    image, and images with rows are done. :attr:`repaired` says what was cut. Without ``resume``
+    an existing non-empty file is an error unless ``overwrite=True``. Call :meth:`finish` when
+    the run has covered every image: it removes the journal, leaving the plain BOP CSV.
     """
 
     def __init__(self, path: str | Path, resume: bool = False, overwrite: bool = False):
         self.path = Path(path)
+        self.progress_path = progress_path(self.path)
         self.done: set[ImageKey] = set()
         self.n_rows_existing = 0  # rows kept from an earlier run
         self.repaired: str | None = None  # what resume cut off, for the user
@@ -636,35 +651,84 @@ class ResultsWriter:
         if exists and not resume and not overwrite:
             raise SixdError(f"results file {self.path} exists; pass --resume to continue it "
                             "or remove it")
-        if self.path.parent and not self.path.parent.is_dir():
+        if not self.path.parent.is_dir():
             raise SixdError(f"folder of results file does not exist: {self.path.parent}")
+        journal: list[tuple[ImageKey, int, int]] = []
         if exists and resume:
-            self._repair()
-            self._f = open(self.path, "a", encoding="utf-8", newline="")
+            journal = self._repair()
         else:
-            self._f = open(self.path, "w", encoding="utf-8", newline="")
-            self._write(RESULTS_HEADER + "\n")
+            self._truncate(0)
+            self._append(self.path, (RESULTS_HEADER + "\n").encode())
+        self._size = self.path.stat().st_size
+        # (re)write the journal so that it matches the CSV as it is now
+        text = PROGRESS_MAGIC + "\n" + "".join(
+            f"{s} {i} {n} {end}\n" for (s, i), n, end in journal)
+        tmp = self.progress_path.with_name(self.progress_path.name + ".tmp")
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, self.progress_path)
+        self._journal = open(self.progress_path, "ab", buffering=0)
+        self._f = open(self.path, "ab", buffering=0)
 
-    def _repair(self) -> None:
+    # -- resume
+    def _read_journal(self, csv_size: int):
+        """Journal entries [((scene, im), n_rows, end_byte)], or None when absent / invalid."""
+        try:
+            raw = self.progress_path.read_bytes()
+        except OSError:
+            return None
+        lines = raw[: raw.rfind(b"\n") + 1].decode("utf-8", "replace").split("\n")[:-1]
+        if not lines or lines[0] != PROGRESS_MAGIC:
+            return None
+        out = []
+        for ln in lines[1:]:
+            try:
+                s, i, n, end = (int(x) for x in ln.split())
+            except ValueError:
+                return None
+            out.append(((s, i), n, end))
+        if out and out[-1][2] > csv_size:
+            return None  # the journal is ahead of the CSV: not this file's journal
+        return out
+
+    def _repair(self) -> list[tuple[ImageKey, int, int]]:
         raw = self.path.read_bytes()
+        journal = self._read_journal(len(raw))
+        if journal is not None:
+            end = journal[-1][2] if journal else len((RESULTS_HEADER + "\n").encode())
+            lines = raw[:end].decode("utf-8", "replace").split("\n")
+            ok = end <= len(raw) and lines[-1] == ""
+            if ok:
+                rows = _parse_results_lines(lines[:-1], self.path, check_times=True)
+                ok = len(rows) == sum(n for _, n, _ in journal)
+            if ok:
+                if end < len(raw):
+                    n_cut = raw[end:].count(b"\n") + (not raw.endswith(b"\n"))
+                    self.repaired = (f"cut {n_cut} rows of an unfinished image "
+                                     f"({len(raw) - end} bytes) after the last finished image")
+                    self._truncate(end)
+                self.n_rows_existing = len(rows)
+                self.done = {key for key, _, _ in journal}
+                return journal
+            self.repaired = "ignored a progress journal that does not match the file"
+        return self._repair_without_journal(raw)
+
+    def _repair_without_journal(self, raw: bytes) -> list[tuple[ImageKey, int, int]]:
         cut = raw.rfind(b"\n") + 1  # bytes after the last newline are a half-written line
         partial = raw[cut:]
         try:
             lines = raw[:cut].decode("utf-8").split("\n")[:-1]
         except UnicodeDecodeError:
             raise SixdError(f"{self.path}: not a text results file; cannot resume") from None
+        note = [self.repaired] if self.repaired else []
         if not lines:  # the header itself was cut: start over
             self._truncate(0)
-            with open(self.path, "ab") as f:
-                f.write((RESULTS_HEADER + "\n").encode())
-                f.flush()
-                os.fsync(f.fileno())
-            self.repaired = "dropped a half-written header"
-            return
+            self._append(self.path, (RESULTS_HEADER + "\n").encode())
+            self.repaired = "; ".join(note + ["dropped a half-written header"])
+            return []
         rows = _parse_results_lines(lines, self.path, check_times=True)
+        offsets = np.cumsum([0] + [len(ln.encode("utf-8")) + 1 for ln in lines])
         if partial:
-            offsets = np.cumsum([0] + [len(ln.encode("utf-8")) + 1 for ln in lines])
-            # The image of the half-written line is incomplete. Its id is known only when the
+            # The image of the half-written line is unfinished. Its id is known only when the
             # scene and image fields are complete (two commas); else assume the last image.
             head = partial.decode("utf-8", "replace").split(",")
             key = None
@@ -684,28 +748,47 @@ class ResultsWriter:
                 raise SixdError(f"{self.path}: rows of image {key[0]}/{key[1]} are not "
                                 "contiguous; cannot resume safely (remove them by hand)")
             self._truncate(keep_bytes)
-            self.repaired = ("cut a half-written last line"
-                             + (f" and {n_drop} earlier rows of its image" if n_drop else "")
-                             + (f"; image {key[0]}/{key[1]} will be redone" if key else ""))
+            note.append("cut a half-written last line"
+                        + (f" and {n_drop} earlier rows of its image" if n_drop else "")
+                        + (f"; image {key[0]}/{key[1]} will be redone" if key else ""))
+            self.repaired = "; ".join(note)
         self.n_rows_existing = len(rows)
-        self.done = {(e.scene_id, e.im_id) for _, e in rows}
+        # rebuild the journal from the rows: per image its row count and last byte
+        agg: dict[ImageKey, list[int]] = {}
+        for idx, e in rows:
+            entry = agg.setdefault((e.scene_id, e.im_id), [0, 0])
+            entry[0] += 1
+            entry[1] = int(offsets[idx + 1])
+        journal = sorted(((k, n, end) for k, (n, end) in agg.items()), key=lambda j: j[2])
+        self.done = {k for k, _, _ in journal}
+        return journal
+
+    # -- low level
+    @staticmethod
+    def _append(path: Path, data: bytes) -> None:
+        with open(path, "ab", buffering=0) as f:
+            ResultsWriter._write_all(f, data)
+
+    @staticmethod
+    def _write_all(f, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            view = view[f.write(view):]
+        os.fsync(f.fileno())
 
     def _truncate(self, n_bytes: int) -> None:
-        with open(self.path, "r+b") as f:
+        with open(self.path, "ab") as f:
             f.truncate(n_bytes)
             f.flush()
             os.fsync(f.fileno())
 
-    def _write(self, text: str) -> None:
-        self._f.write(text)
-        self._f.flush()
-        os.fsync(self._f.fileno())
-
+    # -- API
     def write_image(self, scene_id: int, im_id: int, estimates: Sequence[Estimate],
                     time: float | None = None) -> None:
-        """Write all rows of image (scene, im) at once, flush and fsync; mark it done.
+        """Write all rows of image (scene, im) at once, fsync, and journal it as done.
 
         ``time`` (s) is written on every row; if None, the estimates' own (equal) time is used.
+        An empty ``estimates`` writes no row but still marks the image done.
         """
         key = (int(scene_id), int(im_id))
         if key in self.done:
@@ -722,13 +805,25 @@ class ResultsWriter:
                 raise SixdError(f"estimate of image {e.scene_id}/{e.im_id} passed for image "
                                 f"{key[0]}/{key[1]}")
             rows.append(format_results_row(key[0], key[1], e.obj_id, e.score, e.R, e.t, time))
-        if rows:
-            self._write("".join(rows))
+        data = "".join(rows).encode("utf-8")
+        if data:
+            self._write_all(self._f, data)
+            self._size += len(data)
+        self._write_all(self._journal, f"{key[0]} {key[1]} {len(rows)} {self._size}\n".encode())
         self.done.add(key)
 
+    def finish(self) -> None:
+        """Close and remove the progress journal: the run covered every image."""
+        self.close()
+        try:
+            self.progress_path.unlink()
+        except FileNotFoundError:
+            pass
+
     def close(self) -> None:
-        if not self._f.closed:
-            self._f.close()
+        for f in (getattr(self, "_f", None), getattr(self, "_journal", None)):
+            if f is not None and not f.closed:
+                f.close()
 
     def __enter__(self) -> "ResultsWriter":
         return self
@@ -742,6 +837,10 @@ def write_results(path: str | Path, estimates: Sequence[Estimate], overwrite: bo
     groups: dict[ImageKey, list[Estimate]] = {}
     for e in estimates:
         groups.setdefault((int(e.scene_id), int(e.im_id)), []).append(e)
-    with ResultsWriter(path, resume=False, overwrite=overwrite) as w:
+    w = ResultsWriter(path, resume=False, overwrite=overwrite)
+    try:
         for (s, i), ests in groups.items():
             w.write_image(s, i, ests)
+    finally:
+        w.close()
+    w.finish()

@@ -35,7 +35,8 @@ def build_tree(pts: np.ndarray):
 
 def _nn_dist(index, query: np.ndarray) -> np.ndarray:
     if _KDTree is not None and isinstance(index, _KDTree):
-        return index.query(query, k=1, workers=-1)[0]
+        # threads pay off only for large queries (thread start-up ~1 ms)
+        return index.query(query, k=1, workers=-1 if len(query) >= 5000 else 1)[0]
     ref = np.asarray(index.data if hasattr(index, "data") else index, np.float64)
     out = np.empty(len(query))
     ref_sq = (ref ** 2).sum(1)

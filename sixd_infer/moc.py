@@ -23,7 +23,8 @@ __all__ = ["MoC", "fit_moc", "sample_moc", "sample_kernels", "cauchy2d_noise", "
            "moc_logpdf", "moc_mode", "heatmap_argmax", "cell_centres"]
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
-_DEBUG = None
+_VAR_E = False
+_VAR_M = False
 
 
 @dataclass
@@ -70,10 +71,33 @@ def moc_logpdf(moc: MoC, x: np.ndarray) -> np.ndarray:
     return (top + np.log(np.exp(lp - top).sum(axis=-1, keepdims=True)))[..., 0]
 
 
-def moc_mode(moc: MoC) -> np.ndarray:
-    """Mean of the highest-weight kernel per keypoint: (B, N, 2) float32 (the "no diffusion" variant)."""
-    u = np.argmax(moc.pi, axis=-1)                                              # (B, N)
-    return np.take_along_axis(moc.mu, u[..., None, None], axis=-2)[..., 0, :].astype(np.float32)
+def moc_mode(moc: MoC, refine: int = 10, start: str = "density") -> np.ndarray:
+    """Point estimate per keypoint from the MoC: (B, N, 2) float32 (the "no diffusion" variant).
+
+    start="weight": the mean of the highest-weight kernel; start="density": the kernel mean at which the
+    mixture density is highest. Then `refine` fixed-point ascent steps towards the mixture's mode,
+        x <- sum_u pi_u p_u(x) mu_u / (gamma_u^2 + |x - mu_u|^2) / sum_u pi_u p_u(x) / (gamma_u^2 + |x - mu_u|^2),
+    i.e. grad p(x) = 0 rearranged; mean shift with the convex profile (gamma^2 + r^2)^(-3/2), so each
+    step cannot decrease p (Comaniciu & Meer, PAMI 2002). refine=0, start="weight" is the plain
+    highest-weight kernel mean. (With U > 1 kernels fitted to one peak, EM spreads them around it,
+    so the heaviest kernel alone can sit about half a cell off; the mixture mode does not.)
+    """
+    pi, mu, gamma = (np.asarray(v, dtype=np.float64) for v in (moc.pi, moc.mu, moc.gamma))
+    g2 = gamma ** 2
+    if start == "weight":
+        u = np.argmax(pi, axis=-1)
+    elif start == "density":
+        r2 = ((mu[..., :, None, :] - mu[..., None, :, :]) ** 2).sum(-1)           # (B, N, U, U)
+        dens = (pi * gamma)[..., None, :] * (r2 + g2[..., None, :]) ** -1.5
+        u = np.argmax(dens.sum(-1), axis=-1)
+    else:
+        raise SixdError(f"moc_mode start must be 'weight' or 'density', got {start!r}")
+    x = np.take_along_axis(mu, u[..., None, None], axis=-2)[..., 0, :]          # (B, N, 2)
+    for _ in range(int(refine)):
+        q = g2 + ((x[..., None, :] - mu) ** 2).sum(-1)                          # (B, N, U)
+        wgt = pi * gamma * q ** -2.5                                             # pi_u p_u(x) / q (x 2pi)
+        x = (wgt[..., None] * mu).sum(-2) / np.maximum(wgt.sum(-1), 1e-300)[..., None]
+    return x.astype(np.float32)
 
 
 # --------------------------------------------------------------------------------------------- fit
@@ -102,82 +126,171 @@ def _normalise(heatmaps: np.ndarray) -> tuple[np.ndarray, int, int, int, int]:
     return a, B, N, h, w
 
 
-def _compress(a: np.ndarray, h: int, w: int, n_cells: int, n_coarse: int):
-    """Weighted point set per heatmap: the n_cells heaviest cells exactly, plus the remaining mass of
-    each of n_coarse x n_coarse blocks as one point at its centroid (mass and first moment preserved).
+def _compress(a: np.ndarray, h: int, w: int, n_cells: int, n_coarse: int, tile: int):
+    """Weighted point set per heatmap: every cell of the heaviest tile x tile tiles (about n_cells cells),
+    plus, per block of an n_coarse x n_coarse grid, the mass of its other tiles as one point at their
+    centroid (total mass and per-block first moments preserved).
 
-    a: (M, h*w) weights summing to 1 -> X (M, P, 2) float32, wts (M, P) float32, dens (M, P) float64
-    (weight per cell, used to rank initial centres). The first n_cells points are sorted by weight.
+    a: (M, h*w) weights summing to 1 -> x, y (M, P) float32 coords, wts (M, P) float32 summing to 1,
+    peak (M, P) float32: a cell's weight where it is a local maximum of the heatmap, else 0.
     """
-    M, hw = a.shape
-    xs, ys = cell_centres(h, w)
-    k = n_cells
-    idx = np.argpartition(a, hw - k, axis=1)[:, hw - k:]                       # (M, k) the top k
-    a_top = np.take_along_axis(a, idx, axis=1)
-    order = np.argsort(-a_top, axis=1, kind="stable")
-    idx = np.take_along_axis(idx, order, axis=1)
-    a_top = np.take_along_axis(a_top, order, axis=1).astype(np.float64)
-    ti, tj = np.divmod(idx, w)
-
-    nbh, nbw = min(n_coarse, h), min(n_coarse, w)
-    rs, cs = (np.arange(nbh) * h) // nbh, (np.arange(nbw) * w) // nbw          # block starts
-    rblk, cblk = np.repeat(np.arange(nbh), np.diff(np.r_[rs, h])), np.repeat(np.arange(nbw), np.diff(np.r_[cs, w]))
+    M = a.shape[0]
+    t = max(1, min(tile, h, w))
+    th, tw = -(-h // t), -(-w // t)
+    cb = max(1, -(-max(th, tw) // n_coarse))                                    # tiles per block side
+    ch, cw = -(-th // cb), -(-tw // cb)
+    th, tw = ch * cb, cw * cb
+    H, W = th * t, tw * t
     a3 = a.reshape(M, h, w)
-    rb = np.add.reduceat(a3, rs, axis=1)                                        # (M, nbh, w)
-    cb = np.add.reduceat(a3, cs, axis=2)                                        # (M, h, nbw)
-    mass = np.add.reduceat(rb, cs, axis=2).astype(np.float64).reshape(M, -1)
-    mx = np.add.reduceat(rb * xs.astype(np.float32), cs, axis=2).astype(np.float64).reshape(M, -1)
-    my = np.add.reduceat(cb * ys.astype(np.float32)[:, None], rs, axis=1).astype(np.float64).reshape(M, -1)
-    nb = nbh * nbw
-    flat = (np.arange(M)[:, None] * nb + rblk[ti] * nbw + cblk[tj]).ravel()
-    tx, ty = xs[tj], ys[ti]
+    if (H, W) != (h, w):                                                        # zero padding
+        a3 = np.pad(a3, ((0, 0), (0, H - h), (0, W - w)))
+    xs = ((np.arange(W) + 0.5) / w * 2.0 - 1.0).astype(np.float32)
+    ys = ((np.arange(H) + 0.5) / h * 2.0 - 1.0).astype(np.float32)
+    a5 = a3.reshape(M, th, t, tw, t)
+    # per-tile mass and first moments: colsum (M, th, tw, t), rowsum (M, th, t, tw)
+    colsum, rowsum = a5.sum(axis=2), a5.sum(axis=4)
+    offx, offy = xs[:t] - xs[0], ys[:t] - ys[0]
+    tm = colsum.sum(axis=-1)                                                    # (M, th, tw)
+    tmx = np.matmul(colsum, offx) + tm * xs[::t][None, None, :]
+    tmy = np.matmul(offy, rowsum) + tm * ys[::t][None, :, None]
 
-    def sub(v):
-        return np.bincount(flat, weights=v.ravel(), minlength=M * nb).reshape(M, nb)
+    T = th * tw
+    k = max(1, min(n_cells // (t * t), T))
+    sel = np.argpartition(-tm.reshape(M, T), k - 1, axis=1)[:, :k]               # (M, k) heaviest tiles
+    si, sj = np.divmod(sel, tw)
+    rows = np.arange(M)[:, None]
+    rr = np.clip(si[:, :, None] * t - 1 + np.arange(t + 2), 0, H - 1)           # tile + 1-cell halo
+    cc = np.clip(sj[:, :, None] * t - 1 + np.arange(t + 2), 0, W - 1)
+    win = a3[rows[:, :, None, None], rr[:, :, :, None], cc[:, :, None, :]]       # (M, k, t+2, t+2)
+    fa = win[..., 1:-1, 1:-1]                                                   # (M, k, t, t)
+    fx = np.broadcast_to(xs[sj[:, :, None, None] * t + np.arange(t)], fa.shape)
+    fy = np.broadcast_to(ys[si[:, :, None, None] * t + np.arange(t)[:, None]], fa.shape)
 
-    rmass = np.maximum(mass - sub(a_top), 0.0)
-    ncell = (np.diff(np.r_[rs, h])[:, None] * np.diff(np.r_[cs, w])[None, :]).reshape(1, nb)
-    nfree = np.maximum(ncell - sub(np.ones_like(a_top)), 1.0)
-    ok = rmass > 1e-7
-    safe = np.where(ok, rmass, 1.0)
-    # block extents, to keep the residual centroid inside its block (float32 cancellation)
-    x_lo, x_hi = xs[cs] - 1.0 / w, xs[np.r_[cs[1:], w] - 1] + 1.0 / w             # half a cell = 1/w
-    y_lo, y_hi = ys[rs] - 1.0 / h, ys[np.r_[rs[1:], h] - 1] + 1.0 / h
-    bx_lo, bx_hi = np.tile(x_lo, nbh), np.tile(x_hi, nbh)
-    by_lo, by_hi = np.repeat(y_lo, nbw), np.repeat(y_hi, nbw)
-    cx = np.where(ok, np.clip((mx - sub(a_top * tx)) / safe, bx_lo, bx_hi), 0.5 * (bx_lo + bx_hi))
-    cy = np.where(ok, np.clip((my - sub(a_top * ty)) / safe, by_lo, by_hi), 0.5 * (by_lo + by_hi))
-    rmass = np.where(ok, rmass, 0.0)
+    keep = np.ones((M, T), dtype=np.float32)
+    keep[rows, sel] = 0.0
+    keep = keep.reshape(M, th, tw)
 
-    X = np.empty((M, k + nb, 2), dtype=np.float32)
-    X[:, :k, 0], X[:, :k, 1], X[:, k:, 0], X[:, k:, 1] = tx, ty, cx, cy
-    wts = np.concatenate([a_top, rmass], axis=1)
+    def block(v):                                                               # (M, th, tw) -> (M, ch*cw)
+        return v.reshape(M, ch, cb, cw, cb).sum(axis=(2, 4)).reshape(M, ch * cw).astype(np.float64)
+
+    rm, rmx, rmy = block(tm * keep), block(tmx * keep), block(tmy * keep)
+    bx = (np.arange(cw) + 0.5) * (cb * t) / w * 2.0 - 1.0                      # block centres (unused mass)
+    by = (np.arange(ch) + 0.5) * (cb * t) / h * 2.0 - 1.0
+    ok = rm > 0
+    safe = np.where(ok, rm, 1.0)
+    cx = np.where(ok, rmx / safe, np.tile(bx, ch))
+    cy = np.where(ok, rmy / safe, np.repeat(by, cw))
+
+    x = np.concatenate([fx.reshape(M, -1), cx.astype(np.float32)], axis=1)
+    y = np.concatenate([fy.reshape(M, -1), cy.astype(np.float32)], axis=1)
+    wts = np.concatenate([fa.reshape(M, -1), rm.astype(np.float32)], axis=1)
     wts /= wts.sum(axis=1, keepdims=True)
-    dens = np.concatenate([a_top, rmass / nfree], axis=1)
-    return X, wts.astype(np.float32), dens
+    peak = np.concatenate([(fa * _is_peak(win)).reshape(M, -1), np.zeros_like(cx, dtype=np.float32)], axis=1)
+    return x, y, wts, peak
 
 
-def _init_centres(X: np.ndarray, dens: np.ndarray, U: int, radius: float) -> np.ndarray:
-    """Deterministic greedy picks with soft non-maximum suppression (no RNG).
+def _is_peak(win: np.ndarray) -> np.ndarray:
+    """Local maxima: (..., r+2, c+2) window with a 1-cell halo -> (..., r, c) bool, value >= its 8 neighbours."""
+    r, c = win.shape[-2] - 2, win.shape[-1] - 2
+    mid = win[..., 1:-1, 1:-1]
+    out = np.ones(mid.shape, dtype=bool)
+    for di in range(3):
+        for dj in range(3):
+            if (di, dj) != (1, 1):
+                out &= mid >= win[..., di:di + r, dj:dj + c]
+    return out
 
-    Centre u = argmax_i dens_i * prod_{v<u} (1 - exp(-|x_i - c_v|^2 / (2 radius^2))): the densest cell
-    first, then the densest cells away from those already chosen (ties -> lowest index).
-    X (M or 1, P, 2), dens (M, P) -> centres (M, U, 2) float64.
+
+def _init_kernels(x, y, peak, U: int, cell: float, peak_rel: float):
+    """Deterministic initial centres and scales (no RNG): (mu (M, U, 2) float64, gamma (M, U) float64).
+
+    Centres: greedy picks among the heatmap's local maxima (peak > 0), by value with soft non-maximum
+    suppression, score_i = peak_i * prod_{v<u} (1 - exp(-|x_i - c_v|^2 / (2 (2 cells)^2))), keeping
+    picks with score >= peak_rel * the highest peak (ties -> lowest index). Kernels left over are placed
+    concentric on the picks, round-robin, each with 1.5 x the scale of the previous one at that centre
+    (first: 1 cell): a single peak starts as a scale mixture centred on it, not as a ring around it.
+    x, y (M or 1, P), peak (M, P).
     """
-    M = dens.shape[0]
-    Xb = np.broadcast_to(X, (M,) + X.shape[1:]).astype(np.float64)
-    score = dens.astype(np.float64).copy()
+    M = peak.shape[0]
+    score = peak.astype(np.float32)                                             # a copy
     rows = np.arange(M)
-    mu = np.empty((M, U, 2))
+    xr = np.zeros(M, dtype=np.intp) if x.shape[0] == 1 else rows
+    top = score.max(axis=1)
+    i0 = np.argmax(score, axis=1)
+    picks = np.empty((M, U, 2))
+    nv = np.zeros(M, dtype=np.intp)                                             # valid picks so far
+    k = np.float32(-0.5 / (2.0 * cell) ** 2)
     for u in range(U):
-        c = Xb[rows, np.argmax(score, axis=1)]                                  # (M, 2)
-        mu[:, u] = c
-        score *= -np.expm1(-np.sum((Xb - c[:, None]) ** 2, axis=-1) / (2.0 * radius ** 2))
-    return mu
+        i = np.argmax(score, axis=1)
+        ok = (score[rows, i] >= peak_rel * top) & (score[rows, i] > 0) & (nv == u) | (u == 0)
+        i = np.where(u == 0, i0, i)
+        cx, cy = x[xr, i].astype(np.float64), y[xr, i].astype(np.float64)
+        picks[:, u, 0], picks[:, u, 1] = cx, cy
+        nv += ok
+        if u + 1 < U:
+            d2 = np.square(x - cx[:, None].astype(np.float32))
+            d2 += np.square(y - cy[:, None].astype(np.float32))
+            d2 *= k
+            score *= -np.expm1(d2)
+    uu = np.arange(U)[None, :]
+    q = uu - nv[:, None]
+    src = np.where(q < 0, uu, q % nv[:, None])                                   # (M, U) which pick
+    rank = np.where(q < 0, 0, 1 + q // nv[:, None])                              # how many before it there
+    mu = np.take_along_axis(picks, src[..., None], axis=1)
+    return mu, cell * 1.5 ** rank
+
+
+def _em(R4, X4, wts, mu, g2, pi, n_iter, tol, g_lo, g_hi):
+    """Weighted EM iterations for one chunk of heatmaps, updating mu (Mc,U,2), g2 (Mc,U), pi (Mc,U) in place.
+
+    R4 (Mc or 1, 4, P) rows [x, y, |x|^2, 1] float32; X4 the same as (., P, 4); wts (Mc, P) summing to 1.
+    """
+    Mc, U = pi.shape
+    shared = R4.shape[0] == 1
+    floor = np.float32(0.5 * g_lo ** 2)
+    act = np.arange(Mc)
+    for _ in range(n_iter):
+        if act.size == 0:
+            break
+        full = act.size == Mc
+        mu_a, g2_a, pi_a = (mu, g2, pi) if full else (mu[act], g2[act], pi[act])
+        R4a = R4 if shared or full else R4[act]
+        X4a = X4 if shared or full else X4[act]
+        wa = wts if full else wts[act]
+        # E-step: s_ui = |x_i - mu_u|^2 + gamma_u^2 as one matmul [-2mu, 1, |mu|^2 + gamma^2] @ [x; |x|^2; 1]
+        L = np.empty(mu_a.shape[:2] + (4,), dtype=np.float32)
+        L[..., :2] = -2.0 * mu_a
+        L[..., 2] = 1.0
+        L[..., 3] = (mu_a ** 2).sum(-1) + g2_a
+        s = np.matmul(L, R4a)                                                   # (Ma, U, P)
+        np.maximum(s, floor, out=s)
+        p = np.sqrt(s)
+        p *= s
+        np.divide((pi_a * np.sqrt(g2_a)).astype(np.float32)[..., None], p, out=p)  # ∝ pi_u p_u(x_i)
+        den = p.sum(axis=1)                                                      # (Ma, P) > 0
+        np.divide(wa, den, out=den)                                              # a_i / sum_u
+        sR = np.matmul(p, den[..., None])[..., 0].astype(np.float64)             # sum_i a_i r_iu
+        np.divide((3.0 * g2_a).astype(np.float32)[..., None], s, out=s)          # w_iu
+        s *= p
+        S = np.matmul(s, X4a * den[..., None]).astype(np.float64)               # sum_i a r w [x, y, |x|^2, 1]
+        # M-step
+        sw = S[..., 3]
+        live = (sw > 1e-30) & (sR > 1e-30)
+        mu_n = np.where(live[..., None], S[..., :2] / np.where(live, sw, 1.0)[..., None], mu_a)
+        var = (S[..., 2] - sw * (mu_n ** 2).sum(-1)) / (2.0 * np.where(live, sR, 1.0))
+        g2_n = np.where(live, np.clip(var, g_lo ** 2, g_hi ** 2), g2_a)
+        tot = sR.sum(axis=1, keepdims=True)
+        pi_n = np.where(tot > 0, sR / np.where(tot > 0, tot, 1.0), pi_a)
+        step = np.maximum(np.abs(mu_n - mu_a).max(axis=(1, 2)),
+                          np.maximum(np.abs(np.sqrt(g2_n) - np.sqrt(g2_a)).max(axis=1),
+                                     np.abs(pi_n - pi_a).max(axis=1)))
+        mu[act], g2[act], pi[act] = mu_n, g2_n, pi_n
+        act = act[step > tol]
 
 
 def fit_moc(heatmaps: np.ndarray, n_kernels: int = 9, n_iter: int = 20, min_gamma: float | None = None,
-            max_gamma: float = 2.0, n_cells: int | None = 128, n_coarse: int = 8, tol: float = 1e-4) -> MoC:
+            max_gamma: float = 2.0, n_cells: int | None = 128, n_coarse: int = 8, tile: int = 4,
+            tol: float = 1e-4, peak_rel: float = 0.1, chunk: int = 64) -> MoC:
     """Fit a U-kernel Mixture of Cauchy to each heatmap by weighted EM.
 
     heatmaps: (B, N, h, w), any float; clamped >= 0 (NaN/inf -> 0) and normalised to sum 1, giving
@@ -187,15 +300,16 @@ def fit_moc(heatmaps: np.ndarray, n_kernels: int = 9, n_iter: int = 20, min_gamm
 
     EM for t mixtures via the latent scale (Peel & McLachlan, "Robust mixture modelling using the t
     distribution", Stat. Comput. 10:339-348, 2000), here nu = 1, d = 2, scale gamma_u^2 I:
-      E: r_iu ∝ pi_u p_u(x_i),  w_iu = (nu + d) / (nu + |x_i - mu_u|^2 / gamma_u^2) = 3 gamma_u^2 / (gamma_u^2 + |x_i - mu_u|^2)
+      E: r_iu ∝ pi_u p_u(x_i),  w_iu = (nu + d)/(nu + |x_i - mu_u|^2/gamma_u^2) = 3 gamma_u^2/(gamma_u^2 + |x_i - mu_u|^2)
       M: mu_u = Σ a r w x / Σ a r w,  gamma_u^2 = Σ a r w |x - mu_u|^2 / (2 Σ a r),  pi_u = Σ a r.
-    Init: greedy densest cells with soft non-maximum suppression (radius 2 cells), gamma = 2 cells,
-    pi = 1/U. gamma is clamped to [min_gamma, max_gamma]; min_gamma defaults to a quarter cell.
+    Init (_init_kernels): centres on the heatmap's local maxima down to peak_rel x the highest, the other
+    kernels concentric on them with growing scales; pi = 1/U. gamma is clamped to [min_gamma, max_gamma]; min_gamma defaults to a quarter cell.
 
-    Work cap: with n_cells set and h*w > n_cells + n_coarse^2, EM runs on the n_cells heaviest cells
-    plus one residual-mass centroid per block of an n_coarse x n_coarse grid (total mass and per-block
-    first moments preserved); n_cells=None runs on every cell. A heatmap stops updating once no
-    parameter moves by more than tol (normalised units) in one iteration; tol=0 always runs n_iter.
+    Work cap: unless n_cells is None, EM runs on every cell of the heaviest tile x tile tiles (about
+    n_cells cells) plus one residual-mass centroid per block of an n_coarse x n_coarse grid (total mass
+    and per-block first moments preserved) - when that is fewer points than h*w. A heatmap stops
+    updating once no parameter moves by more than tol in one iteration (tol=0: always n_iter).
+    chunk heatmaps are processed at a time (cache size; does not change the result).
     """
     U = int(n_kernels)
     if U < 1 or n_iter < 0:
@@ -206,60 +320,38 @@ def fit_moc(heatmaps: np.ndarray, n_kernels: int = 9, n_iter: int = 20, min_gamm
     g_lo = 0.25 * cell if min_gamma is None else float(min_gamma)
     g_hi = max(float(max_gamma), g_lo)
 
-    if n_cells is not None and hw > int(n_cells) + min(n_coarse, h) * min(n_coarse, w) and n_cells >= 1:
-        X, wts, dens = _compress(a, h, w, int(n_cells), int(n_coarse))
+    t = max(1, min(tile, h, w))
+    n_pts = max(1, int(n_cells or 0) // (t * t)) * t * t + min(n_coarse, -(-h // t)) * min(n_coarse, -(-w // t))
+    if n_cells is not None and hw > n_pts:
+        x, y, wts, peak = _compress(a, h, w, int(n_cells), int(n_coarse), t)
     else:
         xs, ys = cell_centres(h, w)
-        X = np.stack(np.broadcast_arrays(xs[None, :], ys[:, None]), axis=-1).reshape(1, hw, 2).astype(np.float32)
-        wts, dens = a, a
-    shared = X.shape[0] == 1
-    # Layout (M, U, P): sums over U and P are then contiguous reductions (fast in numpy).
-    XT = X.transpose(0, 2, 1).copy()                                             # (M or 1, 2, P)
-    XX = (X ** 2).sum(-1)[:, None, :]                                            # (M or 1, 1, P)
-    X4 = np.concatenate([X, XX.transpose(0, 2, 1), np.ones_like(X[..., :1])], axis=-1)  # (., P, 4)
-    wts = wts[:, None, :]                                                        # (M, 1, P)
-
-    mu = _init_centres(X, dens, U, 2.0 * cell)                                   # (M, U, 2) float64
-    g2 = np.full((M, U), np.clip(2.0 * cell, g_lo, g_hi) ** 2)
+        x = np.broadcast_to(xs[None, :], (h, w)).reshape(1, hw).astype(np.float32)
+        y = np.broadcast_to(ys[:, None], (h, w)).reshape(1, hw).astype(np.float32)
+        wts = a
+        a3 = a.reshape(M, h, w)
+        peak = (a * _is_peak(np.pad(a3, ((0, 0), (1, 1), (1, 1)), mode="edge")).reshape(M, hw))
+    mu, gamma0 = _init_kernels(x, y, peak, U, cell, float(peak_rel))            # (M, U, 2), (M, U)
+    if x.shape[0] == M:                                                          # centre coords on the first
+        c0 = mu[:, :1, :].copy()                                                 # pick (float32 accuracy)
+        x = x - c0[:, :, 0].astype(np.float32)
+        y = y - c0[:, :, 1].astype(np.float32)
+        mu -= c0
+    else:
+        c0 = np.zeros((M, 1, 2))
+    v = np.float32((2.0 / w) ** 2 / 12 + (2.0 / h) ** 2 / 12)
+    R4 = np.stack([x, y, x * x + y * y + (v if _VAR_E else 0), np.ones_like(x)], axis=1)               # (M or 1, 4, P)
+    X4 = np.ascontiguousarray(R4.transpose(0, 2, 1))                             # (M or 1, P, 4)
+    if _VAR_M and not _VAR_E: X4[..., 2] += v
+    if _VAR_E and not _VAR_M: X4[..., 2] -= v
+    g2 = np.clip(gamma0, g_lo, g_hi) ** 2
     pi = np.full((M, U), 1.0 / U)
-    s_floor = np.float32(0.5 * g_lo ** 2)
-
-    act = np.arange(M)                                                           # rows still updating
-    for _ in range(int(n_iter)):
-        if act.size == 0:
-            break
-        XTa, XXa, X4a = (XT, XX, X4) if shared else (XT[act], XX[act], X4[act])
-        mu_a, g2_a, pi_a = mu[act], g2[act], pi[act]
-        # E-step. s = |x - mu|^2 + gamma^2 = |x|^2 + (|mu|^2 + gamma^2) - 2 mu.x        (Ma, U, P)
-        s = np.matmul((-2.0 * mu_a).astype(np.float32), XTa)
-        s += XXa
-        s += ((mu_a ** 2).sum(-1) + g2_a).astype(np.float32)[:, :, None]
-        np.maximum(s, s_floor, out=s)
-        p = np.sqrt(s)
-        p *= s
-        np.divide((pi_a * np.sqrt(g2_a)).astype(np.float32)[:, :, None], p, out=p)  # ∝ pi_u p_u(x_i)
-        den = p.sum(axis=1, keepdims=True)                                       # (Ma, 1, P), > 0
-        np.divide(wts[act], den, out=den)
-        p *= den                                                                 # a_i r_iu
-        sR = p.sum(axis=2).astype(np.float64)                                    # (Ma, U)
-        np.divide((3.0 * g2_a).astype(np.float32)[:, :, None], s, out=s)         # w_iu
-        s *= p                                                                   # a_i r_iu w_iu
-        S = np.matmul(s, X4a).astype(np.float64)                                 # (Ma, U, 4)
-        # M-step
-        sw = S[..., 3]
-        live = (sw > 1e-20) & (sR > 1e-20)
-        sw_s = np.where(live, sw, 1.0)
-        mu_n = np.where(live[..., None], S[..., :2] / sw_s[..., None], mu_a)
-        var = (S[..., 2] - sw * (mu_n ** 2).sum(-1)) / (2.0 * np.where(live, sR, 1.0))
-        g2_n = np.where(live, np.clip(var, g_lo ** 2, g_hi ** 2), g2_a)
-        tot = sR.sum(axis=1, keepdims=True)
-        pi_n = np.where(tot > 0, sR / np.where(tot > 0, tot, 1.0), pi_a)
-        step = np.maximum.reduce([np.abs(mu_n - mu_a).max(axis=(1, 2)),
-                                  np.abs(np.sqrt(g2_n) - np.sqrt(g2_a)).max(axis=1),
-                                  np.abs(pi_n - pi_a).max(axis=1)])
-        mu[act], g2[act], pi[act] = mu_n, g2_n, pi_n
-        act = act[step > tol]
-        if _DEBUG is not None: _DEBUG.append((act.size, float(np.median(step))))
+    shared = x.shape[0] == 1
+    for i in range(0, M, max(1, int(chunk))):
+        sl = slice(i, i + max(1, int(chunk)))
+        _em(R4 if shared else R4[sl], X4 if shared else X4[sl], wts[sl], mu[sl], g2[sl], pi[sl],
+            int(n_iter), float(tol), g_lo, g_hi)
+    mu += c0
 
     pi = pi / pi.sum(axis=1, keepdims=True)
     order = np.argsort(-pi, axis=1, kind="stable")

@@ -30,7 +30,7 @@ MINIMAL_SOLVER = cv2.SOLVEPNP_AP3P
 THRESHOLD_PX = 4.0
 FAST_ITERATIONS = 300
 FALLBACK_ITERATIONS = 300
-MULTI_ITERATIONS = 3000
+MULTI_ITERATIONS = 2000
 CONFIDENCE = 0.999
 _LM_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-14)
 
@@ -75,9 +75,15 @@ def project(points_3d: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) 
 
 
 def rotation_error_deg(R1: np.ndarray, R2: np.ndarray) -> float:
-    """Geodesic angle between two rotations, degrees: arccos((tr(R1^T R2) - 1) / 2)."""
-    c = (np.trace(np.asarray(R1, np.float64).T @ np.asarray(R2, np.float64)) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    """Geodesic angle between two rotations, degrees.
+
+    theta = atan2(|vee(D - D^T)| / 2, (tr D - 1) / 2) with D = R1^T R2: the same angle as
+    arccos((tr D - 1) / 2) but accurate to ~1e-14 rad near 0 (arccos resolves only ~1e-8 rad).
+    """
+    D = np.asarray(R1, np.float64).T @ np.asarray(R2, np.float64)
+    s = 0.5 * np.linalg.norm([D[2, 1] - D[1, 2], D[0, 2] - D[2, 0], D[1, 0] - D[0, 1]])
+    c = 0.5 * (np.trace(D) - 1.0)
+    return float(np.degrees(np.arctan2(s, c)))
 
 
 def _residuals(points_2d, points_3d, R, t, K) -> np.ndarray:
@@ -368,6 +374,29 @@ def _hull_contains(hull_pts: np.ndarray, q: np.ndarray) -> np.ndarray:
     return np.all(cross >= 0, axis=1) | np.all(cross <= 0, axis=1)
 
 
+def _hull_area(pts: np.ndarray) -> float:
+    """Area px^2 of the convex hull of pts (K,2); 0 for fewer than 3 points."""
+    if len(pts) < 3:
+        return 0.0
+    return float(cv2.contourArea(cv2.convexHull(np.ascontiguousarray(pts, np.float32))))
+
+
+def _coverage(inlier_px: np.ndarray, points_3d: np.ndarray, R, t, K) -> float:
+    """Share of the object's image footprint (hull of all its projected 3D points) that the
+    hull of the inlier pixels covers, in [0, 1]. A pose fitted to a small patch of the object
+    (ill-conditioned, often far too near or far) covers little of the footprint it implies."""
+    uv = project(points_3d, R, t, K)
+    uv = uv[np.isfinite(uv).all(axis=1)]
+    foot = _hull_area(uv)
+    return _hull_area(inlier_px) / foot if foot > 0 else 0.0
+
+
+def _diameter(points_3d: np.ndarray, max_points: int = 600) -> float:
+    """Largest pairwise distance of the 3D points, mm (on an even subsample of max_points)."""
+    p = points_3d[:: max(1, len(points_3d) // max_points)]
+    return float(np.sqrt(((p[:, None] - p[None]) ** 2).sum(-1).max()))
+
+
 def _assign(models: list[_Model], thr: float) -> np.ndarray:
     """Label each point with the model that reprojects it best (-1: none within thr)."""
     if not models:
@@ -378,7 +407,7 @@ def _assign(models: list[_Model], thr: float) -> np.ndarray:
     return lab
 
 
-def _optimise(models, p2, p3, K, thr, rounds=5):
+def _optimise(models, p2, p3, K, thr, rounds=10):
     """Alternate: assign every point to its best model, refit each model by LM on its own points."""
     lab = _assign(models, thr)
     for _ in range(rounds):
@@ -398,24 +427,32 @@ def _optimise(models, p2, p3, K, thr, rounds=5):
 
 def solve_multi(points_2d, points_3d, K, max_instances: int = 5, threshold_px: float = THRESHOLD_PX, *,
                 min_inliers: int | None = None, max_similarity: float = 0.5, max_overlap: float = 0.5,
+                min_coverage: float = 0.2, min_separation: float = 0.5, diameter_mm: float | None = None,
                 iterations: int = MULTI_ITERATIONS, max_rejections: int = 3,
                 flags: int = MINIMAL_SOLVER) -> list[PoseResult]:
     """Up to ``max_instances`` poses of one object from one correspondence set (Progressive-X style).
 
-    points_2d (N,2) px, points_3d (N,3) mm, K (3,3). Loop:
-    propose -- RANSAC (``flags``, ``threshold_px``) on the points no current model explains, LM on
-    its inliers; validate -- reject it when it explains fewer than ``min_inliers`` new points
-    (then stop: no new instance), when the Tanimoto similarity of its preference vector to a kept
-    model's exceeds ``max_similarity`` (a duplicate), or when more than ``max_overlap`` of its
-    inlier pixels fall inside the image footprint (convex hull of the inlier pixels) of a kept
-    instance: one pixel sees one surface, so such a model (typically a symmetric flip) is a rival
-    explanation of the same object, not a second object -- the better supported of the two is
-    kept, the other stays a *rival* that still claims the points it explains best;
-    optimise -- reassign every point to the model (kept or rival) that reprojects it best and
-    refit each kept pose by LM on its own points, until the labels settle.
-    Stops after ``max_rejections`` rejections in a row. Returns PoseResults (path "multi"),
-    best supported first; ``inliers`` (N,) are the points assigned to that instance. [] when
-    nothing is found or the input is unusable (never raises for bad data).
+    points_2d (N,2) px, points_3d (N,3) mm, K (3,3). Loop (Barath & Matas 2019):
+
+    * propose: RANSAC (``flags``, ``threshold_px``) on the points that no kept pose explains and
+      no rejected proposal took, then LM on its inliers;
+    * validate: stop when it explains fewer than ``min_inliers`` new points (default 2 % of N,
+      at least 6): no new instance. Reject it when its inlier pixels' hull covers less than
+      ``min_coverage`` of the image footprint its pose implies (a fit to a small patch of the
+      object), when the Tanimoto similarity of its preference vector to a kept pose's exceeds
+      ``max_similarity`` (a duplicate), or when more than ``max_overlap`` of its inlier pixels
+      fall inside a kept instance's visible footprint (hull of its points) -- one pixel sees one
+      surface -- or its object centre (centre of the 3D points' box) lies closer than
+      ``min_separation`` * diameter to a kept one's -- two rigid objects cannot interpenetrate
+      (``diameter_mm`` defaults to the 3D points' largest pairwise distance). Either way it is a
+      second explanation of the same object (e.g. a symmetric flip); the better supported wins;
+    * optimise: assign every point to the kept pose that reprojects it best (within the
+      threshold) and refit each pose by LM on its own points, until the labels settle.
+
+    Stops at ``max_instances`` or after ``max_rejections`` rejections in a row. Returns
+    PoseResults with path "multi", best supported first; ``inliers`` (N,) are the points
+    assigned to that pose, ``rmse_px`` their RMS reprojection error. [] when nothing is found or
+    the input is unusable (bad data never raises).
     """
     if not (np.isfinite(threshold_px) and threshold_px > 0):
         raise SixdError(f"threshold_px must be a positive number of pixels, got {threshold_px}")
@@ -426,17 +463,17 @@ def solve_multi(points_2d, points_3d, K, max_instances: int = 5, threshold_px: f
         return []
     thr = float(threshold_px)
     n = len(p2)
-    need = max(6, int(min_inliers) if min_inliers is not None else int(np.ceil(0.02 * n)))
+    need = max(6, int(np.ceil(0.02 * n)) if min_inliers is None else int(min_inliers))
+    diam = _diameter(p3) if diameter_mm is None else float(diameter_mm)
+    centre = 0.5 * (p3.min(axis=0) + p3.max(axis=0))
     kept: list[_Model] = []
-    rivals: list[_Model] = []
     pool = np.ones(n, bool)  # points proposals may still be drawn from
     rejections = 0
     try:
         while len(kept) < max_instances and rejections < max_rejections:
-            explained = np.zeros(n, bool)
-            for m in kept + rivals:
-                explained |= m.res < thr
-            cand = pool & ~explained
+            cand = pool.copy()
+            for m in kept:
+                cand &= m.res >= thr
             if cand.sum() < need:
                 break
             hyp = _ransac(p2[cand], p3[cand], K, thr, iterations, flags)
@@ -445,44 +482,29 @@ def solve_multi(points_2d, points_3d, K, max_instances: int = 5, threshold_px: f
             R, t, _, _ = _refine_on_inliers(p2[cand], p3[cand], K, *hyp, thr)
             prop = _Model(R, t, _residuals(p2, p3, R, t, K))
             support = (prop.res < thr) & cand
-            _dbg('proposal', prop, support.sum(), (prop.res < thr).sum())
             if support.sum() < need:
                 break  # no new instance
-            pref = _preference(prop.res, thr)
-            if any(_tanimoto(pref, _preference(m.res, thr)) > max_similarity for m in kept + rivals):
-                pool &= ~support
-                rejections += 1
-                _dbg('  rejected: similar', prop)
+            verdict = _validate(prop, kept, p2, p3, K, thr, min_coverage, max_similarity, max_overlap,
+                                centre, min_separation * diam)
+            if verdict == "new":
+                kept.append(prop)
+                rejections = 0
+                _optimise(kept, p2, p3, K, thr)
                 continue
-            lab = _assign(kept, thr) if kept else np.full(n, -1)
-            clash = None
-            for j in range(len(kept)):
-                inside = _hull_contains(p2[lab == j], p2[prop.res < thr])
-                if inside.size and inside.mean() > max_overlap:
-                    clash = j
-                    break
-            if clash is not None:
-                # one object, two explanations: keep the better supported, the other becomes a rival
-                if (prop.res < thr).sum() > (lab == clash).sum():
-                    kept[clash], prop = prop, kept[clash]
-                rivals.append(prop)
-                _dbg('  clash: rival', prop)
-                rejections += 1
-                _optimise(kept + rivals, p2, p3, K, thr)
-                continue
-            kept.append(prop)
-            _dbg('  kept', prop)
-            rejections = 0
-            _optimise(kept + rivals, p2, p3, K, thr)
+            if isinstance(verdict, int) and (prop.res < thr).sum() > (_assign(kept, thr) == verdict).sum():
+                kept[verdict] = prop  # the better-supported explanation of that object wins
+                _optimise(kept, p2, p3, K, thr)
+            pool &= ~support
+            rejections += 1
         if not kept:
             return []
-        lab = _optimise(kept + rivals, p2, p3, K, thr)
+        lab = _optimise(kept, p2, p3, K, thr)
     except (cv2.error, np.linalg.LinAlgError):
         return []
     out = []
     for j, m in enumerate(kept):
         own = lab == j
-        if own.sum() < need:
+        if own.sum() < need or m.t[2] <= 0 or np.any(p3[own] @ m.R[2] + m.t[2] <= 0):
             continue
         rmse = float(np.sqrt(np.mean(m.res[own] ** 2)))
         out.append(PoseResult(m.R, m.t, True, "multi", int(own.sum()), own, rmse, "", None))
@@ -490,9 +512,22 @@ def solve_multi(points_2d, points_3d, K, max_instances: int = 5, threshold_px: f
     return out
 
 
-_DBG = None
-
-
-def _dbg(*a):
-    if _DBG is not None:
-        _DBG(*a)
+def _validate(prop: _Model, kept: list[_Model], p2, p3, K, thr, min_coverage, max_similarity, max_overlap,
+              centre, min_separation_mm):
+    """'new' (a new instance), 'reject', or the index of the kept instance it is another
+    explanation of: its inlier pixels lie inside that instance's visible footprint, or the two
+    object centres are closer than ``min_separation_mm`` (the objects would interpenetrate)."""
+    inl = prop.res < thr
+    if _coverage(p2[inl], p3, prop.R, prop.t, K) < min_coverage:
+        return "reject"
+    pref = _preference(prop.res, thr)
+    if any(_tanimoto(pref, _preference(m.res, thr)) > max_similarity for m in kept):
+        return "reject"
+    lab = _assign(kept, thr)
+    for j, m in enumerate(kept):
+        inside = _hull_contains(p2[lab == j], p2[inl])
+        if inside.size and inside.mean() > max_overlap:
+            return j
+        if np.linalg.norm((prop.R - m.R) @ centre + prop.t - m.t) < min_separation_mm:
+            return j
+    return "new"

@@ -111,9 +111,9 @@ def test_auc_against_threshold_sweep():
     rng = np.random.default_rng(3)
     e = np.concatenate([rng.uniform(0, 130, 60), [np.inf] * 5])
     th = np.linspace(0, 100, 200001)
-    acc = (np.sort(e)[None, :] <= th[:, None]).mean(1) if False else \
-        np.searchsorted(np.sort(e), th, side="right") / e.size
-    exact = np.trapezoid(acc, th) / 100 if hasattr(np, "trapezoid") else np.trapz(acc, th) / 100
+    acc = np.searchsorted(np.sort(e), th, side="right") / e.size  # #(e <= th) / n
+    trapezoid = getattr(np, "trapezoid", None) or np.trapz
+    exact = trapezoid(acc, th) / 100
     dm = np.sort(e[e <= 100])[-1]
     assert auc(e) == pytest.approx(exact + dm / (e.size * 100), abs=1e-4)
 

@@ -1,0 +1,129 @@
+"""Synthetic generator tests: BOP schema, masks vs gt_info, reprojection vs bbox, reproducibility."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from sixd_infer.errors import SixdError
+from sixd_models.render import load_mesh
+from sixd_models.synth import LMO_K, generate, random_rotation
+
+MODELS = "/work/shared/data/lmo/models"
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth")
+    res = generate(MODELS, [9, 1], 4, out, seed=3, objects_per_image=(1, 3), n_distractors=(1, 3))
+    return out, res
+
+
+def load(path):
+    with open(path) as f:
+        return json.load(f)
+
+
+def test_layout_and_schema(scene):
+    out, res = scene
+    sd = out / "train" / "000000"
+    assert res["n_images"] == 4 and res["scene_dir"] == str(sd)
+    cam = load(out / "camera.json")
+    assert cam["width"] == 640 and cam["height"] == 480 and cam["depth_scale"] == 1.0
+    assert cam["fx"] == pytest.approx(572.4114) and cam["cy"] == pytest.approx(242.04899)
+    sc, gt, info = load(sd / "scene_camera.json"), load(sd / "scene_gt.json"), load(sd / "scene_gt_info.json")
+    assert sorted(sc) == sorted(gt) == sorted(info) == ["0", "1", "2", "3"]
+    n = 0
+    for k in gt:
+        np.testing.assert_allclose(np.array(sc[k]["cam_K"]).reshape(3, 3), LMO_K)
+        assert sc[k]["depth_scale"] == 1.0
+        assert len(gt[k]) == len(info[k]) and 1 <= len(gt[k]) <= 3
+        for g, i in zip(gt[k], info[k]):
+            assert g["obj_id"] in (1, 9)
+            R = np.array(g["cam_R_m2c"]).reshape(3, 3)
+            np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+            assert np.linalg.det(R) == pytest.approx(1.0)
+            assert 400 < g["cam_t_m2c"][2] < 1400
+            assert set(i) >= {"bbox_obj", "bbox_visib", "px_count_all", "px_count_visib", "visib_fract"}
+        n += len(gt[k])
+    assert res["n_instances"] == n
+    rgb = cv2.imread(str(sd / "rgb" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    depth = cv2.imread(str(sd / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    assert rgb.shape == (480, 640, 3) and rgb.dtype == np.uint8
+    assert depth.shape == (480, 640) and depth.dtype == np.uint16
+
+
+def test_masks_match_gt_info_and_depth(scene):
+    out, _ = scene
+    sd = out / "train" / "000000"
+    gt, info = load(sd / "scene_gt.json"), load(sd / "scene_gt_info.json")
+    for k in gt:
+        depth = cv2.imread(str(sd / "depth" / f"{int(k):06d}.png"), cv2.IMREAD_UNCHANGED).astype(float)
+        masks = [cv2.imread(str(sd / "mask_visib" / f"{int(k):06d}_{j:06d}.png"), cv2.IMREAD_UNCHANGED) > 0
+                 for j in range(len(gt[k]))]
+        for j, (g, i) in enumerate(zip(gt[k], info[k])):
+            m = masks[j]
+            assert m.sum() == i["px_count_visib"]
+            assert 0.0 <= i["visib_fract"] <= 1.0 and i["px_count_visib"] <= i["px_count_all"]
+            assert i["visib_fract"] == pytest.approx(i["px_count_visib"] / max(i["px_count_all"], 1))
+            if m.any():
+                ys, xs = np.nonzero(m)
+                assert i["bbox_visib"] == [xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1]
+                # masked depth: the object's own surface, within its bounding sphere around the centre
+                assert (depth[m] > 0).all()
+                assert np.abs(depth[m] - g["cam_t_m2c"][2]).max() < 200
+            for j2 in range(j):  # visible masks are disjoint
+                assert not (m & masks[j2]).any()
+
+
+def test_reprojection_inside_bbox_obj(scene):
+    out, _ = scene
+    sd = out / "train" / "000000"
+    gt, info, sc = load(sd / "scene_gt.json"), load(sd / "scene_gt_info.json"), load(sd / "scene_camera.json")
+    meshes = {o: load_mesh(f"{MODELS}/obj_{o:06d}.ply") for o in (1, 9)}
+    for k in gt:
+        K = np.array(sc[k]["cam_K"]).reshape(3, 3)
+        for g, i in zip(gt[k], info[k]):
+            R, t = np.array(g["cam_R_m2c"]).reshape(3, 3), np.array(g["cam_t_m2c"])
+            v = meshes[g["obj_id"]].vertices.astype(np.float64)
+            uv = cv2.projectPoints(v, cv2.Rodrigues(R)[0], t, K, None)[0].reshape(-1, 2)
+            x, y, w, h = i["bbox_obj"]
+            assert w > 0 and h > 0
+            assert uv[:, 0].min() >= x - 1.5 and uv[:, 0].max() <= x + w + 0.5
+            assert uv[:, 1].min() >= y - 1.5 and uv[:, 1].max() <= y + h + 0.5
+            # and the bbox is tight: within 2 px of the projected-vertex extent
+            assert abs(uv[:, 0].min() - x) <= 2 and abs(uv[:, 0].max() - (x + w - 1)) <= 2
+
+
+def test_same_seed_same_images(scene, tmp_path):
+    out, _ = scene
+    generate(MODELS, [9, 1], 2, tmp_path / "a", seed=3, objects_per_image=(1, 3), n_distractors=(1, 3))
+    generate(MODELS, [9, 1], 2, tmp_path / "b", seed=4, objects_per_image=(1, 3), n_distractors=(1, 3))
+    for im in ("000000", "000001"):
+        ref = (out / "train/000000/rgb" / f"{im}.png").read_bytes()
+        assert (tmp_path / "a/train/000000/rgb" / f"{im}.png").read_bytes() == ref  # prefix of the same run
+        assert (tmp_path / "b/train/000000/rgb" / f"{im}.png").read_bytes() != ref
+    assert load(tmp_path / "a/train/000000/scene_gt.json")["1"] == load(out / "train/000000/scene_gt.json")["1"]
+
+
+def test_numpy_backend_runs(tmp_path):
+    res = generate(MODELS, [9], 1, tmp_path, seed=0, backend="numpy", n_distractors=(0, 0))
+    info = load(tmp_path / "train/000000/scene_gt_info.json")["0"][0]
+    assert res["n_images"] == 1 and info["visib_fract"] == pytest.approx(1.0) and info["px_count_all"] > 100
+
+
+def test_random_rotation_uniform():
+    rng = np.random.default_rng(0)
+    Rs = np.stack([random_rotation(rng) for _ in range(2000)])
+    np.testing.assert_allclose(np.einsum("nij,nkj->nik", Rs, Rs), np.broadcast_to(np.eye(3), Rs.shape), atol=1e-9)
+    assert np.abs(Rs.mean(0)).max() < 0.05  # E[R] = 0 for the Haar measure
+
+
+def test_bad_input(tmp_path):
+    with pytest.raises(SixdError, match="not found"):
+        generate(tmp_path, [9], 1, tmp_path / "o")
+    with pytest.raises(SixdError):
+        generate(MODELS, [], 1, tmp_path / "o")
+    with pytest.raises(SixdError):
+        generate(MODELS, [9], 1, tmp_path / "o", dist_range_mm=(0, 10))
