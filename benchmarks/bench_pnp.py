@@ -61,13 +61,15 @@ def corrupted_mean_scene(rng, n=128, m=5, noise_px=1.0, bad_frac=0.4):
     return R, T_LMO.copy(), X, samples.mean(axis=0), samples
 
 
-def median_ms(fn, reps):
+def median_ms(fn, reps, clock=time.thread_time):
+    """Median ms per call. Default clock: this thread's CPU time, so a busy shared machine (other
+    processes on the same cores) inflates it far less than wall time; pass time.perf_counter for wall."""
     fn()  # warm-up
     ts = []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        ts.append(time.perf_counter() - t0)
+        ts.append(clock() - t0)
     return 1e3 * float(np.median(ts))
 
 
@@ -78,35 +80,40 @@ def timing_table(reps: int, seed: int) -> None:
     for name, frac in cases:
         R, t, X, uv, _ = scene(rng, 128, 1.0, frac)
         samples = uv[None] + rng.normal(0, 1.0, (5, 128, 2))
-        base = median_ms(lambda: cv2.solvePnP(X, uv, K_LMO, None, flags=cv2.SOLVEPNP_ITERATIVE), reps)
-        res = solve_pnp(uv, X, K_LMO, samples_2d=samples)
-        fast = median_ms(lambda: solve_pnp(uv, X, K_LMO, samples_2d=samples), reps)
-        rows.append((f"fast path, {name}", res.path, fast, base, rotation_error_deg(R, res.R),
-                     float(np.linalg.norm(res.t - t))))
+        rows.append(_row(f"fast path, {name}", R, t, X, uv, samples, reps))
     R, t, X, mean, samples = corrupted_mean_scene(rng)
-    res = solve_pnp(mean, X, K_LMO, samples_2d=samples)
-    base = median_ms(lambda: cv2.solvePnP(X, mean, K_LMO, None, flags=cv2.SOLVEPNP_ITERATIVE), reps)
-    fb = median_ms(lambda: solve_pnp(mean, X, K_LMO, samples_2d=samples), reps)
-    rows.append(("fallback, mean corrupted (M=5)", res.path, fb, base, rotation_error_deg(R, res.R),
-                 float(np.linalg.norm(res.t - t))))
+    rows.append(_row("fallback, mean corrupted (M=5)", R, t, X, mean, samples, reps))
     print(f"one core (cv2.setNumThreads(1)), N=128, M=5, median of {reps} calls, OpenCV {cv2.__version__}")
-    print(f"{'case':38s} {'path':9s} {'ms/call':>8s} {'baseline ms':>11s} {'ratio':>6s} {'rot err':>8s} {'t err':>7s}")
-    for name, path, ms, b, er, et in rows:
-        print(f"{name:38s} {path:9s} {ms:8.3f} {b:11.3f} {ms / b:6.1f} {er:7.3f}d {et:5.2f}mm")
-    print("baseline: cv2.solvePnP(SOLVEPNP_ITERATIVE) on the same 128 mean points (no outlier handling)")
+    print(f"{'case':34s} {'path':8s} {'cpu ms':>7s} {'wall ms':>7s} {'base cpu':>8s} {'ratio':>6s} "
+          f"{'rot err':>8s} {'t err':>7s}")
+    for name, path, cpu, wall, b, er, et in rows:
+        print(f"{name:34s} {path:8s} {cpu:7.3f} {wall:7.3f} {b:8.3f} {cpu / b:6.1f} {er:7.3f}d {et:5.2f}mm")
+    print("baseline: cv2.solvePnP(SOLVEPNP_ITERATIVE) on the same 128 mean points (no outlier handling); "
+          "ratio = cpu ms / baseline cpu ms")
+
+
+def _row(name, R, t, X, uv, samples, reps):
+    base = median_ms(lambda: cv2.solvePnP(X, uv, K_LMO, None, flags=cv2.SOLVEPNP_ITERATIVE), reps)
+    res = solve_pnp(uv, X, K_LMO, samples_2d=samples)
+    cpu = median_ms(lambda: solve_pnp(uv, X, K_LMO, samples_2d=samples), reps)
+    wall = median_ms(lambda: solve_pnp(uv, X, K_LMO, samples_2d=samples), reps, time.perf_counter)
+    return name, res.path, cpu, wall, base, rotation_error_deg(R, res.R), float(np.linalg.norm(res.t - t))
 
 
 def sweep(trials: int, seed: int) -> None:
-    """Excess error over an oracle (LM on the true inliers from the true pose) and time per call."""
+    """Fast path alone: error in excess of an oracle (LM on the true inliers from the true pose), the
+    number of fast-path failures, and CPU ms per call, per minimal solver x noise x outliers x threshold."""
     solvers = {"AP3P": cv2.SOLVEPNP_AP3P, "P3P": cv2.SOLVEPNP_P3P, "EPnP": cv2.SOLVEPNP_EPNP,
                "SQPnP": cv2.SOLVEPNP_SQPNP}
+    print(f"{trials} trials per row; d_rot / d_t = error minus the oracle's error")
     print(f"{'solver':6s} {'noise':>5s} {'outl':>5s} {'thr':>4s} {'iters':>5s} {'fail':>5s} "
-          f"{'d_rot med/p95 (deg)':>20s} {'d_t med/p95 (mm)':>18s} {'ms med':>7s} {'ms p95':>7s}")
+          f"{'d_rot med/p95 (deg)':>20s} {'d_t med/p95 (mm)':>18s} {'cpu ms med':>10s} {'p95':>6s}")
     for sname, flag in solvers.items():
         for noise in (1.0, 2.0):
             for frac in (0.0, 0.3, 0.5, 0.7):
-                for thr in (2.0, 4.0, 8.0):
-                    for iters in ((100, 300, 1000) if (sname == "AP3P" and thr == 4.0) else (300,)):
+                for thr in (4.0, 6.0, 8.0):
+                    its = (100, 150, 300, 1000) if (sname == "AP3P" and thr == 6.0) else (pnp.FAST_ITERATIONS,)
+                    for iters in its:
                         _sweep_cell(sname, flag, noise, frac, thr, iters, trials, seed)
 
 
@@ -115,9 +122,9 @@ def _sweep_cell(sname, flag, noise, frac, thr, iters, trials, seed):
     d_rot, d_t, ts, fails = [], [], [], 0
     for _ in range(trials):
         R, t, X, uv, inl = scene(rng, 128, noise, frac)
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         res = solve_pnp(uv, X, K_LMO, threshold_px=thr, flags=flag, iterations=iters, use_fallback=False)
-        ts.append(1e3 * (time.perf_counter() - t0))
+        ts.append(1e3 * (time.thread_time() - t0))
         Ro, to = pnp._refine_lm(uv[inl], X[inl], K_LMO, R, t)
         if not res.success:
             fails += 1
@@ -127,7 +134,7 @@ def _sweep_cell(sname, flag, noise, frac, thr, iters, trials, seed):
     q = (lambda a: np.percentile(a, [50, 95]) if len(a) else np.array([np.nan, np.nan]))
     r, tt = q(d_rot), q(d_t)
     print(f"{sname:6s} {noise:5.1f} {frac:5.1f} {thr:4.0f} {iters:5d} {fails:5d} {r[0]:9.3f}/{r[1]:<9.3f}"
-          f" {tt[0]:8.2f}/{tt[1]:<8.2f} {np.median(ts):7.2f} {np.percentile(ts, 95):7.2f}")
+          f" {tt[0]:8.2f}/{tt[1]:<8.2f} {np.median(ts):10.2f} {np.percentile(ts, 95):6.2f}")
 
 
 def multi() -> None:
@@ -143,8 +150,9 @@ def multi() -> None:
             desc = []
             for r in out:
                 errs = [(rotation_error_deg(g[:, :3], r.R), float(np.linalg.norm(g[:, 3] - r.t))) for g in gt]
-                j = int(np.argmin([e[0] for e in errs]))
-                desc.append(f"{r.n_inliers} pts: GT{j} {errs[j][0]:.1f}deg/{errs[j][1]:.1f}mm")
+                j = int(np.argmin([e[0] / 10 + e[1] / 20 for e in errs]))
+                tag = f"GT{j}" if errs[j][0] < 30 else f"no GT (t={np.round(r.t).astype(int).tolist()} mm), nearest GT{j}"
+                desc.append(f"{r.n_inliers} pts: {tag} {errs[j][0]:.1f}deg/{errs[j][1]:.1f}mm")
             print(f"iterations={it:4d} max_instances={mi} {ms:6.0f} ms | " + " | ".join(desc))
 
 

@@ -59,23 +59,25 @@ def eval_command(
     console = Console()
     err = Console(stderr=True)
     try:
-        with Progress(TextColumn("evaluating"), BarColumn(), MofNCompleteColumn(),
-                      TextColumn("targets"), TimeRemainingColumn(), console=err,
-                      transient=True) as bar:
-            task = bar.add_task("eval", total=None)
-
-            def progress(done: int, total: int) -> None:
-                bar.update(task, completed=done, total=total)
-
+        if err.is_terminal:
+            with Progress(TextColumn("evaluating"), BarColumn(), MofNCompleteColumn(),
+                          TextColumn("targets"), TimeRemainingColumn(), console=err,
+                          transient=True) as bar:
+                task = bar.add_task("eval", total=None)
+                report = evaluate(results, dataset, targets=targets, objects=objects,
+                                  max_points=max_points,
+                                  progress=lambda done, total: bar.update(
+                                      task, completed=done, total=total))
+        else:
             report = evaluate(results, dataset, targets=targets, objects=objects,
-                              max_points=max_points, progress=progress)
+                              max_points=max_points)
         if json_out is not None:
             try:
                 json_out.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
             except OSError as e:
                 raise SixdError(f"cannot write {json_out}: {e}") from None
     except SixdError as e:
-        err.print(f"[red]error:[/red] {escape(str(e))}")
+        err.print(f"[red]error:[/red] {escape(str(e))}", soft_wrap=True)
         raise typer.Exit(1)
     meta = report["meta"]
     console.print(results_table(report, title=f"{escape(str(results))} on {escape(str(dataset))}"))
@@ -83,6 +85,6 @@ def eval_command(
                   f"{meta['n_estimates_used']} of {meta['n_estimates']} estimates used; "
                   "correct when error < 0.1 x diameter; AUC over 0-100 mm.")
     for note in meta["notes"]:
-        console.print(f"[yellow]note:[/yellow] {escape(note)}")
+        console.print(f"[yellow]note:[/yellow] {escape(note)}", soft_wrap=True)
     if json_out is not None:
         console.print(f"wrote {escape(str(json_out))}")

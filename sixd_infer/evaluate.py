@@ -32,19 +32,18 @@ from .objects import obj_name, resolve_objs
 def match_errors(errors: np.ndarray, n_inst: int, threshold: float = np.inf) -> np.ndarray:
     """Greedy matching of estimates (rows, in decreasing score) to GT instances (columns).
 
-    errors (n_est, n_gt) in mm. Each estimate in turn takes the unmatched GT with the lowest
-    error, if that error is < threshold. Returns the matched errors of the ``n_inst`` target
-    instances (n_inst,), inf where no estimate matched.
+    errors (n_est, n_gt) in mm. Only the first ``n_inst`` estimates take part (bop_toolkit keeps
+    the inst_count best). Each in turn takes the unmatched GT with the lowest error, if that
+    error is < threshold. Returns the matched errors, one per target instance (n_inst,), inf for
+    instances no estimate matched.
     """
-    out = np.full(n_inst, np.inf)
     errors = np.asarray(errors, np.float64)
     if errors.ndim != 2:
         raise ValueError(f"errors must be (n_est, n_gt), got shape {errors.shape}")
+    out = np.full(n_inst, np.inf)
     used = np.zeros(errors.shape[1], bool)
     k = 0
-    for row in errors:
-        if k >= n_inst:
-            break
+    for row in errors[:n_inst]:
         cand = np.where(used | ~(row < threshold), np.inf, row)
         if cand.size == 0 or not np.isfinite(cand.min()):
             continue

@@ -30,7 +30,10 @@ def add(R_e, t_e, R_g, t_g, pts) -> float:
 def build_tree(pts: np.ndarray):
     """A nearest-neighbour index over model points (N, 3), reusable by :func:`adi`."""
     pts = np.asarray(pts, np.float64)
-    return _KDTree(pts) if _KDTree is not None else pts
+    if _KDTree is None:
+        return pts
+    # sliding-midpoint tree: 2-3x faster than the balanced default for far-off (wrong) poses
+    return _KDTree(pts, leafsize=32, balanced_tree=False, compact_nodes=False)
 
 
 def _nn_dist(index, query: np.ndarray) -> np.ndarray:

@@ -23,8 +23,6 @@ __all__ = ["MoC", "fit_moc", "sample_moc", "sample_kernels", "cauchy2d_noise", "
            "moc_logpdf", "moc_mode", "heatmap_argmax", "cell_centres"]
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
-_VAR_E = False
-_VAR_M = False
 
 
 @dataclass
@@ -129,9 +127,10 @@ def _normalise(heatmaps: np.ndarray) -> tuple[np.ndarray, int, int, int, int]:
 def _compress(a: np.ndarray, h: int, w: int, n_cells: int, n_coarse: int, tile: int):
     """Weighted point set per heatmap: every cell of the heaviest tile x tile tiles (about n_cells cells),
     plus, per block of an n_coarse x n_coarse grid, the mass of its other tiles as one point at their
-    centroid (total mass and per-block first moments preserved).
+    centroid, carrying their spread (mass, first and second moments of each block preserved).
 
     a: (M, h*w) weights summing to 1 -> x, y (M, P) float32 coords, wts (M, P) float32 summing to 1,
+    v (M, P) float32 mean squared distance of a point's mass from the point (cells: (du^2 + dv^2)/12),
     peak (M, P) float32: a cell's weight where it is a local maximum of the heatmap, else 0.
     """
     M = a.shape[0]
@@ -144,15 +143,18 @@ def _compress(a: np.ndarray, h: int, w: int, n_cells: int, n_coarse: int, tile: 
     a3 = a.reshape(M, h, w)
     if (H, W) != (h, w):                                                        # zero padding
         a3 = np.pad(a3, ((0, 0), (0, H - h), (0, W - w)))
-    xs = ((np.arange(W) + 0.5) / w * 2.0 - 1.0).astype(np.float32)
-    ys = ((np.arange(H) + 0.5) / h * 2.0 - 1.0).astype(np.float32)
-    a5 = a3.reshape(M, th, t, tw, t)
-    # per-tile mass and first moments: colsum (M, th, tw, t), rowsum (M, th, t, tw)
-    colsum, rowsum = a5.sum(axis=2), a5.sum(axis=4)
-    offx, offy = xs[:t] - xs[0], ys[:t] - ys[0]
-    tm = colsum.sum(axis=-1)                                                    # (M, th, tw)
-    tmx = np.matmul(colsum, offx) + tm * xs[::t][None, None, :]
-    tmy = np.matmul(offy, rowsum) + tm * ys[::t][None, :, None]
+    xs, ys = (np.arange(W) + 0.5) / w * 2.0 - 1.0, (np.arange(H) + 0.5) / h * 2.0 - 1.0
+    v_cell = ((2.0 / w) ** 2 + (2.0 / h) ** 2) / 12.0
+    # per-tile moments about the tile's first cell centre, as two small matmuls over the heatmap:
+    # q[m, ti, r, tj, :] = sum_c a [1, ox_c, ox_c^2];  mom[m, ti, :, tj, :] = sum_r [1, oy_r, oy_r^2] q
+    ox, oy = xs[:t] - xs[0], ys[:t] - ys[0]
+    q = np.matmul(a3.reshape(M, th, t, tw, t), np.stack([np.ones(t), ox, ox ** 2], 1).astype(np.float32))
+    mom = np.matmul(np.stack([np.ones(t), oy, oy ** 2]).astype(np.float32), q.reshape(M, th, t, tw * 3))
+    mom = mom.reshape(M, th, 3, tw, 3).astype(np.float64)
+    tm, sox, soxx, soy, soyy = mom[:, :, 0, :, 0], mom[:, :, 0, :, 1], mom[:, :, 0, :, 2], mom[:, :, 1, :, 0], mom[:, :, 2, :, 0]
+    x0, y0 = xs[::t][None, None, :], ys[::t][None, :, None]
+    tmx, tmy = sox + x0 * tm, soy + y0 * tm                                     # sum a x, sum a y
+    tmr = soxx + 2 * x0 * sox + x0 ** 2 * tm + soyy + 2 * y0 * soy + y0 ** 2 * tm   # sum a |x|^2
 
     T = th * tw
     k = max(1, min(n_cells // (t * t), T))
@@ -166,27 +168,30 @@ def _compress(a: np.ndarray, h: int, w: int, n_cells: int, n_coarse: int, tile: 
     fx = np.broadcast_to(xs[sj[:, :, None, None] * t + np.arange(t)], fa.shape)
     fy = np.broadcast_to(ys[si[:, :, None, None] * t + np.arange(t)[:, None]], fa.shape)
 
-    keep = np.ones((M, T), dtype=np.float32)
+    keep = np.ones((M, T))
     keep[rows, sel] = 0.0
     keep = keep.reshape(M, th, tw)
 
-    def block(v):                                                               # (M, th, tw) -> (M, ch*cw)
-        return v.reshape(M, ch, cb, cw, cb).sum(axis=(2, 4)).reshape(M, ch * cw).astype(np.float64)
-
-    rm, rmx, rmy = block(tm * keep), block(tmx * keep), block(tmy * keep)
-    bx = (np.arange(cw) + 0.5) * (cb * t) / w * 2.0 - 1.0                      # block centres (unused mass)
+    # sums over each block's unselected tiles, as pooling matmuls: (4, M, th, tw) -> (4, M, ch*cw)
+    ph = np.kron(np.eye(ch), np.ones((1, cb)))                                   # (ch, th)
+    pw = np.kron(np.eye(cw), np.ones((1, cb))).T                                 # (tw, cw)
+    rm, rmx, rmy, rmr = (ph @ (np.stack([tm, tmx, tmy, tmr]) * keep) @ pw).reshape(4, M, ch * cw)
+    bx = (np.arange(cw) + 0.5) * (cb * t) / w * 2.0 - 1.0                      # block centres (no mass)
     by = (np.arange(ch) + 0.5) * (cb * t) / h * 2.0 - 1.0
-    ok = rm > 0
+    ok = rm > 1e-12
     safe = np.where(ok, rm, 1.0)
     cx = np.where(ok, rmx / safe, np.tile(bx, ch))
     cy = np.where(ok, rmy / safe, np.repeat(by, cw))
+    cv = np.where(ok, np.maximum(rmr / safe - cx ** 2 - cy ** 2, 0.0), 0.0) + v_cell
 
-    x = np.concatenate([fx.reshape(M, -1), cx.astype(np.float32)], axis=1)
-    y = np.concatenate([fy.reshape(M, -1), cy.astype(np.float32)], axis=1)
-    wts = np.concatenate([fa.reshape(M, -1), rm.astype(np.float32)], axis=1)
+    n_f = k * t * t
+    x = np.concatenate([fx.reshape(M, n_f), cx], axis=1).astype(np.float32)
+    y = np.concatenate([fy.reshape(M, n_f), cy], axis=1).astype(np.float32)
+    v = np.concatenate([np.full((M, n_f), v_cell), cv], axis=1).astype(np.float32)
+    wts = np.concatenate([fa.reshape(M, n_f), np.where(ok, rm, 0.0).astype(np.float32)], axis=1)
     wts /= wts.sum(axis=1, keepdims=True)
-    peak = np.concatenate([(fa * _is_peak(win)).reshape(M, -1), np.zeros_like(cx, dtype=np.float32)], axis=1)
-    return x, y, wts, peak
+    peak = np.concatenate([(fa * _is_peak(win)).reshape(M, n_f), np.zeros((M, ch * cw), np.float32)], axis=1)
+    return x, y, wts, v, peak
 
 
 def _is_peak(win: np.ndarray) -> np.ndarray:
@@ -240,57 +245,43 @@ def _init_kernels(x, y, peak, U: int, cell: float, peak_rel: float):
     return mu, cell * 1.5 ** rank
 
 
-def _em(R4, X4, wts, mu, g2, pi, n_iter, tol, g_lo, g_hi):
-    """Weighted EM iterations for one chunk of heatmaps, updating mu (Mc,U,2), g2 (Mc,U), pi (Mc,U) in place.
+def _em(R4, X4, wts, mu, g2, pi, n_iter: int, g_lo: float, g_hi: float, floor: float) -> None:
+    """n_iter weighted EM iterations for one chunk of heatmaps; mu (Mc,U,2), g2 (Mc,U), pi (Mc,U) in place.
 
-    R4 (Mc or 1, 4, P) rows [x, y, |x|^2, 1] float32; X4 the same as (., P, 4); wts (Mc, P) summing to 1.
+    R4 (Mc or 1, 4, P) float32 rows [x, y, |x|^2 + v, 1]; X4 the same as (., P, 4); wts (Mc, P) summing to 1.
     """
     Mc, U = pi.shape
-    shared = R4.shape[0] == 1
-    floor = np.float32(0.5 * g_lo ** 2)
-    act = np.arange(Mc)
+    L = np.empty((Mc, U, 4), dtype=np.float32)
+    L[..., 2] = 1.0
+    lo2, hi2 = g_lo ** 2, g_hi ** 2
     for _ in range(n_iter):
-        if act.size == 0:
-            break
-        full = act.size == Mc
-        mu_a, g2_a, pi_a = (mu, g2, pi) if full else (mu[act], g2[act], pi[act])
-        R4a = R4 if shared or full else R4[act]
-        X4a = X4 if shared or full else X4[act]
-        wa = wts if full else wts[act]
-        # E-step: s_ui = |x_i - mu_u|^2 + gamma_u^2 as one matmul [-2mu, 1, |mu|^2 + gamma^2] @ [x; |x|^2; 1]
-        L = np.empty(mu_a.shape[:2] + (4,), dtype=np.float32)
-        L[..., :2] = -2.0 * mu_a
-        L[..., 2] = 1.0
-        L[..., 3] = (mu_a ** 2).sum(-1) + g2_a
-        s = np.matmul(L, R4a)                                                   # (Ma, U, P)
-        np.maximum(s, floor, out=s)
+        # E-step: s_ui = |x_i - mu_u|^2 + v_i + gamma_u^2 = [-2 mu_u, 1, |mu_u|^2 + gamma_u^2] . [x_i, |x_i|^2 + v_i, 1]
+        L[..., :2] = -2.0 * mu
+        L[..., 3] = (mu * mu).sum(-1) + g2
+        s = np.matmul(L, R4)                                                    # (Mc, U, P)
+        if floor:
+            np.maximum(s, floor, out=s)
         p = np.sqrt(s)
         p *= s
-        np.divide((pi_a * np.sqrt(g2_a)).astype(np.float32)[..., None], p, out=p)  # ∝ pi_u p_u(x_i)
-        den = p.sum(axis=1)                                                      # (Ma, P) > 0
-        np.divide(wa, den, out=den)                                              # a_i / sum_u
+        np.divide((pi * np.sqrt(g2)).astype(np.float32)[..., None], p, out=p)  # ∝ pi_u p_u(x_i)
+        den = p.sum(axis=1)                                                      # (Mc, P), > 0
+        np.divide(wts, den, out=den)                                             # a_i / sum_u
         sR = np.matmul(p, den[..., None])[..., 0].astype(np.float64)             # sum_i a_i r_iu
-        np.divide((3.0 * g2_a).astype(np.float32)[..., None], s, out=s)          # w_iu
+        np.divide((3.0 * g2).astype(np.float32)[..., None], s, out=s)            # w_iu
         s *= p
-        S = np.matmul(s, X4a * den[..., None]).astype(np.float64)               # sum_i a r w [x, y, |x|^2, 1]
-        # M-step
+        S = np.matmul(s, X4 * den[..., None]).astype(np.float64)                # sum_i a r w [x, y, |x|^2+v, 1]
+        # M-step (float64, (Mc, U))
         sw = S[..., 3]
-        live = (sw > 1e-30) & (sR > 1e-30)
-        mu_n = np.where(live[..., None], S[..., :2] / np.where(live, sw, 1.0)[..., None], mu_a)
-        var = (S[..., 2] - sw * (mu_n ** 2).sum(-1)) / (2.0 * np.where(live, sR, 1.0))
-        g2_n = np.where(live, np.clip(var, g_lo ** 2, g_hi ** 2), g2_a)
-        tot = sR.sum(axis=1, keepdims=True)
-        pi_n = np.where(tot > 0, sR / np.where(tot > 0, tot, 1.0), pi_a)
-        step = np.maximum(np.abs(mu_n - mu_a).max(axis=(1, 2)),
-                          np.maximum(np.abs(np.sqrt(g2_n) - np.sqrt(g2_a)).max(axis=1),
-                                     np.abs(pi_n - pi_a).max(axis=1)))
-        mu[act], g2[act], pi[act] = mu_n, g2_n, pi_n
-        act = act[step > tol]
+        live = sw > 1e-30
+        mu[...] = np.where(live[..., None], S[..., :2] / np.where(live, sw, 1.0)[..., None], mu)
+        var = (S[..., 2] - sw * (mu * mu).sum(-1)) / (2.0 * np.maximum(sR, 1e-300))
+        g2[...] = np.where(live, np.clip(var, lo2, hi2), g2)
+        pi[...] = sR / sR.sum(axis=1, keepdims=True)
 
 
 def fit_moc(heatmaps: np.ndarray, n_kernels: int = 9, n_iter: int = 20, min_gamma: float | None = None,
             max_gamma: float = 2.0, n_cells: int | None = 128, n_coarse: int = 8, tile: int = 4,
-            tol: float = 1e-4, peak_rel: float = 0.1, chunk: int = 64) -> MoC:
+            peak_rel: float = 0.1, chunk: int = 64) -> MoC:
     """Fit a U-kernel Mixture of Cauchy to each heatmap by weighted EM.
 
     heatmaps: (B, N, h, w), any float; clamped >= 0 (NaN/inf -> 0) and normalised to sum 1, giving
@@ -305,11 +296,15 @@ def fit_moc(heatmaps: np.ndarray, n_kernels: int = 9, n_iter: int = 20, min_gamm
     Init (_init_kernels): centres on the heatmap's local maxima down to peak_rel x the highest, the other
     kernels concentric on them with growing scales; pi = 1/U. gamma is clamped to [min_gamma, max_gamma]; min_gamma defaults to a quarter cell.
 
+    Cells are squares, not points: |x_i - mu|^2 is its average over the cell, |x_i - mu|^2 + v_i with
+    v_i = (du^2 + dv^2)/12 (du, dv: cell size), in the density and the M-step alike, so the iteration is
+    an exact EM (minorise-maximise) step for  sum_i a_i log sum_u pi_u gamma_u / (2 pi (|x_i - mu_u|^2 +
+    v_i + gamma_u^2)^(3/2)) and never decreases it; it keeps kernels from collapsing onto single cells.
+
     Work cap: unless n_cells is None, EM runs on every cell of the heaviest tile x tile tiles (about
-    n_cells cells) plus one residual-mass centroid per block of an n_coarse x n_coarse grid (total mass
-    and per-block first moments preserved) - when that is fewer points than h*w. A heatmap stops
-    updating once no parameter moves by more than tol in one iteration (tol=0: always n_iter).
-    chunk heatmaps are processed at a time (cache size; does not change the result).
+    n_cells cells) plus, per block of an n_coarse x n_coarse grid, one point carrying the mass, centroid
+    and spread (v) of the block's other tiles - when that is fewer points than h*w. chunk heatmaps are
+    processed at a time (cache size; does not change the result).
     """
     U = int(n_kernels)
     if U < 1 or n_iter < 0:
@@ -323,15 +318,21 @@ def fit_moc(heatmaps: np.ndarray, n_kernels: int = 9, n_iter: int = 20, min_gamm
     t = max(1, min(tile, h, w))
     n_pts = max(1, int(n_cells or 0) // (t * t)) * t * t + min(n_coarse, -(-h // t)) * min(n_coarse, -(-w // t))
     if n_cells is not None and hw > n_pts:
-        x, y, wts, peak = _compress(a, h, w, int(n_cells), int(n_coarse), t)
+        x, y, wts, v, peak = _compress(a, h, w, int(n_cells), int(n_coarse), t)
     else:
         xs, ys = cell_centres(h, w)
         x = np.broadcast_to(xs[None, :], (h, w)).reshape(1, hw).astype(np.float32)
         y = np.broadcast_to(ys[:, None], (h, w)).reshape(1, hw).astype(np.float32)
         wts = a
+        v = np.float32(((2.0 / w) ** 2 + (2.0 / h) ** 2) / 12.0)
         a3 = a.reshape(M, h, w)
         peak = (a * _is_peak(np.pad(a3, ((0, 0), (1, 1), (1, 1)), mode="edge")).reshape(M, hw))
     mu, gamma0 = _init_kernels(x, y, peak, U, cell, float(peak_rel))            # (M, U, 2), (M, U)
+    ci = np.clip(np.round((mu[..., 1] + 1.0) * (h / 2.0) - 0.5), 0, h - 1).astype(np.intp)
+    cj = np.clip(np.round((mu[..., 0] + 1.0) * (w / 2.0) - 0.5), 0, w - 1).astype(np.intp)
+    ox, oy, _ = _subcell(a.reshape(M, h, w), ci, cj)                            # start on the sub-cell peak
+    mu[..., 0] += ox * (2.0 / w)
+    mu[..., 1] += oy * (2.0 / h)
     if x.shape[0] == M:                                                          # centre coords on the first
         c0 = mu[:, :1, :].copy()                                                 # pick (float32 accuracy)
         x = x - c0[:, :, 0].astype(np.float32)
@@ -339,18 +340,18 @@ def fit_moc(heatmaps: np.ndarray, n_kernels: int = 9, n_iter: int = 20, min_gamm
         mu -= c0
     else:
         c0 = np.zeros((M, 1, 2))
-    v = np.float32((2.0 / w) ** 2 / 12 + (2.0 / h) ** 2 / 12)
-    R4 = np.stack([x, y, x * x + y * y + (v if _VAR_E else 0), np.ones_like(x)], axis=1)               # (M or 1, 4, P)
+    R4 = np.stack([x, y, x * x + y * y + v, np.ones_like(x)], axis=1)           # (M or 1, 4, P)
     X4 = np.ascontiguousarray(R4.transpose(0, 2, 1))                             # (M or 1, P, 4)
-    if _VAR_M and not _VAR_E: X4[..., 2] += v
-    if _VAR_E and not _VAR_M: X4[..., 2] -= v
     g2 = np.clip(gamma0, g_lo, g_hi) ** 2
     pi = np.full((M, U), 1.0 / U)
     shared = x.shape[0] == 1
-    for i in range(0, M, max(1, int(chunk))):
-        sl = slice(i, i + max(1, int(chunk)))
+    vmin = float(np.min(v))
+    floor = 0.0 if vmin + g_lo ** 2 > 1e-4 else 0.5 * (vmin + g_lo ** 2)        # float32 rounding guard
+    step = max(1, int(chunk))
+    for i in range(0, M, step):
+        sl = slice(i, i + step)
         _em(R4 if shared else R4[sl], X4 if shared else X4[sl], wts[sl], mu[sl], g2[sl], pi[sl],
-            int(n_iter), float(tol), g_lo, g_hi)
+            int(n_iter), g_lo, g_hi, floor)
     mu += c0
 
     pi = pi / pi.sum(axis=1, keepdims=True)
@@ -405,24 +406,15 @@ def sample_moc(moc: MoC, m: int, rng: np.random.Generator, clip: float | None = 
 
 
 # ------------------------------------------------------------------------------------------ argmax
-def heatmap_argmax(heatmaps: np.ndarray) -> np.ndarray:
-    """Peak of each heatmap with sub-cell refinement: (B, N, h, w) -> (B, N, 2) float32 normalised coords.
+def _subcell(a3: np.ndarray, i: np.ndarray, j: np.ndarray):
+    """Sub-cell peak offsets at cells (i, j): a3 (M, h, w) >= 0, i, j int (M, ...) -> (ox, oy, value), cells.
 
-    Per axis through the argmax cell, the vertex of the parabola through the logs of the three values
-    (exact for a Gaussian blob; Gaussian sub-pixel peak interpolation), clipped to +-0.5 cell; where a
-    value is <= 0 or the cell is on the border, the weighted centroid of the available three values.
-    Heatmaps are clamped >= 0 (NaN -> 0); an all-zero heatmap gives (0, 0).
+    Per axis, the vertex of the parabola through the logs of the cell and its two neighbours (exact for
+    a Gaussian blob), clipped to +-0.5 cell; where a value is <= 0 or the cell is on the border, the
+    weighted centroid of the (available) three values.
     """
-    hm = np.asarray(heatmaps)
-    if hm.ndim != 4:
-        raise SixdError(f"heatmaps must have shape (B, N, h, w), got {hm.shape}; pass one map per keypoint")
-    B, N, h, w = hm.shape
-    a = np.fmax(hm.reshape(B * N, h * w), 0.0, dtype=np.float32)
-    a[~np.isfinite(a)] = np.finfo(np.float32).max
-    idx = np.argmax(a, axis=1)
-    rows = np.arange(B * N)
-    i, j = np.divmod(idx, w)
-    a3 = a.reshape(B * N, h, w)
+    M, h, w = a3.shape
+    rows = np.arange(M).reshape((M,) + (1,) * (i.ndim - 1))
 
     def refine(f0, fm, fp, has_m, has_p):
         fm, fp = np.where(has_m, fm, 0.0), np.where(has_p, fp, 0.0)
@@ -439,6 +431,26 @@ def heatmap_argmax(heatmaps: np.ndarray) -> np.ndarray:
     f0 = a3[rows, i, j].astype(np.float64)
     ox = refine(f0, a3[rows, i, np.maximum(j - 1, 0)], a3[rows, i, np.minimum(j + 1, w - 1)], j > 0, j < w - 1)
     oy = refine(f0, a3[rows, np.maximum(i - 1, 0), j], a3[rows, np.minimum(i + 1, h - 1), j], i > 0, i < h - 1)
+    return ox, oy, f0
+
+
+def heatmap_argmax(heatmaps: np.ndarray) -> np.ndarray:
+    """Peak of each heatmap with sub-cell refinement: (B, N, h, w) -> (B, N, 2) float32 normalised coords.
+
+    Per axis through the argmax cell, the vertex of the parabola through the logs of the three values
+    (Gaussian sub-pixel peak interpolation, exact for a Gaussian blob; a plain 3x3 centroid is biased
+    by ~0.2 cell for a blob of sigma 1.5 cells), clipped to +-0.5 cell; where a value is <= 0 or the
+    cell is on the border, the weighted centroid of the available three values. Heatmaps are clamped >= 0 (NaN -> 0); an all-zero heatmap gives (0, 0).
+    """
+    hm = np.asarray(heatmaps)
+    if hm.ndim != 4:
+        raise SixdError(f"heatmaps must have shape (B, N, h, w), got {hm.shape}; pass one map per keypoint")
+    B, N, h, w = hm.shape
+    a = np.fmax(hm.reshape(B * N, h * w), 0.0, dtype=np.float32)
+    a[~np.isfinite(a)] = np.finfo(np.float32).max
+    idx = np.argmax(a, axis=1)
+    i, j = np.divmod(idx, w)
+    ox, oy, f0 = _subcell(a.reshape(B * N, h, w), i, j)
     out = np.stack([(j + 0.5 + ox) / w * 2.0 - 1.0, (i + 0.5 + oy) / h * 2.0 - 1.0], axis=-1)
     out[f0 <= 0] = 0.0
     return out.reshape(B, N, 2).astype(np.float32)

@@ -22,16 +22,21 @@ import numpy as np
 
 from .errors import SixdError
 
-# Defaults chosen by measurement (benchmarks/bench_pnp.py --sweep, synthetic LM-O-like poses,
-# N=128, 1-2 px noise, 0-60 % outliers): AP3P minimal samples were as accurate as EPnP/SQPnP
-# after LM refinement and the fastest per call; 4 px threshold; RANSAC stops adaptively at
-# confidence 0.999, so the iteration cap only matters for hopeless inputs.
+# Defaults chosen by measurement (benchmarks/bench_pnp.py --sweep and the closing note of issue 3;
+# synthetic LM-O-like views, N=128, noise sigma 0.5-3 px per axis, 0-70 % outliers, error in excess
+# of least squares on the true inliers): with LM refinement AP3P, P3P, EPnP and SQPnP minimal
+# samples are equally accurate; AP3P/P3P samples (4 points) are the cheapest per RANSAC iteration
+# (EPnP/SQPnP 3-10x slower at 50 % outliers). The threshold should be ~3-4 sigma: 6 px matched the
+# oracle for sigma <= 2 px (4 px lost 0.24 deg on average at sigma = 2, 8 px admits near outliers).
 MINIMAL_SOLVER = cv2.SOLVEPNP_AP3P
-THRESHOLD_PX = 4.0
-FAST_ITERATIONS = 300
-FALLBACK_ITERATIONS = 300
+THRESHOLD_PX = 6.0  # single instance (mean keypoints)
+MULTI_THRESHOLD_PX = 4.0  # solve_multi: Progressive-X's 6D-pose default, right for pnp_tless
+FAST_ITERATIONS = 150  # finds a pose with >= 42 % inliers at 99 %; harder inputs go to the fallback
+SAMPLE_ITERATIONS = 100  # per sample set in the fallback (proposals only: scored and refined after)
+FALLBACK_ITERATIONS = 1000  # RANSAC on the union of all correspondences in the fallback
 MULTI_ITERATIONS = 2000
-CONFIDENCE = 0.999
+CONFIDENCE = 0.99  # the fast path may miss (1 %): failure detection + fallback catch it
+MULTI_CONFIDENCE = 0.999
 _LM_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-14)
 
 
@@ -42,7 +47,7 @@ class PoseResult:
     R (3,3) float64 model->camera; t (3,) mm. When no pose could be computed at all, R = I and
     t = 0; when a pose was computed but failed the checks it is kept (success False) for
     inspection. ``inliers`` (N,) bool over the input keypoints (for the fallback: keypoints with
-    at least one of their correspondences, mean or sample, within the threshold); ``n_inliers``
+    at least one of their M sample points within the threshold); ``n_inliers``
     its count; ``rmse_px`` the RMS reprojection error over the correspondences the pose was
     refined on; ``spread_px`` the spread of the M sample sets (median over keypoints of the RMS
     distance of a keypoint's samples to their mean), None without samples.
@@ -51,7 +56,7 @@ class PoseResult:
     R: np.ndarray
     t: np.ndarray
     success: bool
-    path: str  # "fast" | "fallback" | "failed"
+    path: str  # solve_pnp: "fast" | "fallback" | "failed"; solve_multi: "multi"
     n_inliers: int
     inliers: np.ndarray
     rmse_px: float
@@ -112,17 +117,22 @@ def _tanimoto(p: np.ndarray, q: np.ndarray) -> float:
 
 
 def _degenerate_reason(points_2d: np.ndarray, points_3d: np.ndarray) -> str:
-    """'' when the correspondences can determine a pose; else why not (rank tests, rel. 1e-6)."""
+    """'' when the correspondences can determine a pose; else why not.
+
+    Rank tests on the scatter matrices (eigenvalue ratio 1e-12, i.e. singular values 1e-6).
+    Coplanar 3D points are fine (EPnP/SQPnP/AP3P handle planes) unless their image is a line.
+    """
     if len(points_3d) < 4:
         return f"need at least 4 correspondences, got {len(points_3d)}"
-    if len(np.unique(points_3d, axis=0)) < 4:
+    if len({r.tobytes() for r in points_3d}) < 4:
         return "fewer than 4 distinct 3D points"
-    s3 = np.linalg.svd(points_3d - points_3d.mean(axis=0), compute_uv=False)
-    if s3[0] <= 1e-9 or s3[1] <= 1e-6 * s3[0]:
-        return "3D points are collinear (degenerate)"
-    s2 = np.linalg.svd(points_2d - points_2d.mean(axis=0), compute_uv=False)
-    if s2[0] <= 1e-9 or s2[1] <= 1e-6 * s2[0]:
-        return "2D points are collinear (degenerate: the 3D points' plane passes through the camera centre)"
+    for pts, what in ((points_3d, "3D points are collinear (degenerate)"),
+                      (points_2d, "2D points are collinear (degenerate: the 3D points' plane passes through "
+                                  "the camera centre)")):
+        c = pts - pts.mean(axis=0)
+        ev = np.linalg.eigvalsh(c.T @ c)[::-1]  # descending, = squared singular values
+        if ev[0] <= 1e-18 or ev[1] <= 1e-12 * ev[0]:
+            return what
     return ""
 
 
@@ -323,22 +333,23 @@ def _fast(p2, p3, K, thr, iterations, flags):
 def _fallback(p2, p3, K, samples, thr, iterations, flags, prior=None):
     """Progressive-X-style single-instance fallback.
 
-    Correspondences: the N mean keypoints plus the M*N sample keypoints (all paired with their
-    3D keypoint). Hypotheses: the fast path's pose (``prior``), RANSAC on each sample set alone,
-    and RANSAC on the union. Each is scored on all correspondences with the MSAC cost; the best
-    is refined by LM on its inliers. Returns (R, t, keypoint inlier mask (N,), RMSE over the
+    Correspondences: the M*N sample keypoints, each paired with its 3D keypoint (without
+    samples: the N mean keypoints, i.e. a longer RANSAC). Hypotheses: the fast path's pose
+    (``prior``), RANSAC on each sample set alone, and RANSAC on the union of all M*N. Each is
+    scored on all M*N correspondences with the MSAC cost; the best is refined by LM on its
+    inliers. Returns (R, t, keypoint inlier mask (N,), RMSE over the
     refined-on correspondences, union 2D, union 3D, union inlier mask) or None.
     """
     n = len(p2)
-    sets = [p2] if samples is None else [p2, *samples]
+    sets = [p2] if samples is None else list(samples)
     p2u = np.concatenate(sets, axis=0)
     p3u = np.tile(p3, (len(sets), 1))
     hyps = [] if prior is None else [prior]
-    for s in sets[1:]:
-        h = _ransac(s, p3, K, thr, iterations, flags)
+    for s in sets if samples is not None else []:
+        h = _ransac(s, p3, K, thr, SAMPLE_ITERATIONS, flags)
         if h is not None:
             hyps.append(h)
-    h = _ransac(p2u, p3u, K, thr, 4 * iterations, flags)
+    h = _ransac(p2u, p3u, K, thr, iterations, flags, MULTI_CONFIDENCE)
     if h is not None:
         hyps.append(h)
     if not hyps:
@@ -425,7 +436,7 @@ def _optimise(models, p2, p3, K, thr, rounds=10):
     return lab
 
 
-def solve_multi(points_2d, points_3d, K, max_instances: int = 5, threshold_px: float = THRESHOLD_PX, *,
+def solve_multi(points_2d, points_3d, K, max_instances: int = 5, threshold_px: float = MULTI_THRESHOLD_PX, *,
                 min_inliers: int | None = None, max_similarity: float = 0.5, max_overlap: float = 0.5,
                 min_coverage: float = 0.2, min_separation: float = 0.5, diameter_mm: float | None = None,
                 iterations: int = MULTI_ITERATIONS, max_rejections: int = 3,
@@ -476,7 +487,7 @@ def solve_multi(points_2d, points_3d, K, max_instances: int = 5, threshold_px: f
                 cand &= m.res >= thr
             if cand.sum() < need:
                 break
-            hyp = _ransac(p2[cand], p3[cand], K, thr, iterations, flags)
+            hyp = _ransac(p2[cand], p3[cand], K, thr, iterations, flags, MULTI_CONFIDENCE)
             if hyp is None:
                 break
             R, t, _, _ = _refine_on_inliers(p2[cand], p3[cand], K, *hyp, thr)

@@ -1,0 +1,65 @@
+"""`sixd bop DATASET_ROOT --detections FILE --out RESULTS.csv`: batch over a BOP test split."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from .main import app, console, err_console, run_guarded
+
+
+@app.command()
+def bop(
+    dataset: Path = typer.Argument(..., help="BOP dataset root (camera.json, models/, test/)."),
+    detections: Path = typer.Option(..., "--detections", help="Detections: BOP'22 list or CDPN/GDR dict JSON."),
+    out: Path = typer.Option(..., "--out", help="Results CSV (BOP format)."),
+    targets: Optional[Path] = typer.Option(None, "--targets", help="Default: the root's test_targets_bop19.json."),
+    objects: Optional[str] = typer.Option(None, "--objects", help="Names or ids, comma separated (default: all with a bundle)."),
+    model_dir: Optional[Path] = typer.Option(None, "--model-dir", help="Folder of bundles."),
+    limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N images."),
+    resume: bool = typer.Option(False, "--resume", help="Continue an interrupted run of the same file."),
+    vis: Optional[Path] = typer.Option(None, "--vis", help="Write overlays (estimate green, GT orange) here."),
+    seed: int = typer.Option(0, "--seed"),
+    no_diffusion: bool = typer.Option(False, "--no-diffusion", help="Heatmap argmax only (paper Variant A)."),
+    steps: Optional[int] = typer.Option(None, "--steps"),
+    samples: Optional[int] = typer.Option(None, "--samples"),
+    device: str = typer.Option("cpu", "--device"),
+    threads: int = typer.Option(2, "--threads"),
+):
+    """Estimate every target of a BOP split from detections; rows are flushed image by image."""
+    from sixd_infer.batch import run_bop
+    from sixd_infer.objects import obj_name
+
+    def go():
+        with Progress(TextColumn("images"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
+                      TimeElapsedColumn(), TimeRemainingColumn(), console=console) as pg:
+            task = pg.add_task("bop", total=None, rate="")
+
+            def cb(i, total, s):
+                el = pg.tasks[0].elapsed or 1e-9
+                pg.update(task, completed=i, total=total, rate=f"{i / el:.2f} img/s")
+            s = run_bop(dataset, detections, out, targets_path=targets, objects=objects, model_dir=model_dir,
+                        limit=limit, resume=resume, vis_dir=vis, diffusion=not no_diffusion, steps=steps,
+                        samples=samples, seed=seed, threads=threads, device=device, progress=cb)
+        for m in s.messages:
+            err_console.print(f"[yellow]note:[/] {m}", highlight=False)
+        t = Table(title=f"sixd bop -> {out}")
+        for c in ("images", "resumed", "targets", "estimates", "no detection", "failed poses"):
+            t.add_column(c, justify="right")
+        t.add_row(*map(str, (s.n_images, s.n_images_resumed, s.n_targets, s.n_estimates, s.n_no_detection,
+                             s.n_failed)))
+        console.print(t)
+        tt = Table(title="per-stage time, ms (median / p90)")
+        tt.add_column("object")
+        stages = ["roi", "initializer", "moc", "encoder", "ddim", "keypoints", "pnp", "total"]
+        table = s.timing_table()
+        present = [st for st in stages if any(st in v for v in table.values())]
+        for st in present:
+            tt.add_column(st, justify="right")
+        for o, v in sorted(table.items()):
+            tt.add_row(obj_name(o), *(f"{v[st][0]:.1f} / {v[st][1]:.1f}" if st in v else "-" for st in present))
+        console.print(tt)
+    run_guarded(go)

@@ -1,0 +1,135 @@
+"""Batch over a BOP test split with a detector's boxes, writing a BOP results CSV image by image."""
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from .bop import BopDataset, Estimate, ResultsWriter, check_detections, load_detections, top_detections
+from .bundle import find_bundle, list_bundles
+from .errors import SixdError
+from .objects import obj_name, resolve_obj
+
+
+@dataclass
+class BatchSummary:
+    n_images: int = 0                 # images processed in this run
+    n_images_resumed: int = 0         # images already in the file (skipped)
+    n_targets: int = 0                # targets (object, image) covered by this run's images
+    n_estimates: int = 0              # rows written
+    n_no_detection: int = 0           # targets without any detection of their object
+    n_failed: int = 0                 # detections whose pose failed (no row)
+    messages: list[str] = field(default_factory=list)
+    timings_ms: dict = field(default_factory=lambda: defaultdict(lambda: defaultdict(list)))  # obj -> stage -> [ms]
+    complete: bool = False
+
+    def timing_table(self) -> dict:
+        """{obj_id: {stage: (median, p90)}} in ms."""
+        return {o: {s: (float(np.median(v)), float(np.percentile(v, 90))) for s, v in st.items()}
+                for o, st in self.timings_ms.items()}
+
+
+def select_objects(objects: str | None, model_dir) -> list[int]:
+    """Object ids from a comma list of names/ids, or every object that has a bundle."""
+    if objects:
+        return [resolve_obj(o) for o in objects.split(",") if o.strip()]
+    ids = [b.obj_id for b in list_bundles(model_dir)]
+    if not ids:
+        raise SixdError("no model bundles found: pass --objects and --model-dir")
+    return ids
+
+
+def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, objects: str | None = None,
+            model_dir=None, limit: int | None = None, resume: bool = False, vis_dir=None, diffusion: bool = True,
+            steps: int | None = None, samples: int | None = None, seed: int = 0, threads: int = 2,
+            device: str = "cpu", progress: Callable[[int, int, BatchSummary], None] | None = None) -> BatchSummary:
+    """Run every target of a BOP split; returns a summary. Rows are flushed image by image."""
+    from .estimator import PoseEstimator
+    from .overlay import draw_pose
+
+    ds = BopDataset(dataset_root)
+    ids = select_objects(objects, model_dir)
+    estimators = {o: PoseEstimator.from_bundle(find_bundle(str(o), model_dir), threads=threads, device=device)
+                  for o in ids}
+    all_targets = ds.targets(targets_path)
+    targets = [t for t in all_targets if t.obj_id in estimators]
+    summary = BatchSummary()
+    missing_imgs = {(t.scene_id, t.im_id) for t in targets if not ds.has_image(t.scene_id, t.im_id)}
+    if missing_imgs:
+        summary.messages.append(f"{len(missing_imgs)} target images are not on disk under {ds.root}; skipped")
+    targets = [t for t in targets if (t.scene_id, t.im_id) not in missing_imgs]
+    if not targets:
+        raise SixdError(f"no targets of objects {ids} with images under {dataset_root}")
+    dets = load_detections(detections_path)
+    chk = check_detections(dets, targets, known_obj_ids=ds.models_info.keys(), source=str(detections_path))
+    summary.messages += chk.messages()
+    by_image: dict[tuple[int, int], list] = defaultdict(list)
+    for t in targets:
+        by_image[(t.scene_id, t.im_id)].append(t)
+    images = sorted(by_image)
+    if limit is not None:
+        images = images[:max(0, int(limit))]
+    if vis_dir:
+        Path(vis_dir).mkdir(parents=True, exist_ok=True)
+    writer = ResultsWriter(out_csv, resume=resume)
+    if writer.repaired:
+        summary.messages.append(f"resume: {writer.repaired}")
+    try:
+        todo = [k for k in images if k not in writer.done]
+        summary.n_images_resumed = len(images) - len(todo)
+        for n_done, (scene, im) in enumerate(todo):
+            t_img = time.perf_counter()
+            bgr = cv2.imread(str(ds.image_path(scene, im)), cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise SixdError(f"cannot read image {ds.image_path(scene, im)}")
+            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            K = ds.K(scene, im)
+            rows, vis, det_time = [], (bgr.copy() if vis_dir else None), 0.0
+            for tg in by_image[(scene, im)]:
+                summary.n_targets += 1
+                top = top_detections(dets, scene, im, tg.obj_id, tg.inst_count)
+                if not top:
+                    summary.n_no_detection += 1
+                    continue
+                est = estimators[tg.obj_id]
+                for d in top:
+                    det_time = max(det_time, d.time or 0.0)
+                    try:
+                        pose = est.predict(rgb, K, d.bbox, diffusion=diffusion, steps=steps, samples=samples,
+                                           seed=seed)
+                    except SixdError:
+                        summary.n_failed += 1
+                        continue
+                    for s, v in pose.timings_ms.items():
+                        summary.timings_ms[tg.obj_id][s].append(v)
+                    if not pose.success:
+                        summary.n_failed += 1
+                        continue
+                    rows.append(Estimate(scene, im, tg.obj_id, float(d.score * max(pose.score, 1e-6)), pose.R,
+                                         pose.t))
+                    if vis is not None:
+                        bb3 = est.bundle.manifest["bbox_3d"]
+                        for g in ds.gt(scene, im, tg.obj_id) if ds.has_gt(scene, im) else []:
+                            vis = draw_pose(vis, g.R, g.t, K, bb3, 0.5 * est.diameter, color=(255, 128, 0))
+                        vis = draw_pose(vis, pose.R, pose.t, K, bb3, 0.5 * est.diameter, color=(0, 255, 0),
+                                        label=obj_name(tg.obj_id))
+            elapsed = time.perf_counter() - t_img + det_time
+            writer.write_image(scene, im, rows, time=elapsed)
+            summary.n_estimates += len(rows)
+            summary.n_images += 1
+            if vis is not None:
+                cv2.imwrite(str(Path(vis_dir) / f"{scene:06d}_{im:06d}.png"), vis)
+            if progress:
+                progress(n_done + 1, len(todo), summary)
+        summary.complete = True
+    finally:
+        if summary.complete and limit is None:
+            writer.finish()
+        else:
+            writer.close()
+    return summary
