@@ -151,7 +151,7 @@ def multi() -> None:
             for r in out:
                 errs = [(rotation_error_deg(g[:, :3], r.R), float(np.linalg.norm(g[:, 3] - r.t))) for g in gt]
                 j = int(np.argmin([e[0] / 10 + e[1] / 20 for e in errs]))
-                tag = f"GT{j}" if errs[j][0] < 30 else f"no GT (t={np.round(r.t).astype(int).tolist()} mm), nearest GT{j}"
+                tag = f"GT{j}" if errs[j][0] < 30 else f"no GT (t={np.round(r.t).astype(int).tolist()}), nearest GT{j}"
                 desc.append(f"{r.n_inliers} pts: {tag} {errs[j][0]:.1f}deg/{errs[j][1]:.1f}mm")
             print(f"iterations={it:4d} max_instances={mi} {ms:6.0f} ms | " + " | ".join(desc))
 

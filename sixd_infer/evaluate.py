@@ -83,6 +83,13 @@ def evaluate(results: str | Path | Sequence[Estimate], dataset_root: str | Path,
     else:
         target_list, targets_src = list(targets), "<targets>"
     wanted = resolve_objs(objects, known_ids=info)
+    seen: set = set()
+    for t in target_list:
+        key = (t.scene_id, t.im_id, t.obj_id)
+        if key in seen:
+            raise SixdError(f"{targets_src}: target scene {key[0]} image {key[1]} object "
+                            f"{key[2]} is listed twice")
+        seen.add(key)
 
     notes: list[str] = []
     unknown_t = sorted({t.obj_id for t in target_list if t.obj_id not in info})
@@ -122,10 +129,18 @@ def evaluate(results: str | Path | Sequence[Estimate], dataset_root: str | Path,
     target_keys = {(t.scene_id, t.im_id, t.obj_id) for t in kept}
     n_used = sum(min(len(by_key.get((t.scene_id, t.im_id, t.obj_id), [])), t.inst_count)
                  for t in kept)
-    n_off = sum(len(v) for k, v in by_key.items() if k not in target_keys)
-    if n_off:
-        n_im = len({k[:2] for k in by_key if k not in target_keys})
-        notes.append(f"ignored {n_off} estimates that match no evaluated target ({n_im} images)")
+    kept_images = {(t.scene_id, t.im_id) for t in kept}
+    off_image = [k for k in by_key if k not in target_keys and k[:2] not in kept_images]
+    off_obj = [k for k in by_key if k not in target_keys and k[:2] in kept_images]
+    if off_image:
+        notes.append(f"ignored {sum(len(by_key[k]) for k in off_image)} estimates in "
+                     f"{len({k[:2] for k in off_image})} images without an evaluated target")
+    if off_obj:
+        notes.append(f"ignored {sum(len(by_key[k]) for k in off_obj)} estimates of objects "
+                     "that are not a target in their image")
+    n_extra = sum(len(by_key[k]) for k in target_keys if k in by_key) - n_used
+    if n_extra:
+        notes.append(f"ignored {n_extra} lower-scoring estimates beyond a target's inst_count")
     if ests and n_used == 0:
         notes.append("no estimate matches any evaluated target: wrong dataset or results file?")
 
@@ -142,17 +157,17 @@ def evaluate(results: str | Path | Sequence[Estimate], dataset_root: str | Path,
         if len(gts) < t.inst_count:
             n_short_gt += 1
         top = by_key.get((t.scene_id, t.im_id, t.obj_id), [])[: t.inst_count]
-        e_add = np.full((len(top), len(gts)), np.inf)
+        e_used = np.full((len(top), len(gts)), np.inf)
         e_adds = np.full((len(top), len(gts)), np.inf)
         for i, e in enumerate(top):
             for j, g in enumerate(gts):
                 e_adds[i, j] = metrics.adi(e.R, e.t, g.R, g.t, pts, trees[t.obj_id])
-                e_add[i, j] = e_adds[i, j] if oi.symmetric else metrics.add(e.R, e.t, g.R, g.t, pts)
+                e_used[i, j] = e_adds[i, j] if oi.symmetric else metrics.add(e.R, e.t, g.R, g.t, pts)
         acc = per_obj.setdefault(t.obj_id, {"used": [], "adds": [], "correct": [], "missing": []})
-        acc["used"].extend(match_errors(e_add, t.inst_count))
+        acc["used"].extend(match_errors(e_used, t.inst_count))
         acc["adds"].extend(match_errors(e_adds, t.inst_count))
         acc["correct"].append(int(np.isfinite(
-            match_errors(e_add, t.inst_count, 0.1 * oi.diameter)).sum()))
+            match_errors(e_used, t.inst_count, 0.1 * oi.diameter)).sum()))
         acc["missing"].append(t.inst_count - len(top))
         if progress is not None:
             progress(n_done, len(kept))

@@ -245,36 +245,42 @@ def _init_kernels(x, y, peak, U: int, cell: float, peak_rel: float):
     return mu, cell * 1.5 ** rank
 
 
-def _em(R4, X4, wts, mu, g2, pi, n_iter: int, g_lo: float, g_hi: float, floor: float) -> None:
+def _em(R4, wts, mu, g2, pi, n_iter: int, g_lo: float, g_hi: float, floor: float, buf) -> None:
     """n_iter weighted EM iterations for one chunk of heatmaps; mu (Mc,U,2), g2 (Mc,U), pi (Mc,U) in place.
 
-    R4 (Mc or 1, 4, P) float32 rows [x, y, |x|^2 + v, 1]; X4 the same as (., P, 4); wts (Mc, P) summing to 1.
+    R4 (Mc or 1, 4, P) float32 rows [x, y, |x|^2 + v, 1]; wts (Mc, P) summing to 1; buf: work arrays
+    (T, Q (>= Mc, U, P), den (>= Mc, 1, P), R4d (>= Mc, 4, P)) float32, reused (no large allocations).
     """
     Mc, U = pi.shape
+    T, Q, den, R4d = (b[:Mc] for b in buf)
     L = np.empty((Mc, U, 4), dtype=np.float32)
     L[..., 2] = 1.0
     lo2, hi2 = g_lo ** 2, g_hi ** 2
+    wts = wts[:, None, :]
     for _ in range(n_iter):
-        # E-step: s_ui = |x_i - mu_u|^2 + v_i + gamma_u^2 = [-2 mu_u, 1, |mu_u|^2 + gamma_u^2] . [x_i, |x_i|^2 + v_i, 1]
+        # E-step. s_ui = |x_i - mu_u|^2 + v_i + gamma_u^2 = [-2 mu_u, 1, |mu_u|^2 + gamma_u^2] . [x_i, |x_i|^2 + v_i, 1]
         L[..., :2] = -2.0 * mu
         L[..., 3] = (mu * mu).sum(-1) + g2
-        s = np.matmul(L, R4)                                                    # (Mc, U, P)
+        np.matmul(L, R4, out=T)                                                 # s          (Mc, U, P)
         if floor:
-            np.maximum(s, floor, out=s)
-        p = np.sqrt(s)
-        p *= s
-        np.divide((pi * np.sqrt(g2)).astype(np.float32)[..., None], p, out=p)  # ∝ pi_u p_u(x_i)
-        den = p.sum(axis=1)                                                      # (Mc, P), > 0
-        np.divide(wts, den, out=den)                                             # a_i / sum_u
-        sR = np.matmul(p, den[..., None])[..., 0].astype(np.float64)             # sum_i a_i r_iu
-        np.divide((3.0 * g2).astype(np.float32)[..., None], s, out=s)            # w_iu
-        s *= p
-        S = np.matmul(s, X4 * den[..., None]).astype(np.float64)                # sum_i a r w [x, y, |x|^2+v, 1]
+            np.maximum(T, floor, out=T)
+        np.reciprocal(T, out=T)                                                 # 1/s
+        np.sqrt(T, out=Q)
+        Q *= T                                                                  # s^-3/2
+        c = (pi * np.sqrt(g2)).astype(np.float32)                               # pi_u p_u(x_i) = c_u Q_ui / 2pi
+        np.matmul(c[:, None, :], Q, out=den)                                    # sum_u       (Mc, 1, P)
+        np.divide(wts, den, out=den)                                            # a_i / sum_u pi_u p_u(x_i)
+        sR = np.matmul(Q, den.transpose(0, 2, 1))[..., 0] * c                   # sum_i a_i r_iu
+        T *= Q                                                                  # w_iu r_iu / (3 gamma_u^2 c_u) ...
+        np.multiply(R4, den, out=R4d)
+        S = np.matmul(R4d, T.transpose(0, 2, 1)).astype(np.float64)            # (Mc, 4, U)
+        S *= (3.0 * g2 * c)[:, None, :]                                         # sum_i a r w [x, y, |x|^2+v, 1]
         # M-step (float64, (Mc, U))
-        sw = S[..., 3]
+        sR = sR.astype(np.float64)
+        sw = S[:, 3]
         live = sw > 1e-30
-        mu[...] = np.where(live[..., None], S[..., :2] / np.where(live, sw, 1.0)[..., None], mu)
-        var = (S[..., 2] - sw * (mu * mu).sum(-1)) / (2.0 * np.maximum(sR, 1e-300))
+        mu[...] = np.where(live[..., None], (S[:, :2] / np.where(live, sw, 1.0)[:, None]).transpose(0, 2, 1), mu)
+        var = (S[:, 2] - sw * (mu * mu).sum(-1)) / (2.0 * np.maximum(sR, 1e-300))
         g2[...] = np.where(live, np.clip(var, lo2, hi2), g2)
         pi[...] = sR / sR.sum(axis=1, keepdims=True)
 
@@ -341,17 +347,18 @@ def fit_moc(heatmaps: np.ndarray, n_kernels: int = 9, n_iter: int = 20, min_gamm
     else:
         c0 = np.zeros((M, 1, 2))
     R4 = np.stack([x, y, x * x + y * y + v, np.ones_like(x)], axis=1)           # (M or 1, 4, P)
-    X4 = np.ascontiguousarray(R4.transpose(0, 2, 1))                             # (M or 1, P, 4)
     g2 = np.clip(gamma0, g_lo, g_hi) ** 2
     pi = np.full((M, U), 1.0 / U)
     shared = x.shape[0] == 1
     vmin = float(np.min(v))
     floor = 0.0 if vmin + g_lo ** 2 > 1e-4 else 0.5 * (vmin + g_lo ** 2)        # float32 rounding guard
-    step = max(1, int(chunk))
+    step = max(1, min(int(chunk), M))
+    P = R4.shape[2]
+    buf = (np.empty((step, U, P), np.float32), np.empty((step, U, P), np.float32),
+           np.empty((step, 1, P), np.float32), np.empty((step, 4, P), np.float32))
     for i in range(0, M, step):
         sl = slice(i, i + step)
-        _em(R4 if shared else R4[sl], X4 if shared else X4[sl], wts[sl], mu[sl], g2[sl], pi[sl],
-            int(n_iter), g_lo, g_hi, floor)
+        _em(R4 if shared else R4[sl], wts[sl], mu[sl], g2[sl], pi[sl], int(n_iter), g_lo, g_hi, floor, buf)
     mu += c0
 
     pi = pi / pi.sum(axis=1, keepdims=True)

@@ -154,7 +154,8 @@ def _check_inputs(points_2d, points_3d, K, samples_2d):
     if Km.shape != (3, 3) or not np.isfinite(Km).all():
         return p2, p3, Km, smp, "K must be a finite 3x3 matrix"
     if Km[0, 0] <= 0 or Km[1, 1] <= 0 or Km[2, 2] == 0 or np.any(Km[2, :2] != 0):
-        return p2, p3, Km, smp, f"K is not a valid intrinsics matrix (fx={Km[0, 0]}, fy={Km[1, 1]}, K[2]={Km[2].tolist()})"
+        return (p2, p3, Km, smp,
+                f"K is not a valid intrinsics matrix (fx={Km[0, 0]}, fy={Km[1, 1]}, K[2]={Km[2].tolist()})")
     if Km[2, 2] != 1.0:
         Km = Km / Km[2, 2]
     if not (np.isfinite(p2).all() and np.isfinite(p3).all()):
@@ -381,7 +382,8 @@ def _hull_contains(hull_pts: np.ndarray, q: np.ndarray) -> np.ndarray:
     if len(h) < 3:
         return np.zeros(len(q), bool)
     a, b = h, np.roll(h, -1, axis=0)
-    cross = (b[:, 0] - a[:, 0])[None] * (q[:, 1:2] - a[:, 1][None]) - (b[:, 1] - a[:, 1])[None] * (q[:, 0:1] - a[:, 0][None])
+    e = b - a  # hull edges; q is inside when it lies on the same side of every edge
+    cross = e[None, :, 0] * (q[:, 1:2] - a[None, :, 1]) - e[None, :, 1] * (q[:, 0:1] - a[None, :, 0])
     return np.all(cross >= 0, axis=1) | np.all(cross <= 0, axis=1)
 
 

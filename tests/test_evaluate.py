@@ -116,7 +116,8 @@ def test_synthetic_by_hand(root, tmp_path):
     notes = " | ".join(meta["notes"])
     assert "skipped 1 targets in 1 images not present" in notes
     assert "skipped 1 targets in 1 images without ground truth" in notes
-    assert "ignored 2 estimates that match no evaluated target" in notes
+    assert "ignored 2 estimates in 2 images without an evaluated target" in notes
+    assert "ignored 2 lower-scoring estimates beyond a target's inst_count" in notes
     assert meta["n_estimates"] == len(SYNTH) and meta["n_estimates_used"] == 4
 
 
@@ -138,12 +139,15 @@ def test_targets_objects_and_bad_input(root):
         evaluate(SYNTH, root, objects="goose")
     with pytest.raises(SixdError, match="no target of .* can be evaluated: 1 without image"):
         evaluate(SYNTH, root, targets=[Target(1, 3, 1, 1)])
+    with pytest.raises(SixdError, match="object 1 is listed twice"):
+        evaluate(SYNTH, root, targets=[Target(1, 0, 1, 1), Target(1, 0, 1, 1)])
     with pytest.raises(SixdError, match=r"objects \[7\] are not in .*models_info.json"):
         evaluate(SYNTH, root, targets=[Target(1, 0, 7, 1)])
     rep = evaluate([est(0, 9, 0.9, [0, 0, 500])], root)
     notes = " | ".join(rep["meta"]["notes"])
     assert "objects not in models_info.json: [9]" in notes
     assert "no estimate matches any evaluated target" in notes
+    assert "estimates of objects that are not a target in their image" in notes
     assert rep["mean"]["add_s_01d"] == 0
 
 
