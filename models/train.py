@@ -40,6 +40,12 @@ def _lr(base: float, it: int, total: int, warmup: int = 100) -> float:
     return base * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * min(p, 1.0))))
 
 
+def heatmap_loss(pred, target, peak_weight: float = 20.0):
+    """Weighted L2 to Gaussian heatmaps (paper eq. 1): w = 1 + peak_weight * target, so the sparse
+    peaks are not drowned by the background (which otherwise stalls early training at hm = 0)."""
+    return ((1.0 + peak_weight * target) * (pred - target) ** 2).mean() * 100.0
+
+
 def save_checkpoint(path: Path, **state) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)
@@ -85,8 +91,7 @@ def stage1(run_dir: Path, data_roots, obj_id: int, keypoints_3d: np.ndarray, cfg
             g["lr"] = _lr(tcfg.lr, it, total)
         b = sampler.sample(tcfg.batch_size, rng)
         hm, _ = init(torch.from_numpy(b["roi"]))
-        # Heatmap L2 (paper eq. 1), scaled so the sparse peaks dominate the gradient.
-        loss = F.mse_loss(hm, torch.from_numpy(b["heatmaps"])) * 100.0
+        loss = heatmap_loss(hm, torch.from_numpy(b["heatmaps"]))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

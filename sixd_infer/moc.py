@@ -1,4 +1,4 @@
-"""Mixture of Cauchy (MoC) model of keypoint heatmaps (6D-Diff, Xu et al., CVPR 2024, Sec. 3.2).
+"""Mixture of Cauchy (MoC) model of keypoint heatmaps (6D-Diff, Xu et al., CVPR 2024).
 
 numpy only: used by the torch training (stage 2 forward process) and by the torch-free runtime.
 Everything is vectorised over the batch B and the keypoints N; there is no Python loop over heatmaps.
@@ -74,10 +74,10 @@ def moc_mode(moc: MoC, refine: int = 10, start: str = "density") -> np.ndarray:
 
     start="weight": the mean of the highest-weight kernel; start="density": the kernel mean at which the
     mixture density is highest. Then `refine` fixed-point ascent steps towards the mixture's mode,
-        x <- sum_u pi_u p_u(x) mu_u / (gamma_u^2 + |x - mu_u|^2) / sum_u pi_u p_u(x) / (gamma_u^2 + |x - mu_u|^2),
-    i.e. grad p(x) = 0 rearranged; mean shift with the convex profile (gamma^2 + r^2)^(-3/2), so each
-    step cannot decrease p (Comaniciu & Meer, PAMI 2002). refine=0, start="weight" is the plain
-    highest-weight kernel mean. (With U > 1 kernels fitted to one peak, EM spreads them around it,
+        x <- sum_u c_u(x) mu_u / sum_u c_u(x),   c_u(x) = pi_u p_u(x) / (gamma_u^2 + |x - mu_u|^2),
+    i.e. grad p(x) = 0 rearranged: mean shift (Comaniciu & Meer, PAMI 2002); each kernel is convex in
+    |x - mu_u|^2, so every step is a minorise-maximise step and p(x) never decreases.
+    refine=0, start="weight" is the plain highest-weight kernel mean. (With U > 1 kernels fitted to one peak, EM spreads them around it,
     so the heaviest kernel alone can sit about half a cell off; the mixture mode does not.)
     """
     pi, mu, gamma = (np.asarray(v, dtype=np.float64) for v in (moc.pi, moc.mu, moc.gamma))
@@ -143,18 +143,18 @@ def _compress(a: np.ndarray, h: int, w: int, n_cells: int, n_coarse: int, tile: 
     a3 = a.reshape(M, h, w)
     if (H, W) != (h, w):                                                        # zero padding
         a3 = np.pad(a3, ((0, 0), (0, H - h), (0, W - w)))
-    xs, ys = (np.arange(W) + 0.5) / w * 2.0 - 1.0, (np.arange(H) + 0.5) / h * 2.0 - 1.0
+    xs, ys = (np.arange(W) + 0.5) / w * 2.0 - 1.0, (np.arange(H) + 0.5) / h * 2.0 - 1.0     # padded grid
     v_cell = ((2.0 / w) ** 2 + (2.0 / h) ** 2) / 12.0
-    # per-tile moments about the tile's first cell centre, as two small matmuls over the heatmap:
-    # q[m, ti, r, tj, :] = sum_c a [1, ox_c, ox_c^2];  mom[m, ti, :, tj, :] = sum_r [1, oy_r, oy_r^2] q
-    ox, oy = xs[:t] - xs[0], ys[:t] - ys[0]
-    q = np.matmul(a3.reshape(M, th, t, tw, t), np.stack([np.ones(t), ox, ox ** 2], 1).astype(np.float32))
-    mom = np.matmul(np.stack([np.ones(t), oy, oy ** 2]).astype(np.float32), q.reshape(M, th, t, tw * 3))
-    mom = mom.reshape(M, th, 3, tw, 3).astype(np.float64)
-    tm, sox, soxx, soy, soyy = mom[:, :, 0, :, 0], mom[:, :, 0, :, 1], mom[:, :, 0, :, 2], mom[:, :, 1, :, 0], mom[:, :, 2, :, 0]
-    x0, y0 = xs[::t][None, None, :], ys[::t][None, :, None]
-    tmx, tmy = sox + x0 * tm, soy + y0 * tm                                     # sum a x, sum a y
-    tmr = soxx + 2 * x0 * sox + x0 ** 2 * tm + soyy + 2 * y0 * soy + y0 ** 2 * tm   # sum a |x|^2
+    # per-tile moments [sum a, sum a x, sum a y, sum a |x|^2] as two matmuls over the heatmap:
+    # q[m, ti, r, tj, :] = sum_{c in tile tj} a [1, x_c, x_c^2]
+    # mom[m, ti, :, tj, :] = sum_{r in tile ti} [1, y_r, y_r^2] q
+    wx = np.zeros((W, tw, 3))
+    wx[np.arange(W), np.arange(W) // t] = np.stack([np.ones(W), xs, xs ** 2], 1)
+    wy = np.stack([np.ones(H), ys, ys ** 2], 0).reshape(3, th, t).transpose(1, 0, 2)   # (th, 3, t)
+    q = (a3.reshape(M * H, W) @ wx.reshape(W, tw * 3).astype(np.float32)).reshape(M, th, t, tw * 3)
+    mom = np.matmul(wy.astype(np.float32), q).reshape(M, th, 3, tw, 3)
+    tm = mom[:, :, 0, :, 0]                                                     # tile masses (M, th, tw)
+    tmom = np.stack([tm, mom[:, :, 0, :, 1], mom[:, :, 1, :, 0], mom[:, :, 0, :, 2] + mom[:, :, 2, :, 0]])
 
     T = th * tw
     k = max(1, min(n_cells // (t * t), T))
@@ -168,14 +168,14 @@ def _compress(a: np.ndarray, h: int, w: int, n_cells: int, n_coarse: int, tile: 
     fx = np.broadcast_to(xs[sj[:, :, None, None] * t + np.arange(t)], fa.shape)
     fy = np.broadcast_to(ys[si[:, :, None, None] * t + np.arange(t)[:, None]], fa.shape)
 
-    keep = np.ones((M, T))
+    keep = np.ones((M, T), dtype=np.float32)
     keep[rows, sel] = 0.0
-    keep = keep.reshape(M, th, tw)
+    tmom *= keep.reshape(M, th, tw)
 
     # sums over each block's unselected tiles, as pooling matmuls: (4, M, th, tw) -> (4, M, ch*cw)
-    ph = np.kron(np.eye(ch), np.ones((1, cb)))                                   # (ch, th)
-    pw = np.kron(np.eye(cw), np.ones((1, cb))).T                                 # (tw, cw)
-    rm, rmx, rmy, rmr = (ph @ (np.stack([tm, tmx, tmy, tmr]) * keep) @ pw).reshape(4, M, ch * cw)
+    ph = np.kron(np.eye(ch), np.ones((1, cb))).astype(np.float32)               # (ch, th)
+    pw = np.kron(np.eye(cw), np.ones((1, cb))).T.astype(np.float32)             # (tw, cw)
+    rm, rmx, rmy, rmr = (ph @ tmom @ pw).reshape(4, M, ch * cw).astype(np.float64)
     bx = (np.arange(cw) + 0.5) * (cb * t) / w * 2.0 - 1.0                      # block centres (no mass)
     by = (np.arange(ch) + 0.5) * (cb * t) / h * 2.0 - 1.0
     ok = rm > 1e-12
@@ -221,14 +221,13 @@ def _init_kernels(x, y, peak, U: int, cell: float, peak_rel: float):
     rows = np.arange(M)
     xr = np.zeros(M, dtype=np.intp) if x.shape[0] == 1 else rows
     top = score.max(axis=1)
-    i0 = np.argmax(score, axis=1)
     picks = np.empty((M, U, 2))
     nv = np.zeros(M, dtype=np.intp)                                             # valid picks so far
     k = np.float32(-0.5 / (2.0 * cell) ** 2)
     for u in range(U):
         i = np.argmax(score, axis=1)
-        ok = (score[rows, i] >= peak_rel * top) & (score[rows, i] > 0) & (nv == u) | (u == 0)
-        i = np.where(u == 0, i0, i)
+        best = score[rows, i]
+        ok = ((best >= peak_rel * top) & (best > 0) & (nv == u)) | (u == 0)     # the first pick always counts
         cx, cy = x[xr, i].astype(np.float64), y[xr, i].astype(np.float64)
         picks[:, u, 0], picks[:, u, 1] = cx, cy
         nv += ok
@@ -258,7 +257,8 @@ def _em(R4, wts, mu, g2, pi, n_iter: int, g_lo: float, g_hi: float, floor: float
     lo2, hi2 = g_lo ** 2, g_hi ** 2
     wts = wts[:, None, :]
     for _ in range(n_iter):
-        # E-step. s_ui = |x_i - mu_u|^2 + v_i + gamma_u^2 = [-2 mu_u, 1, |mu_u|^2 + gamma_u^2] . [x_i, |x_i|^2 + v_i, 1]
+        # E-step. s_ui = |x_i - mu_u|^2 + v_i + gamma_u^2
+        #              = [-2 mu_u, 1, |mu_u|^2 + gamma_u^2] . [x_i, |x_i|^2 + v_i, 1]
         L[..., :2] = -2.0 * mu
         L[..., 3] = (mu * mu).sum(-1) + g2
         np.matmul(L, R4, out=T)                                                 # s          (Mc, U, P)
@@ -267,11 +267,11 @@ def _em(R4, wts, mu, g2, pi, n_iter: int, g_lo: float, g_hi: float, floor: float
         np.reciprocal(T, out=T)                                                 # 1/s
         np.sqrt(T, out=Q)
         Q *= T                                                                  # s^-3/2
-        c = (pi * np.sqrt(g2)).astype(np.float32)                               # pi_u p_u(x_i) = c_u Q_ui / 2pi
+        c = (pi * np.sqrt(g2)).astype(np.float32)                               # pi_u p_u(x_i) = c_u Q_ui / (2 pi)
         np.matmul(c[:, None, :], Q, out=den)                                    # sum_u       (Mc, 1, P)
         np.divide(wts, den, out=den)                                            # a_i / sum_u pi_u p_u(x_i)
         sR = np.matmul(Q, den.transpose(0, 2, 1))[..., 0] * c                   # sum_i a_i r_iu
-        T *= Q                                                                  # w_iu r_iu / (3 gamma_u^2 c_u) ...
+        T *= Q                                                                  # s^-5/2 ∝ r_iu w_iu / a_i
         np.multiply(R4, den, out=R4d)
         S = np.matmul(R4d, T.transpose(0, 2, 1)).astype(np.float64)            # (Mc, 4, U)
         S *= (3.0 * g2 * c)[:, None, :]                                         # sum_i a r w [x, y, |x|^2+v, 1]
@@ -297,10 +297,12 @@ def fit_moc(heatmaps: np.ndarray, n_kernels: int = 9, n_iter: int = 20, min_gamm
 
     EM for t mixtures via the latent scale (Peel & McLachlan, "Robust mixture modelling using the t
     distribution", Stat. Comput. 10:339-348, 2000), here nu = 1, d = 2, scale gamma_u^2 I:
-      E: r_iu ∝ pi_u p_u(x_i),  w_iu = (nu + d)/(nu + |x_i - mu_u|^2/gamma_u^2) = 3 gamma_u^2/(gamma_u^2 + |x_i - mu_u|^2)
+      E: r_iu ∝ pi_u p_u(x_i),
+         w_iu = (nu + d) / (nu + |x_i - mu_u|^2 / gamma_u^2) = 3 gamma_u^2 / (gamma_u^2 + |x_i - mu_u|^2)
       M: mu_u = Σ a r w x / Σ a r w,  gamma_u^2 = Σ a r w |x - mu_u|^2 / (2 Σ a r),  pi_u = Σ a r.
-    Init (_init_kernels): centres on the heatmap's local maxima down to peak_rel x the highest, the other
-    kernels concentric on them with growing scales; pi = 1/U. gamma is clamped to [min_gamma, max_gamma]; min_gamma defaults to a quarter cell.
+    Init (_init_kernels): centres on the heatmap's local maxima down to peak_rel x the highest (refined to
+    the sub-cell peak), the other kernels concentric on them with growing scales; pi = 1/U. gamma is
+    clamped to [min_gamma, max_gamma]; min_gamma defaults to a quarter of the smaller cell side.
 
     Cells are squares, not points: |x_i - mu|^2 is its average over the cell, |x_i - mu|^2 + v_i with
     v_i = (du^2 + dv^2)/12 (du, dv: cell size), in the density and the M-step alike, so the iteration is
@@ -339,8 +341,8 @@ def fit_moc(heatmaps: np.ndarray, n_kernels: int = 9, n_iter: int = 20, min_gamm
     ox, oy, _ = _subcell(a.reshape(M, h, w), ci, cj)                            # start on the sub-cell peak
     mu[..., 0] += ox * (2.0 / w)
     mu[..., 1] += oy * (2.0 / h)
-    if x.shape[0] == M:                                                          # centre coords on the first
-        c0 = mu[:, :1, :].copy()                                                 # pick (float32 accuracy)
+    if x.shape[0] == M:                                                          # coordinates relative to the
+        c0 = mu[:, :1, :].copy()                                                 # first pick (float32 accuracy)
         x = x - c0[:, :, 0].astype(np.float32)
         y = y - c0[:, :, 1].astype(np.float32)
         mu -= c0
@@ -447,7 +449,8 @@ def heatmap_argmax(heatmaps: np.ndarray) -> np.ndarray:
     Per axis through the argmax cell, the vertex of the parabola through the logs of the three values
     (Gaussian sub-pixel peak interpolation, exact for a Gaussian blob; a plain 3x3 centroid is biased
     by ~0.2 cell for a blob of sigma 1.5 cells), clipped to +-0.5 cell; where a value is <= 0 or the
-    cell is on the border, the weighted centroid of the available three values. Heatmaps are clamped >= 0 (NaN -> 0); an all-zero heatmap gives (0, 0).
+    cell is on the border, the weighted centroid of the available three values.
+    Heatmaps are clamped >= 0 (NaN -> 0); an all-zero heatmap gives (0, 0).
     """
     hm = np.asarray(heatmaps)
     if hm.ndim != 4:

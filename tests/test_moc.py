@@ -77,10 +77,24 @@ def test_moc_logpdf_mixture_and_shapes():
     moc = MoC(pi, rng.uniform(-0.5, 0.5, (B, N, U, 2)).astype(np.float32),
               rng.uniform(0.02, 0.2, (B, N, U)).astype(np.float32))
     x = rng.uniform(-1, 1, (B, 5, N, 2))
-    ref = np.log(sum(pi[:, None, :, u] * np.exp(cauchy2d_logpdf(x, moc.mu[:, None, :, u], moc.gamma[:, None, :, u]))
-                     for u in range(U)))
+    ref = np.log(sum(pi[:, None, :, u] * np.exp(cauchy2d_logpdf(x, moc.mu[:, None, :, u],
+                                                                moc.gamma[:, None, :, u])) for u in range(U)))
     np.testing.assert_allclose(moc_logpdf(moc, x), ref, rtol=1e-5)
     assert moc_logpdf(moc, x[:, 0]).shape == (B, N)
+
+
+def test_moc_mode_ascends_the_mixture_density():
+    rng = np.random.default_rng(2)
+    B, N, U = 4, 16, 5
+    moc = MoC(rng.dirichlet(np.ones(U), size=(B, N)).astype(np.float32),
+              rng.uniform(-0.3, 0.3, (B, N, U, 2)).astype(np.float32),
+              rng.uniform(0.02, 0.2, (B, N, U)).astype(np.float32))
+    lps = [moc_logpdf(moc, moc_mode(moc, refine=k)) for k in (0, 1, 3, 10, 50)]
+    assert all(np.all(b >= a - 1e-5) for a, b in zip(lps, lps[1:]))
+    # at the end it is a stationary point: no direction improves the density
+    x = moc_mode(moc, refine=200).astype(np.float64)
+    for dx in ([1e-3, 0], [0, 1e-3], [-1e-3, 0], [0, -1e-3]):
+        assert np.all(moc_logpdf(moc, x + np.array(dx)) <= moc_logpdf(moc, x) + 1e-7)
 
 
 # ------------------------------------------------------------------------------------------------ fit
@@ -175,7 +189,8 @@ def test_degenerate_heatmaps_are_finite():
         assert np.all(moc.gamma >= 0.25 * CELL - 1e-7) and np.all(moc.gamma <= 2.0)
         np.testing.assert_array_equal(moc.mu[0, 1], moc.mu[0, 0])      # all-zero = uniform
         np.testing.assert_array_equal(moc.mu[0, 5], moc.mu[0, 0])      # negative clamps to zero = uniform
-        assert np.all(np.isfinite(moc_mode(moc))) and np.all(np.isfinite(sample_moc(moc, 3, np.random.default_rng(0))[0]))
+        assert np.all(np.isfinite(moc_mode(moc)))
+        assert np.all(np.isfinite(sample_moc(moc, 3, np.random.default_rng(0))[0]))
     moc = fit_moc(maps)
     assert np.linalg.norm(moc_mode(moc)[0, 4] - [(20.5) / H * 2 - 1, 10.5 / H * 2 - 1]) < 0.5 * CELL
     assert np.linalg.norm(moc_mode(moc)[0, 2] - [0.2, 0.3]) < 0.2 * CELL    # a NaN cell is ignored
