@@ -1,0 +1,82 @@
+"""`sixd predict` end to end on a tiny bundle, and its one-line errors for bad input."""
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from sixd_cli.main import app
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def example(tiny_data, tmp_path_factory):
+    sd = tiny_data / "train" / "000000"
+    info = json.loads((sd / "scene_gt_info.json").read_text())
+    cam = json.loads((sd / "scene_camera.json").read_text())
+    tmp = tmp_path_factory.mktemp("cli")
+    (tmp / "cam_entry.json").write_text(json.dumps(cam["0"]))
+    bb = ",".join(str(v) for v in info["0"][0]["bbox_visib"])
+    return sd / "rgb" / "000000.png", tiny_data / "camera.json", tmp / "cam_entry.json", bb, tmp
+
+
+def run(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def test_predict_writes_json_and_overlay(tiny_bundle, example):
+    img, camera, _, bb, tmp = example
+    r = run("predict", img, "--obj", "obj_000009", "--model", tiny_bundle, "--camera", camera, "--bbox", bb,
+            "--out", tmp / "p.json", "--overlay", tmp / "o.png", "--seed", 1)
+    assert (tmp / "p.json").exists(), r.output
+    d = json.loads((tmp / "p.json").read_text())
+    for k in ("obj_id", "obj_name", "R", "t", "score", "bbox", "K", "keypoints_2d", "timings_ms"):
+        assert k in d
+    assert d["obj_id"] == 9 and d["obj_name"] == "duck" and len(d["R"]) == 9 and len(d["t"]) == 3
+    assert np.allclose(np.array(d["K"]).reshape(3, 3)[0, 0], 572.4114)
+    import cv2
+    assert cv2.imread(str(tmp / "o.png")).shape == (480, 640, 3)
+
+
+def test_predict_accepts_scene_camera_entry_and_K(tiny_bundle, example):
+    img, _, entry, bb, tmp = example
+    r1 = run("predict", img, "--obj", "9", "--model", tiny_bundle, "--camera", entry, "--bbox", bb, "--out", tmp / "a.json")
+    r2 = run("predict", img, "--obj", "duck", "--model", tiny_bundle, "--K", "572.4114,573.57043,325.2611,242.04899",
+             "--bbox", bb, "--out", tmp / "b.json")
+    a, b = json.loads((tmp / "a.json").read_text()), json.loads((tmp / "b.json").read_text())
+    assert a["keypoints_2d"] == b["keypoints_2d"], (r1.output, r2.output)
+
+
+@pytest.mark.parametrize("mutate,needle", [
+    (lambda a: a.__setitem__(1, "missing.png"), "not found"),
+    (lambda a: a.__setitem__(3, "teapot"), "unknown object"),
+    (lambda a: a.__setitem__(a.index("--bbox") + 1, "10,10,0,5"), "zero size"),
+    (lambda a: a.__setitem__(a.index("--bbox") + 1, "5000,10,20,20"), "outside"),
+    (lambda a: a.__setitem__(a.index("--bbox") + 1, "1,2,3"), "--bbox"),
+    (lambda a: a.__delitem__(slice(a.index("--bbox"), a.index("--bbox") + 2)), "--bbox"),
+    (lambda a: a.__setitem__(a.index("--model") + 1, "/nonexistent/bundle"), "not found"),
+])
+def test_bad_input_one_line_error(tiny_bundle, example, mutate, needle):
+    img, camera, _, bb, tmp = example
+    args = ["predict", str(img), "--obj", "duck", "--model", str(tiny_bundle), "--camera", str(camera), "--bbox", bb]
+    mutate(args)
+    r = runner.invoke(app, args)
+    assert r.exit_code != 0
+    assert needle.lower() in r.output.lower()
+    assert "Traceback" not in r.output and r.exception is None or isinstance(r.exception, SystemExit)
+    assert len([ln for ln in r.output.strip().splitlines() if ln.strip()]) <= 2
+
+
+def test_zero_focal_length(tiny_bundle, example):
+    img, _, _, bb, _ = example
+    r = run("predict", img, "--obj", "duck", "--model", tiny_bundle, "--K", "0,500,320,240", "--bbox", bb)
+    assert r.exit_code == 1 and "focal" in r.output
+
+
+def test_unreadable_image(tiny_bundle, example):
+    img, camera, _, bb, tmp = example
+    bad = tmp / "bad.png"
+    bad.write_bytes(b"not a png")
+    r = run("predict", bad, "--obj", "duck", "--model", tiny_bundle, "--camera", camera, "--bbox", bb)
+    assert r.exit_code == 1 and "cannot read image" in r.output
