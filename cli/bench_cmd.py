@@ -1,0 +1,184 @@
+"""`sixd bench`: per-stage timings, graph GFLOP/s vs a matmul peak, torch baseline, memory (issue 6)."""
+from __future__ import annotations
+
+import shlex
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from sixd_infer.errors import SixdError
+
+from .main import app, console, run_guarded
+
+STAGE_LABELS = {"roi": "ROI preparation", "initializer": "initializer", "moc": "MoC fit + sampling",
+                "encoder": "encoder", "ddim": "DDIM loop", "pnp": "PnP", "total": "total"}
+
+
+def _ms(s: dict | None) -> str:
+    return "-" if not s or s.get("n", 1) == 0 else f"{s['median']:.1f} / {s['p90']:.1f}"
+
+
+def _x(v: float | None) -> str:
+    return "-" if v is None else f"{v:.2f}x"
+
+
+def _paths(p: dict) -> str:
+    return ", ".join(f"{k} {v}" for k, v in sorted(p.items()))
+
+
+def render(res: dict, command: str | None = None, out=None) -> None:
+    """Print a run_benchmark result as rich tables."""
+    c = out or (console if console.is_terminal else Console(width=max(console.width, 120)))
+    m, b = res["machine"], res["bundle"]
+    if command:
+        c.print(f"[bold]$ {command}[/]", highlight=False, soft_wrap=True)
+    v = m["versions"]
+    c.print(f"machine: {m['cpu']}, {m['cores']} cores ({m['cores_usable']} usable), SIMD {' '.join(m['simd']) or '-'}; "
+            f"load avg {m['loadavg_1m']} -> {m.get('loadavg_1m_end', '?')}", highlight=False, soft_wrap=True)
+    c.print("versions: " + ", ".join(f"{k} {v[k]}" for k in ("numpy", "onnxruntime", "opencv", "torch", "onnx")
+                                     if v.get(k)), highlight=False, soft_wrap=True)
+    c.print(f"bundle: {b['obj_name']} ({b['obj_id']}) {b['path']} - config {b['model_config']}, "
+            f"{'trained' if b['trained'] else 'UNTRAINED (random weights)'}, R={b['roi_size']}, N={b['n_keypoints']}, "
+            f"M={b['samples']}, {b['steps']} DDIM steps, {res['options']['threads']} threads", highlight=False,
+            soft_wrap=True)
+
+    s_ort, s_t = res["single"]["ort"], res["single"].get("torch")
+    b_ort, b_t = res["batched"]["ort"], res["batched"].get("torch")
+    n = res["options"]["repeats"]
+    t = Table(title=f"one object per call (PoseEstimator.predict), ms over {n} runs after a warm-up")
+    for col in ("stage", "ort\nmedian", "ort\np90") + (("torch\nmedian", "torch\np90", "torch /\nort") if s_t else ()):
+        t.add_column(col, justify="left" if col == "stage" else "right")
+    for st, label in STAGE_LABELS.items():
+        o = s_ort["stages"].get(st)
+        if o is None:
+            continue
+        row = [label, f"{o['median']:.1f}", f"{o['p90']:.1f}"]
+        if s_t:
+            tt = s_t["stages"].get(st)
+            row += ["-", "-", "-"] if tt is None else [f"{tt['median']:.1f}", f"{tt['p90']:.1f}",
+                                                     _x(res["single"]["torch_over_ort"].get(st))]
+        t.add_row(*row, style="bold" if st == "total" else None)
+    c.print(t)
+    bs = b_ort["batch_sizes"]
+    t = Table(title=f"one image's detections as one batch (B = {bs['min']:.0f}..{bs['median']:.0f} median), "
+                    f"ms over {n} images")
+    for col in ("stage", "ort batch\nmed / p90", "ort per\nobject") + (
+            ("torch batch\nmed / p90", "torch per\nobject", "torch /\nort") if b_t else ()):
+        t.add_column(col, justify="left" if col == "stage" else "right")
+    for st, label in STAGE_LABELS.items():
+        o = b_ort["stages"].get(st)
+        if o is None:
+            continue
+        row = [label, _ms(o), f"{b_ort['per_object'][st]['median']:.1f}"]
+        if b_t:
+            tt = b_t["stages"].get(st)
+            row += ["-", "-", "-"] if tt is None else [_ms(tt), f"{b_t['per_object'][st]['median']:.1f}",
+                                                     _x(res["batched"]["torch_over_ort"].get(st))]
+        t.add_row(*row, style="bold" if st == "total" else None)
+    c.print(t)
+    c.print(f"PnP paths - one object: {_paths(s_ort['pnp_paths'])}; batched: {_paths(b_ort['pnp_paths'])}",
+            highlight=False)
+
+    pk = res["matmul"]
+    g = Table(title=f"ONNX graphs alone; matmul peak {pk['gflops']:.0f} GFLOP/s (numpy float32 {pk['n']}^2, median; "
+                    f"{pk['gflops_before']:.0f} before, {pk['gflops_after']:.0f} after)")
+    for col in ("graph", "B", "M", "GFLOP", "ort ms\nmed / p90", "GFLOP/s", "% of\npeak", "torch ms\nmedian",
+                "torch /\nort"):
+        g.add_column(col, justify="left" if col == "graph" else "right")
+    for r in res["graphs"]:
+        g.add_row(r["graph"], str(r["B"]), "-" if r["M"] is None else str(r["M"]),
+                  f"{r['flops'] / 1e9:.3f}" if "flops" in r else "-", _ms(r["ort_ms"]),
+                  f"{r['gflops_per_s']:.1f}" if "gflops_per_s" in r else "-",
+                  f"{100 * r['efficiency']:.0f}%" if "efficiency" in r else "-",
+                  f"{r['torch_ms']['median']:.1f}" if "torch_ms" in r else "-", _x(r.get("torch_over_ort")))
+    c.print(g)
+
+    sw = Table(title="batch size sweep: keypoints (initializer + MoC + encoder + DDIM), onnxruntime")
+    for col in ("B", "ms per batch\nmed / p90", "ms per object", "objects/s"):
+        sw.add_column(col, justify="right")
+    for r in res["sweep"]:
+        sw.add_row(str(r["B"]), _ms(r["batch_ms"]), f"{r['ms_per_object']:.1f}", f"{r['objects_per_s']:.2f}")
+    c.print(sw)
+
+    th = Table(title="throughput and memory")
+    th.add_column("measure")
+    th.add_column("value", justify="right")
+    th.add_row("1 object per call (1000 / median total)", f"{s_ort['objects_per_s']:.2f} objects/s")
+    th.add_row("one image per batch", f"{b_ort['objects_per_s']:.2f} objects/s")
+    if "split" in res:
+        sp = res["split"]
+        th.add_row(f"whole split ({sp['images']} images, {sp['objects']} objects, image read included)",
+                   f"{sp['objects_per_s']:.2f} objects/s ({sp['wall_s']:.1f} s)")
+    mem = res["memory"]
+    th.add_row("peak RSS of this process, onnxruntime only", f"{mem['bench_ort_peak_rss_mb']:.0f} MB")
+    if "bench_with_torch_peak_rss_mb" in mem:
+        th.add_row("peak RSS of this process after the torch baseline", f"{mem['bench_with_torch_peak_rss_mb']:.0f} MB")
+    if "sixd_predict" in mem:
+        p = mem["sixd_predict"]
+        th.add_row("peak RSS of `sixd predict` (subprocess)" + ("" if p["ok"] else f" [red](exit {p['exit_code']})[/]"),
+                   f"{p['peak_rss_mb']:.0f} MB ({p['wall_s']:.1f} s)")
+    if "keypoints_max_diff_px" in res["single"]:
+        th.add_row("torch vs ort keypoints, max abs diff", f"{res['single']['keypoints_max_diff_px']:.2e} px")
+    c.print(th)
+    for n in res.get("notes", []):
+        c.print(f"[yellow]note:[/] {n}", highlight=False, soft_wrap=True)
+
+
+def parse_batch_sizes(text: str) -> tuple[int, ...]:
+    try:
+        vals = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise SixdError(f"--batch-sizes must be comma-separated integers, got {text!r}") from None
+    if not vals or min(vals) < 1:
+        raise SixdError(f"--batch-sizes must be positive integers, got {text!r}")
+    return vals
+
+
+@app.command()
+def bench(
+    bundle: str = typer.Option("duck", "--bundle", help="Bundle: object name (duck) or folder."),
+    config: Optional[str] = typer.Option(None, "--config", help="Benchmark an untrained random-weight bundle of "
+                                         "this preset instead (paper, small, tiny); needs torch."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="stage2.pt of --bundle, for the torch baseline."),
+    model_dir: Optional[Path] = typer.Option(None, "--model-dir", help="Extra folder of bundles."),
+    dataset: Optional[Path] = typer.Option(None, "--dataset", help="BOP root with real photographs "
+                                           "(default ../shared/data/lmo)."),
+    detections: Optional[Path] = typer.Option(None, "--detections", help="Detections (default: the dataset's detections/*.json)."),
+    cache: Optional[Path] = typer.Option(None, "--cache", help="Where random bundles are built (default ~/.cache/sixd/bench)."),
+    repeats: int = typer.Option(10, "--repeats", help="Timed runs per measurement (after one warm-up)."),
+    threads: int = typer.Option(2, "--threads", help="onnxruntime and torch intra-op threads."),
+    samples: Optional[int] = typer.Option(None, "--samples", help="Sample sets M (default: bundle's)."),
+    steps: Optional[int] = typer.Option(None, "--steps", help="DDIM steps (default: bundle's)."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    split_images: Optional[int] = typer.Option(None, "--split-images", help="Throughput over the first N images "
+                                               "only (default: the whole split)."),
+    batch_sizes: str = typer.Option("1,2,4,8", "--batch-sizes", help="Batch sizes of the sweep."),
+    no_torch: bool = typer.Option(False, "--no-torch", help="Skip the torch eager baseline."),
+    no_predict_rss: bool = typer.Option(False, "--no-predict-rss", help="Skip the `sixd predict` memory run."),
+    no_split: bool = typer.Option(False, "--no-split", help="Skip the whole-split throughput."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write all figures as JSON."),
+):
+    """Where each millisecond goes: per-stage median/p90, graph GFLOP/s vs matmul peak, torch baseline, memory."""
+    from sixd_infer.bench import DEFAULT_CACHE, DEFAULT_DATASET, BenchOptions, run_benchmark, write_json
+
+    def go():
+        opt = BenchOptions(bundle=bundle, config=config, checkpoint=str(checkpoint) if checkpoint else None,
+                           model_dir=str(model_dir) if model_dir else None,
+                           dataset=str(dataset or DEFAULT_DATASET), detections=str(detections) if detections else None,
+                           cache=str(cache or DEFAULT_CACHE), repeats=repeats, threads=threads, samples=samples,
+                           steps=steps, device=device, split_images=split_images,
+                           batch_sizes=parse_batch_sizes(batch_sizes), torch=not no_torch,
+                           predict_rss=not no_predict_rss, split=not no_split)
+        command = shlex.join(["sixd" if Path(sys.argv[0]).name == "sixd" else Path(sys.argv[0]).name] + sys.argv[1:])
+        with console.status("benchmarking") as status:
+            res = run_benchmark(opt, progress=lambda s: status.update(f"benchmarking: {s}"))
+        res["command"] = command
+        render(res, command)
+        if json_out:
+            write_json(res, json_out)
+            console.print(f"figures written to {json_out}")
+    run_guarded(go)

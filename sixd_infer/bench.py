@@ -1,0 +1,754 @@
+"""Pipeline benchmark (issue 6): where each millisecond of a pose goes, on real LM-O ROIs.
+
+    res = run_benchmark(BenchOptions(config="paper", repeats=10))   # dict, JSON-serialisable
+    res["single"]["ort"]["stages"]["ddim"]["median"]                 # ms
+
+What is measured, all in one process and one run (so ratios hold on a noisy machine):
+
+* ``single``: one object per call, ``PoseEstimator.predict`` on real ROIs (the bundle's object's
+  detections in the LM-O photographs, cycled); per stage roi / initializer / moc / encoder / ddim /
+  pnp / total, median and p90 in ms over ``repeats`` calls after one warm-up call.
+* ``batched``: all detections of one image (top ``inst_count`` per target, as ``sixd bop`` picks
+  them) as one batch through the graphs (``PoseEstimator.keypoints`` with B > 1), then PnP per
+  object; per batch and per object. Every ROI goes through the benchmark's bundle whatever its
+  detected class: the cost of a ROI does not depend on the object (PnP aside).
+* ``sweep``: keypoints (graphs + MoC + DDIM) for B = 1, 2, 4, 8 real ROIs: objects/s vs batch size.
+* ``split``: whole-split throughput, objects/s, image read + batched pipeline, image by image.
+* ``graphs``: each ONNX graph timed alone at B = 1 and the median image batch, its FLOPs
+  (:func:`count_flops`) and achieved GFLOP/s, beside a float32 numpy matmul peak measured in the
+  same run (:func:`matmul_peak`, before and after the graphs; efficiency = GFLOP/s / peak).
+* ``torch``: the same pipeline code with the three graphs run by torch eager on the same
+  checkpoint (:class:`TorchSession` stands in for the onnxruntime sessions), ratio torch / ort.
+* ``memory``: peak RSS (``ru_maxrss``) of this process before torch is imported, after the torch
+  baseline, and of a ``sixd predict`` subprocess (``os.wait4`` rusage of that child alone).
+
+Untrained bundles (``config="paper"|"small"``, random weights) give garbage keypoints, so PnP
+mostly takes its slow fallback path there: their PnP figures are an upper bound. The graph,
+MoC and DDIM costs do not depend on the weights.
+
+torch and onnx are imported lazily, only by the parts that need them (random bundles and the
+torch baseline need torch; the FLOP count needs the ``onnx`` package).
+"""
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+import platform
+import resource
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .errors import SixdError
+
+STAGES = ("roi", "initializer", "moc", "encoder", "ddim", "pnp", "total")
+GRAPH_OPS = ("Conv", "ConvTranspose", "MatMul", "Gemm")
+SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512vl", "avx512_vnni",
+              "avx512_bf16", "avx_vnni", "amx_tile", "amx_bf16", "amx_int8", "neon", "asimd", "sve")
+DEFAULT_DATASET = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo"
+DEFAULT_CACHE = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "sixd" / "bench"
+
+Progress = Callable[[str], None]
+
+
+# ----------------------------------------------------------------------------------- statistics
+def stats(values_ms: Sequence[float]) -> dict:
+    """{median, p90, mean, min, n} of a list of ms (p90: linear interpolation, numpy default)."""
+    v = np.asarray(list(values_ms), dtype=np.float64)
+    if v.size == 0:
+        return {"median": float("nan"), "p90": float("nan"), "mean": float("nan"), "min": float("nan"), "n": 0}
+    return {"median": float(np.median(v)), "p90": float(np.percentile(v, 90)), "mean": float(v.mean()),
+            "min": float(v.min()), "n": int(v.size)}
+
+
+def _stage_stats(runs: list[dict]) -> dict:
+    keys = [s for s in STAGES if any(s in r for r in runs)] + sorted({k for r in runs for k in r} - set(STAGES))
+    return {k: stats([r[k] for r in runs if k in r]) for k in keys}
+
+
+# -------------------------------------------------------------------------------------- machine
+def _version(dist: str) -> str | None:
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def machine_info() -> dict:
+    """Cores, CPU model, SIMD flags (from /proc/cpuinfo), load average and library versions.
+
+    torch's version is read from the installed distribution's metadata (torch is not imported).
+    """
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            k, _, v = line.partition(":")
+            k = k.strip().lower()
+            if k in ("model name", "cpu model") and model in ("", platform.machine(), platform.processor()):
+                model = v.strip()
+            elif k in ("flags", "features") and not flags:
+                flags = set(v.split())
+    except OSError:
+        pass
+    try:
+        affinity = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        affinity = os.cpu_count()
+    import cv2
+    import onnxruntime as ort
+    return {"cpu": model, "cores": os.cpu_count(), "cores_usable": affinity,
+            "simd": [f for f in SIMD_FLAGS if f in flags], "machine": platform.machine(),
+            "python": platform.python_version(), "loadavg_1m": round(os.getloadavg()[0], 2),
+            "versions": {"numpy": np.__version__, "onnxruntime": ort.__version__, "opencv": cv2.__version__,
+                         "torch": _version("torch"), "onnx": _version("onnx")},
+            "ort_providers": ort.get_available_providers()}
+
+
+def matmul_peak(n: int = 2048, repeats: int = 5) -> dict:
+    """float32 numpy matmul n x n @ n x n (2 n^3 FLOP), timed `repeats` times after a warm-up.
+
+    -> {gflops (median), gflops_best, ms (median), samples_ms}. Uses numpy's BLAS with its default
+    thread count (all cores).
+    """
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((n, n), dtype=np.float32)
+    b = rng.standard_normal((n, n), dtype=np.float32)
+    out = np.empty((n, n), dtype=np.float32)
+    np.matmul(a, b, out=out)
+    ts = []
+    for _ in range(max(1, int(repeats))):
+        t0 = time.perf_counter()
+        np.matmul(a, b, out=out)
+        ts.append((time.perf_counter() - t0) * 1e3)
+    flop = 2.0 * n ** 3
+    return {"n": n, "gflops": flop / np.median(ts) / 1e6, "gflops_best": flop / min(ts) / 1e6,
+            "ms": float(np.median(ts)), "samples_ms": [round(t, 3) for t in ts]}
+
+
+def _pool_peaks(a: dict, b: dict) -> dict:
+    ts = a["samples_ms"] + b["samples_ms"]
+    flop = 2.0 * a["n"] ** 3
+    return {"n": a["n"], "gflops": flop / np.median(ts) / 1e6, "gflops_best": flop / min(ts) / 1e6,
+            "gflops_before": a["gflops"], "gflops_after": b["gflops"], "ms": float(np.median(ts)), "samples_ms": ts}
+
+
+# ---------------------------------------------------------------------------------- FLOP count
+def count_flops(model, inputs: dict[str, Sequence[int]]) -> dict:
+    """FLOPs of one evaluation of an ONNX graph, counting Conv, ConvTranspose, MatMul and Gemm.
+
+    model: path or onnx.ModelProto; inputs: {graph input name: concrete shape} (the dynamic axes
+    fixed, e.g. batch). Shapes of every node are resolved by ``onnx.shape_inference.infer_shapes``
+    (with ``data_prop``, so Reshape targets computed from Shape ops resolve) on a copy whose inputs
+    carry the concrete shapes; any that stay symbolic (e.g. behind an Expand to a computed shape) come
+    from one onnxruntime run of the graph on zeros of those shapes. One multiply-add = 2 FLOP; biases, normalisation, activations,
+    softmax and elementwise ops are not counted (a few % of a CNN / transformer at most):
+
+    * Conv:          2 * B * Cout * Hout * Wout * (Cin / group) * kh * kw   (any number of spatial dims)
+    * ConvTranspose: 2 * B * Cin * Hin * Win * (Cout / group) * kh * kw   (each input pixel scatters)
+    * MatMul:        2 * prod(broadcast batch dims) * M * K * N  (1-D operands promoted as numpy does)
+    * Gemm:          2 * M * K * N
+
+    -> {"total": FLOP, "by_op": {op: FLOP}, "nodes": {op: count}, "unresolved": [node names]}.
+    Raises SixdError when the onnx package is missing.
+    """
+    try:
+        import onnx
+        from onnx import shape_inference
+    except ImportError:
+        raise SixdError("counting graph FLOPs needs the onnx package: pip install onnx") from None
+    m = onnx.load(str(model)) if isinstance(model, (str, Path)) else copy.deepcopy(model)
+    init_names = {i.name for i in m.graph.initializer}
+    for inp in m.graph.input:
+        if inp.name in init_names:
+            continue
+        if inp.name not in inputs:
+            raise SixdError(f"count_flops: no shape given for graph input {inp.name!r}")
+        shp = [int(v) for v in inputs[inp.name]]
+        dims = inp.type.tensor_type.shape.dim
+        if len(dims) != len(shp):
+            raise SixdError(f"count_flops: input {inp.name!r} has rank {len(dims)}, got shape {shp}")
+        for d, v in zip(dims, shp):
+            d.Clear()
+            d.dim_value = v
+    mi = shape_inference.infer_shapes(m, data_prop=True)
+    shapes: dict[str, list] = {}
+    for v in list(mi.graph.input) + list(mi.graph.value_info) + list(mi.graph.output):
+        if v.type.HasField("tensor_type") and v.type.tensor_type.HasField("shape"):
+            shapes[v.name] = [d.dim_value if d.HasField("dim_value") else None for d in v.type.tensor_type.shape.dim]
+    for i in mi.graph.initializer:
+        shapes[i.name] = list(i.dims)
+
+    def known(name):
+        s = shapes.get(name)
+        return s if s is not None and all(isinstance(d, int) and d > 0 for d in s) else None
+
+    wanted = {x for n in mi.graph.node if n.op_type in GRAPH_OPS for x in (n.input[0], n.input[1], n.output[0])}
+    missing = sorted(x for x in wanted if known(x) is None)
+    if missing:
+        shapes.update(_shapes_by_running(m, missing, inputs, init_names))
+    by_op = {op: 0 for op in GRAPH_OPS}
+    nodes = {op: 0 for op in GRAPH_OPS}
+    unresolved = []
+    for n in mi.graph.node:
+        if n.op_type not in GRAPH_OPS:
+            continue
+        attrs = {a.name: onnx.helper.get_attribute_value(a) for a in n.attribute}
+        a, b, y = known(n.input[0]), known(n.input[1]), known(n.output[0])
+        if a is None or b is None or (y is None and n.op_type != "Gemm"):
+            unresolved.append(n.name or n.op_type)
+            continue
+        nodes[n.op_type] += 1
+        if n.op_type == "Conv":
+            g = int(attrs.get("group", 1))
+            by_op["Conv"] += 2 * y[0] * y[1] * int(np.prod(y[2:])) * (a[1] // g) * int(np.prod(b[2:]))
+        elif n.op_type == "ConvTranspose":
+            g = int(attrs.get("group", 1))
+            by_op["ConvTranspose"] += 2 * a[0] * a[1] * int(np.prod(a[2:])) * (y[1] // g) * int(np.prod(b[2:]))
+        elif n.op_type == "MatMul":
+            by_op["MatMul"] += _matmul_flops(a, b)
+        else:  # Gemm: A (M,K) or transposed, B (K,N) or transposed
+            M = a[1] if attrs.get("transA", 0) else a[0]
+            K = a[0] if attrs.get("transA", 0) else a[1]
+            N = b[0] if attrs.get("transB", 0) else b[1]
+            by_op["Gemm"] += 2 * M * K * N
+    return {"total": int(sum(by_op.values())), "by_op": {k: int(v) for k, v in by_op.items()},
+            "nodes": nodes, "unresolved": unresolved}
+
+
+def _shapes_by_running(m, names: list[str], inputs: dict, init_names: set) -> dict[str, list]:
+    """Shapes of tensors `names` from one onnxruntime run (no graph optimisation) of model m on zeros
+    of the given input shapes, with those tensors exposed as graph outputs."""
+    import onnx
+    import onnxruntime as ort
+    m = copy.deepcopy(m)
+    have = {o.name for o in m.graph.output}
+    m.graph.output.extend(onnx.ValueInfoProto(name=n) for n in names if n not in have)
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    so.intra_op_num_threads = 1
+    sess = ort.InferenceSession(m.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    feeds = {}
+    for inp in m.graph.input:
+        if inp.name not in init_names:
+            dt = onnx.helper.tensor_dtype_to_np_dtype(inp.type.tensor_type.elem_type)
+            feeds[inp.name] = np.zeros([int(v) for v in inputs[inp.name]], dtype=dt)
+    outs = [o.name for o in sess.get_outputs()]
+    return {n: list(v.shape) for n, v in zip(outs, sess.run(outs, feeds)) if n in set(names)}
+
+
+def _matmul_flops(a: list, b: list) -> int:
+    """2 * batch * M * K * N of numpy-style matmul of shapes a, b."""
+    a1, b1 = len(a) == 1, len(b) == 1
+    a = [1] + a if a1 else a
+    b = b + [1] if b1 else b
+    M, K, N = a[-2], a[-1], b[-1]
+    batch = np.broadcast_shapes(tuple(a[:-2]), tuple(b[:-2]))
+    return 2 * int(np.prod(batch, dtype=np.int64)) * M * K * N
+
+
+# ------------------------------------------------------------------------------- random bundles
+def _object_meta(models_dir: Path, obj_id: int) -> dict:
+    """Name, diameter (mm), symmetries and 3D box of an object from a BOP models_info.json."""
+    from .objects import obj_name
+    info_path = Path(models_dir) / "models_info.json"
+    if not info_path.is_file():
+        raise SixdError(f"{info_path} not found: --dataset must be a BOP root with models/")
+    info = json.loads(info_path.read_text()).get(str(obj_id))
+    if info is None:
+        raise SixdError(f"object {obj_id} is not in {info_path}")
+    return {"obj_id": obj_id, "obj_name": obj_name(obj_id), "diameter": float(info["diameter"]),
+            "symmetries_discrete": info.get("symmetries_discrete", []),
+            "symmetries_continuous": info.get("symmetries_continuous", []),
+            "bbox_3d": {k: float(info[k]) for k in ("min_x", "min_y", "min_z", "size_x", "size_y", "size_z")},
+            "model_path": str(Path(models_dir) / f"obj_{obj_id:06d}.ply")}
+
+
+def random_bundle(preset: str, cache_dir: Path | str, models_dir: Path | str, obj_id: int = 9, seed: int = 0,
+                  progress: Progress | None = None) -> tuple[Path, Path]:
+    """An untrained (random-weight) bundle of a model preset, built once into cache_dir (needs torch).
+
+    The checkpoint has the format of sixd_models.train (model_cfg, initializer, denoiser, keypoints_3d,
+    meta, obj_id, ...); keypoints by FPS on the object's PLY, meta from models_info.json. The folder
+    name carries a hash of the config, so a changed preset rebuilds. -> (bundle dir, checkpoint path).
+    """
+    if _version("torch") is None:
+        raise SixdError("--config builds a random-weight bundle and needs torch: pip install 'sixd[train]'")
+    from sixd_models.config import PRESETS, TrainConfig, get_config, to_dict   # no torch import
+
+    if preset not in PRESETS:
+        raise SixdError(f"unknown --config {preset!r}: use one of {sorted(PRESETS)}")
+    cfg = get_config(preset)
+    cfg_d = to_dict(cfg)
+    tag = hashlib.sha1(json.dumps([cfg_d, obj_id, seed], sort_keys=True).encode()).hexdigest()[:8]
+    root = Path(cache_dir) / f"random_{preset}_obj{obj_id}_{tag}"
+    ck_path, bdir = root / "stage2.pt", root / "bundle"
+    if ck_path.is_file() and (bdir / "manifest.json").is_file():
+        return bdir, ck_path                    # cached: torch is not imported
+    _torch_threads_passive()
+    import torch
+    from sixd_export.onnx_export import export_bundle
+    from sixd_models.keypoints import surface_keypoints
+    from sixd_models.networks import build
+    from sixd_models.render import load_mesh
+
+    root.mkdir(parents=True, exist_ok=True)
+    if progress:
+        progress(f"building an untrained {preset} bundle in {root} (once)")
+    meta = _object_meta(Path(models_dir), obj_id)
+    mesh = load_mesh(meta["model_path"])
+    kp = surface_keypoints(mesh.vertices, mesh.faces, cfg.n_keypoints)
+    torch.manual_seed(seed)
+    init, den = build(cfg)
+    init.eval()
+    den.eval()
+    ck = {"model_cfg": cfg_d, "initializer": init.state_dict(), "denoiser": den.state_dict(),
+          "keypoints_3d": kp, "meta": {**meta, "recipe": {"untrained": True, "seed": seed}}, "obj_id": obj_id,
+          "train_cfg": asdict(TrainConfig()), "iteration": 0, "wall_s": 0.0}
+    tmp = ck_path.with_suffix(".tmp")
+    torch.save(ck, tmp)
+    tmp.replace(ck_path)
+    export_bundle(ck_path, bdir)
+    return bdir, ck_path
+
+
+# ------------------------------------------------------------------------------ torch baseline
+def _torch_threads_passive() -> str:
+    """OMP_WAIT_POLICY=PASSIVE for torch's OpenMP threads unless the user set it (read when torch loads).
+
+    The runtime's onnxruntime sessions run with thread spinning off; torch's OpenMP threads spin by
+    default, which on a machine that is busy with other work (or beside onnxruntime's threads in
+    this process) made tiny graphs 100x slower here. Passive waiting is the like-for-like baseline.
+    -> the policy in effect ("default" if torch was imported before and the variable is unset).
+    """
+    if "torch" not in sys.modules:
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    return os.environ.get("OMP_WAIT_POLICY", "default")
+
+
+class TorchSession:
+    """Torch eager stand-in for an onnxruntime session of one graph: ``run(None, feeds) -> [arrays]``.
+
+    graph: "initializer" | "encoder" | "step", modules from the checkpoint (eval, inference_mode).
+    """
+
+    def __init__(self, graph: str, init, den, torch):
+        self.graph, self.torch = graph, torch
+        self.fn = {"initializer": lambda f: init(f["roi"]), "encoder": lambda f: (den.encoder(f["f_app"]),),
+                   "step": lambda f: (den.step(f["d_k"], f["k"], f["f_enc"]),)}[graph]
+
+    def run(self, _outputs, feeds: dict) -> list[np.ndarray]:
+        t = self.torch
+        with t.inference_mode():
+            out = self.fn({k: t.from_numpy(np.ascontiguousarray(v)) for k, v in feeds.items()})
+        return [o.numpy() for o in out]
+
+
+def torch_estimator(est, checkpoint: Path | str, threads: int = 2):
+    """A copy of a PoseEstimator whose three graphs run in torch eager from `checkpoint` (needs torch)."""
+    _torch_threads_passive()
+    import torch
+    from sixd_models.train import load_checkpoint, models_from_checkpoint
+    torch.set_num_threads(int(threads))
+    ck = load_checkpoint(Path(checkpoint))
+    if "denoiser" not in ck:
+        raise SixdError(f"{checkpoint} is a stage-1 checkpoint; the torch baseline needs stage2.pt")
+    cfg, init, den = models_from_checkpoint(ck)
+    if cfg.n_keypoints != len(est.kp3d) or cfg.roi_size != est.roi_size:
+        raise SixdError(f"checkpoint {checkpoint} does not match bundle {est.bundle.path} "
+                        f"(N {cfg.n_keypoints} vs {len(est.kp3d)}, R {cfg.roi_size} vs {est.roi_size})")
+    te = copy.copy(est)
+    te.sessions = {g: TorchSession(g, init, den, torch) for g in ("initializer", "encoder", "step")}
+    return te
+
+
+# ---------------------------------------------------------------------------------- real inputs
+@dataclass
+class Frame:
+    """One photograph with the detections the benchmark feeds through the pipeline."""
+
+    scene_id: int
+    im_id: int
+    path: Path
+    K: np.ndarray
+    boxes: list            # [x, y, w, h] px, all targets' top detections of the image
+    own: list              # indices into boxes of the bundle object's detections
+
+
+def load_frames(dataset: Path | str, detections: Path | str | None, obj_id: int, limit: int | None = None) -> list[Frame]:
+    """The split's images (on disk) with detections, in (scene, im) order; boxes as `sixd bop` picks them:
+    per target (obj, inst_count) the top inst_count detections of that object."""
+    from .bop import BopDataset, load_detections, top_detections
+    ds = BopDataset(dataset)
+    if detections is None:
+        cands = sorted((ds.root / "detections").glob("*.json")) if (ds.root / "detections").is_dir() else []
+        if not cands:
+            raise SixdError(f"no detections file under {ds.root / 'detections'}: pass --detections")
+        detections = cands[0]
+    dets = load_detections(detections)
+    by_image: dict[tuple[int, int], list] = {}
+    for t in ds.targets():
+        by_image.setdefault((t.scene_id, t.im_id), []).append(t)
+    frames = []
+    for (scene, im) in sorted(by_image):
+        if not ds.has_image(scene, im):
+            continue
+        boxes, own = [], []
+        for tg in by_image[(scene, im)]:
+            for d in top_detections(dets, scene, im, tg.obj_id, tg.inst_count):
+                if d.bbox[2] >= 2 and d.bbox[3] >= 2:
+                    if tg.obj_id == obj_id:
+                        own.append(len(boxes))
+                    boxes.append(list(d.bbox))
+        if boxes:
+            frames.append(Frame(scene, im, ds.image_path(scene, im), ds.K(scene, im), boxes, own))
+        if limit is not None and len(frames) >= limit:
+            break
+    if not frames:
+        raise SixdError(f"no images with detections under {ds.root}")
+    return frames
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    import cv2
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise SixdError(f"cannot read image {path}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+class ImageCache(dict):
+    """path -> (H,W,3) uint8 RGB, read on first use; keeps the `keep` most recently read."""
+
+    def __init__(self, keep: int = 16):
+        super().__init__()
+        self.keep = keep
+
+    def __missing__(self, path):
+        while len(self) >= self.keep:
+            del self[next(iter(self))]
+        img = self[path] = read_rgb(path)
+        return img
+
+
+# ------------------------------------------------------------------------------------ pipelines
+def predict_batch(est, image: np.ndarray, K: np.ndarray, boxes: Sequence, *, steps=None, samples=None,
+                  seed: int = 0) -> tuple[list, dict]:
+    """All boxes of one image as one batch through the graphs, then PnP per object.
+
+    -> (poses, timings ms of the whole batch: roi, initializer, moc, encoder, ddim, pnp, total).
+    """
+    from .estimator import check_inputs
+    from .roi import roi_from_bbox
+    tm: dict = {}
+    t0 = time.perf_counter()
+    rois, bbs = [], []
+    for b in boxes:
+        _, _, bb = check_inputs(image, K, b)
+        rois.append(roi_from_bbox(bb, est.roi_size, est.pad_ratio))
+        bbs.append(bb)
+    crops = np.stack([r.crop(image) for r in rois])
+    tm["roi"] = (time.perf_counter() - t0) * 1e3
+    kp, smp = est.keypoints(crops, steps=steps, samples=samples, seed=seed, timings=tm)
+    t1 = time.perf_counter()
+    poses = []
+    for i, (r, bb) in enumerate(zip(rois, bbs)):
+        poses.append(est._solve(r, kp[i], smp[i], np.asarray(K, np.float64), bb, {}, t1))
+    tm["pnp"] = (time.perf_counter() - t1) * 1e3
+    tm["total"] = (time.perf_counter() - t0) * 1e3
+    return poses, tm
+
+
+def _single(est, frames, images, repeats, steps, samples) -> tuple[dict, list]:
+    """repeats + 1 (warm-up) predict() calls cycling over the object's ROIs."""
+    jobs = [(f, f.boxes[i]) for f in frames for i in f.own] or [(f, f.boxes[0]) for f in frames]
+    runs, paths, kps = [], {}, []
+    for r in range(repeats + 1):
+        f, box = jobs[r % len(jobs)]
+        pose = est.predict(images[f.path], f.K, box, steps=steps, samples=samples, seed=r)
+        if r:
+            runs.append(dict(pose.timings_ms))
+            paths[pose.pnp_path] = paths.get(pose.pnp_path, 0) + 1
+        kps.append(pose.keypoints_2d)
+    return {"stages": _stage_stats(runs), "pnp_paths": paths, "n_rois": len(jobs),
+            "objects_per_s": 1e3 / stats([r["total"] for r in runs])["median"]}, kps
+
+
+def _batched(est, frames, images, repeats, steps, samples) -> dict:
+    runs, per_obj, sizes, paths = [], [], [], {}
+    for r in range(repeats + 1):
+        f = frames[r % len(frames)]
+        poses, tm = predict_batch(est, images[f.path], f.K, f.boxes, steps=steps, samples=samples, seed=r)
+        if r:
+            runs.append(tm)
+            per_obj.append({k: v / len(f.boxes) for k, v in tm.items()})
+            sizes.append(len(f.boxes))
+            for p in poses:
+                paths[p.pnp_path] = paths.get(p.pnp_path, 0) + 1
+    n_obj, t_tot = sum(sizes), sum(r["total"] for r in runs)
+    return {"stages": _stage_stats(runs), "per_object": _stage_stats(per_obj), "batch_sizes": stats(sizes),
+            "objects_per_s": 1e3 * n_obj / t_tot, "pnp_paths": paths}
+
+
+def _sweep(est, crops: np.ndarray, batch_sizes, repeats, steps, samples) -> list[dict]:
+    """keypoints() (initializer + MoC + encoder + DDIM) for B real ROIs, objects/s per B."""
+    out = []
+    for B in batch_sizes:
+        idx = np.arange(B) % len(crops)
+        x = crops[idx]
+        ts = []
+        for r in range(max(1, repeats) + 1):
+            t0 = time.perf_counter()
+            est.keypoints(x, steps=steps, samples=samples, seed=r)
+            if r:
+                ts.append((time.perf_counter() - t0) * 1e3)
+        s = stats(ts)
+        out.append({"B": int(B), "batch_ms": s, "ms_per_object": s["median"] / B, "objects_per_s": 1e3 * B / s["median"]})
+    return out
+
+
+def _split(est, frames, steps, samples) -> dict:
+    """Image read + batched pipeline over every frame; objects/s over the whole split."""
+    n_obj, t0, paths = 0, time.perf_counter(), {}
+    for f in frames:
+        img = read_rgb(f.path)
+        poses, _ = predict_batch(est, img, f.K, f.boxes, steps=steps, samples=samples, seed=0)
+        n_obj += len(f.boxes)
+        for p in poses:
+            paths[p.pnp_path] = paths.get(p.pnp_path, 0) + 1
+    wall = time.perf_counter() - t0
+    return {"images": len(frames), "objects": n_obj, "wall_s": wall, "objects_per_s": n_obj / wall,
+            "pnp_paths": paths}
+
+
+def _graph_feeds(est, crops: np.ndarray, m: int) -> dict:
+    """Real feeds of the three graphs for a batch of crops (B,R,R,3) uint8."""
+    from .moc import fit_moc, sample_moc
+    from .roi import to_network_input
+    roi = to_network_input(crops)
+    hm, f_app = est.sessions["initializer"].run(None, {"roi": roi})
+    (f_enc,) = est.sessions["encoder"].run(None, {"f_app": f_app})
+    moc = fit_moc(hm, n_kernels=est.n_kernels, n_iter=est.moc_iters)
+    d_k, _ = sample_moc(moc, m, np.random.default_rng(0), clip=est.clip)
+    k = np.full((len(crops),), est.abar.size // 2, dtype=np.float32)
+    return {"initializer": {"roi": roi}, "encoder": {"f_app": f_app}, "step": {"d_k": d_k, "k": k, "f_enc": f_enc}}
+
+
+def _time_graph(sess, feeds, repeats) -> dict:
+    sess.run(None, feeds)
+    ts = []
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        sess.run(None, feeds)
+        ts.append((time.perf_counter() - t0) * 1e3)
+    return stats(ts)
+
+
+def _graphs(est, crops, batches, m, repeats, flops_ok: bool, torch_est=None) -> list[dict]:
+    rows = []
+    for B in batches:
+        feeds = _graph_feeds(est, crops[np.arange(B) % len(crops)], m)
+        for g in ("initializer", "encoder", "step"):
+            shapes = {k: list(v.shape) for k, v in feeds[g].items()}
+            row = {"graph": g, "B": int(B), "M": int(m) if g == "step" else None, "shapes": shapes,
+                   "ort_ms": _time_graph(est.sessions[g], feeds[g], repeats)}
+            if flops_ok:
+                fl = count_flops(est.bundle.graph(g), shapes)
+                row["flops"], row["flops_by_op"] = fl["total"], fl["by_op"]
+                row["gflops_per_s"] = fl["total"] / row["ort_ms"]["median"] / 1e6
+                if fl["unresolved"]:
+                    row["flops_unresolved"] = fl["unresolved"]
+            if torch_est is not None:
+                row["torch_ms"] = _time_graph(torch_est.sessions[g], feeds[g], repeats)
+                row["torch_over_ort"] = row["torch_ms"]["median"] / row["ort_ms"]["median"]
+            rows.append(row)
+    return rows
+
+
+def maxrss_mb(who: int = resource.RUSAGE_SELF) -> float:
+    """Peak resident set size in MB (Linux ru_maxrss is in KiB)."""
+    return resource.getrusage(who).ru_maxrss / 1024.0
+
+
+# Runs a command as its child and reports that child's rusage. A process's ru_maxrss starts at the peak RSS
+# of the process it was exec'ed from (Linux records the old mm's high-water mark at exec), so a child of
+# the (large) benchmark process would report the benchmark's RSS; a grandchild of this small launcher
+# reports its own.
+_LAUNCHER = """
+import json, os, subprocess, sys, time
+t0 = time.perf_counter()
+p = subprocess.Popen(sys.argv[1:], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+out = p.stdout.read()
+_, status, ru = os.wait4(p.pid, 0)
+print(json.dumps({"exit_code": os.waitstatus_to_exitcode(status), "maxrss_kb": ru.ru_maxrss,
+                  "wall_s": time.perf_counter() - t0, "tail": out.decode(errors="replace")[-400:]}))
+"""
+
+
+def child_peak_rss(cmd: Sequence[str], timeout_s: float = 300.0) -> dict:
+    """Run cmd as a subprocess; -> {exit_code, peak_rss_mb (its ru_maxrss, via wait4), wall_s, tail}."""
+    try:
+        r = subprocess.run([sys.executable, "-c", _LAUNCHER, *cmd], capture_output=True, text=True,
+                           timeout=timeout_s)
+        d = json.loads(r.stdout.strip().splitlines()[-1])
+    except subprocess.TimeoutExpired:
+        return {"exit_code": None, "peak_rss_mb": float("nan"), "wall_s": timeout_s, "tail": "timed out"}
+    except (json.JSONDecodeError, IndexError):
+        return {"exit_code": None, "peak_rss_mb": float("nan"), "wall_s": float("nan"), "tail": r.stderr[-400:]}
+    return {"exit_code": d["exit_code"], "peak_rss_mb": d["maxrss_kb"] / 1024.0, "wall_s": d["wall_s"],
+            "tail": d["tail"]}
+
+
+def predict_peak_rss(bundle_dir: Path, frame: Frame, box, threads: int, steps=None, samples=None,
+                     timeout_s: float = 300.0) -> dict:
+    """Peak RSS of `sixd predict` on one real ROI, run as a subprocess (the installed console script when
+    on PATH, else the same app through this Python)."""
+    import shutil
+    K = frame.K
+    args = ["predict", str(frame.path), "--model", str(bundle_dir), "--bbox", ",".join(f"{v:.2f}" for v in box),
+            "--K", f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}", "--threads", str(threads)]
+    if steps:
+        args += ["--steps", str(steps)]
+    if samples:
+        args += ["--samples", str(samples)]
+    exe = shutil.which("sixd", path=str(Path(sys.executable).parent)) or shutil.which("sixd")
+    cmd = [exe] if exe else [sys.executable, "-c", "from sixd_cli.main import app; app()"]
+    r = child_peak_rss(cmd + args, timeout_s)
+    # a pose that fails its checks exits 1 with "no pose: ..." after the whole pipeline ran: still a measurement
+    ran = r["exit_code"] == 0 or (r["exit_code"] == 1 and "no pose" in r["tail"])
+    return {"command": "sixd " + shlex.join(args), "peak_rss_mb": r["peak_rss_mb"], "wall_s": r["wall_s"],
+            "exit_code": r["exit_code"], "ok": ran, **({} if ran else {"output_tail": r["tail"]})}
+
+
+# ------------------------------------------------------------------------------------- driver
+@dataclass
+class BenchOptions:
+    """What run_benchmark measures. bundle: name or folder; config: a preset to benchmark untrained."""
+
+    bundle: str = "duck"
+    config: str | None = None
+    checkpoint: str | None = None       # torch baseline of a named bundle (random bundles bring theirs)
+    model_dir: str | None = None
+    dataset: str = str(DEFAULT_DATASET)
+    detections: str | None = None
+    cache: str = str(DEFAULT_CACHE)
+    repeats: int = 10
+    threads: int = 2
+    samples: int | None = None
+    steps: int | None = None
+    device: str = "cpu"
+    split_images: int | None = None     # None: the whole split
+    batch_sizes: tuple[int, ...] = (1, 2, 4, 8)
+    torch: bool = True
+    predict_rss: bool = True
+    split: bool = True
+    matmul_n: int = 2048
+
+
+def run_benchmark(opt: BenchOptions, progress: Progress | None = None) -> dict:
+    """Run every measurement of the module docstring; -> a JSON-serialisable dict."""
+    from .bundle import load_bundle
+    from .estimator import PoseEstimator
+    say = progress or (lambda s: None)
+    if opt.repeats < 1:
+        raise SixdError("--repeats must be >= 1")
+    if opt.threads < 1:
+        raise SixdError("--threads must be >= 1")
+    if opt.steps is not None and opt.steps < 1 or opt.samples is not None and opt.samples < 1:
+        raise SixdError("--steps and --samples must be >= 1")
+    if any(int(b) < 1 for b in opt.batch_sizes):
+        raise SixdError("--batch-sizes must be positive integers")
+    res: dict = {"options": asdict(opt), "machine": machine_info(), "notes": []}
+    if opt.torch:
+        res["machine"]["torch_omp_wait_policy"] = _torch_threads_passive()
+    checkpoint = opt.checkpoint
+    if opt.config:
+        bdir, ck = random_bundle(opt.config, opt.cache, Path(opt.dataset) / "models", progress=say)
+        checkpoint = checkpoint or str(ck)
+        res["notes"].append(f"untrained {opt.config} bundle (random weights): keypoints are garbage, so PnP "
+                            "mostly takes its fallback path; its time is an upper bound")
+    else:
+        bdir = load_bundle(opt.bundle, opt.model_dir).path
+    est = PoseEstimator.from_bundle(bdir, threads=opt.threads, device=opt.device)
+    m = opt.samples or est.default_samples
+    steps = opt.steps or est.default_steps
+    res["bundle"] = {"path": str(bdir), "obj_id": est.obj_id, "obj_name": est.obj_name, "roi_size": est.roi_size,
+                     "n_keypoints": len(est.kp3d), "samples": m, "steps": steps, "checkpoint": checkpoint,
+                     "model_config": est.bundle.manifest.get("model_config", {}).get("name"),
+                     "trained": not est.bundle.manifest.get("recipe", {}).get("untrained", False)}
+    frames = load_frames(opt.dataset, opt.detections, est.obj_id, opt.split_images)
+    say(f"{len(frames)} images, {sum(len(f.boxes) for f in frames)} detections")
+    images = ImageCache()
+    from .roi import roi_from_bbox
+    need, crops = max(16, *opt.batch_sizes), []          # real ROIs for the sweep and the graphs alone
+    for f in frames:
+        crops += [roi_from_bbox(b, est.roi_size, est.pad_ratio).crop(images[f.path]) for b in f.boxes]
+        if len(crops) >= need:
+            break
+    crops = np.stack(crops[:need])
+
+    say("one object per call (onnxruntime)")
+    single, kp_ort = _single(est, frames, images, opt.repeats, opt.steps, opt.samples)
+    say("one image as a batch (onnxruntime)")
+    batched = _batched(est, frames, images, opt.repeats, opt.steps, opt.samples)
+    say("batch-size sweep")
+    sweep = _sweep(est, crops, opt.batch_sizes, max(1, opt.repeats // 2), opt.steps, opt.samples)
+    res.update(single={"ort": single}, batched={"ort": batched}, sweep=sweep)
+    if opt.split:
+        say(f"whole split ({len(frames)} images)")
+        res["split"] = _split(est, frames, opt.steps, opt.samples)
+    res["memory"] = {"bench_ort_peak_rss_mb": maxrss_mb()}       # before torch is imported
+    if opt.predict_rss:
+        say("sixd predict peak RSS (subprocess)")
+        f = next((f for f in frames if f.own), frames[0])
+        res["memory"]["sixd_predict"] = predict_peak_rss(bdir, f, f.boxes[f.own[0]] if f.own else f.boxes[0],
+                                                         opt.threads, opt.steps, opt.samples)
+    te = None
+    if opt.torch:
+        if checkpoint is None:
+            res["notes"].append("no torch baseline: pass --checkpoint stage2.pt of this bundle (or use --config)")
+        elif _version("torch") is None:
+            res["notes"].append("no torch baseline: torch is not installed")
+        else:
+            say("torch eager baseline")
+            te = torch_estimator(est, checkpoint, opt.threads)
+            t_single, kp_t = _single(te, frames, images, opt.repeats, opt.steps, opt.samples)
+            t_batched = _batched(te, frames, images, opt.repeats, opt.steps, opt.samples)
+            res["single"]["torch"], res["batched"]["torch"] = t_single, t_batched
+            for mode in ("single", "batched"):
+                o, t = res[mode]["ort"]["stages"], res[mode]["torch"]["stages"]
+                res[mode]["torch_over_ort"] = {s: t[s]["median"] / o[s]["median"] for s in o
+                                               if s in t and o[s]["median"] > 0}
+            res["single"]["keypoints_max_diff_px"] = float(max(np.abs(a - b).max() for a, b in zip(kp_ort, kp_t)))
+
+    flops_ok = _version("onnx") is not None
+    if not flops_ok:
+        res["notes"].append("onnx is not installed: no FLOP counts (pip install onnx)")
+    say("graphs alone, between two matmul peak measurements")
+    n_peak = max(3, min(opt.repeats, 10))
+    peak0 = matmul_peak(opt.matmul_n, n_peak)
+    med_b = int(round(batched["batch_sizes"]["median"]))
+    graphs = _graphs(est, crops, sorted({1, med_b}), m, opt.repeats, flops_ok, torch_est=te)
+    peak = _pool_peaks(peak0, matmul_peak(opt.matmul_n, n_peak))
+    for g in graphs:
+        if "gflops_per_s" in g:
+            g["efficiency"] = g["gflops_per_s"] / peak["gflops"]
+    res.update(matmul=peak, graphs=graphs)
+    if te is not None:
+        res["memory"]["bench_with_torch_peak_rss_mb"] = maxrss_mb()
+    res["machine"]["loadavg_1m_end"] = round(os.getloadavg()[0], 2)
+    return res
+
+
+def write_json(res: dict, path: Path | str) -> None:
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(res, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))

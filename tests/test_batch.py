@@ -1,0 +1,55 @@
+"""`sixd bop` over the real LM-O photographs with a tiny bundle: rows, resume, summary."""
+import pytest
+from typer.testing import CliRunner
+
+from sixd_infer.batch import run_bop
+from sixd_infer.bop import read_results
+
+
+@pytest.fixture(scope="module")
+def dets(lmo_root):
+    return lmo_root / "detections" / "cosypose-maskrcnn-pbr_lmo-test.json"
+
+
+def test_run_limit_then_resume_every_row_once(tiny_bundle, lmo_root, dets, tmp_path):
+    out = tmp_path / "r.csv"
+    s1 = run_bop(lmo_root, dets, out, objects="duck", model_dir=tiny_bundle.parent, limit=2, steps=2, samples=2)
+    assert s1.n_images == 2 and s1.n_targets == 2
+    rows1 = read_results(out)
+    assert len(rows1) == s1.n_estimates
+    assert len({(r.scene_id, r.im_id) for r in rows1}) <= 2
+    s2 = run_bop(lmo_root, dets, out, objects="duck", model_dir=tiny_bundle.parent, limit=4, resume=True, steps=2,
+                 samples=2)
+    assert s2.n_images_resumed == 2 and s2.n_images == 2
+    rows2 = read_results(out)
+    keys = [(r.scene_id, r.im_id, r.obj_id) for r in rows2]
+    assert len(keys) == len(set(keys)) == s1.n_estimates + s2.n_estimates
+    assert [(r.scene_id, r.im_id, r.score) for r in rows2[:len(rows1)]] == \
+        [(r.scene_id, r.im_id, r.score) for r in rows1]            # the first run's rows kept as they were
+    for r in rows2:
+        assert r.obj_id == 9 and r.time > 0
+
+
+def test_existing_file_without_resume_is_refused(tiny_bundle, lmo_root, dets, tmp_path):
+    from sixd_infer.errors import SixdError
+    out = tmp_path / "r.csv"
+    run_bop(lmo_root, dets, out, objects="duck", model_dir=tiny_bundle.parent, limit=1, steps=1, samples=1)
+    before = out.read_text()
+    with pytest.raises(SixdError, match="--resume"):
+        run_bop(lmo_root, dets, out, objects="duck", model_dir=tiny_bundle.parent, limit=1)
+    assert out.read_text() == before                       # finished results are never lost
+
+
+def test_cli_bop_then_eval(tiny_bundle, lmo_root, dets, tmp_path):
+    from sixd_cli.main import app
+    r = CliRunner().invoke(app, ["bop", str(lmo_root), "--detections", str(dets), "--out", str(tmp_path / "r.csv"),
+                                 "--objects", "duck", "--model-dir", str(tiny_bundle.parent), "--limit", "2",
+                                 "--no-diffusion", "--vis", str(tmp_path / "vis")])
+    assert r.exit_code == 0, r.output
+    assert "no detection" in r.output and "pnp" in r.output
+    r2 = CliRunner().invoke(app, ["eval", str(tmp_path / "r.csv"), "--dataset", str(lmo_root), "--objects", "duck",
+                                  "--json", str(tmp_path / "e.json")])
+    assert r2.exit_code == 0, r2.output
+    import json
+    e = json.loads((tmp_path / "e.json").read_text())
+    assert e["objects"]["9"]["n_targets"] > 0 and 0 <= e["objects"]["9"]["add_s_01d"] <= 100
