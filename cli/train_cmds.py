@@ -54,6 +54,7 @@ def synth(
     per_image: int = typer.Option(1, "--per-image", help="Objects per image (from --obj, with repeats)."),
     distractors: int = typer.Option(3, "--distractors", help="Max distractor shapes per image."),
     backend: str = typer.Option("auto", "--backend", help="auto, gl (moderngl EGL) or numpy."),
+    split: str = typer.Option("train", "--split", help="train, or test: also writes targets + GT-box detections."),
 ):
     """Render synthetic training images in BOP format (rgb, depth, mask_visib, scene_gt*, camera)."""
     def go():
@@ -66,9 +67,14 @@ def synth(
         with _progress() as pg:
             task = pg.add_task("synth", total=n, info="")
             generate(models_dir, ids, n, out, seed=seed, scene_id=scene_id, objects_per_image=(1, per_image),
-                     n_distractors=(0, distractors), backend=backend,
+                     n_distractors=(0, distractors), backend=backend, split=split,
                      progress=lambda i, tot: pg.update(task, completed=i))
         console.print(f"{n} images written under {out}")
+        if split == "test":
+            from sixd_models.synth import write_test_files
+            c = write_test_files(out, models_dir)
+            console.print(f"{c['n_targets']} targets in {out / 'test_targets_bop19.json'}, GT-box detections in "
+                          f"{out / 'detections_gt.json'}")
     run_guarded(go)
 
 

@@ -243,7 +243,8 @@ def _postprocess(rng, img: np.ndarray, noise_bank: np.ndarray) -> np.ndarray:
 def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int = 0, K=None,
              width: int = 640, height: int = 480, dist_range_mm=(500.0, 1300.0), objects_per_image=(1, 1),
              n_distractors=(0, 3), backend: str = "auto", scene_id: int = 0, progress=None,
-             backgrounds_dir=None, min_visib_fract: float = 0.1, center_margin: float = 0.05) -> dict:
+             backgrounds_dir=None, min_visib_fract: float = 0.1, center_margin: float = 0.05,
+             split: str = "train") -> dict:
     """Render n_images synthetic BOP images of the objects obj_ids (BOP ids, models_dir/obj_XXXXXX.ply).
 
     K: (3,3) intrinsics (default LM-O), image width x height px. dist_range_mm: (min, max) depth of
@@ -276,7 +277,7 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
     meshes = {o: load_mesh(models_dir / f"obj_{o:06d}.ply") for o in sorted(set(obj_ids))}
 
     out_dir = Path(out_dir)
-    scene_dir = out_dir / "train" / f"{scene_id:06d}"
+    scene_dir = out_dir / split / f"{scene_id:06d}"
     for sub in ("rgb", "depth", "mask_visib"):
         (scene_dir / sub).mkdir(parents=True, exist_ok=True)
     with open(out_dir / "camera.json", "w") as f:
@@ -401,3 +402,34 @@ def _write_json(path: Path, d: dict):
     with open(tmp, "w") as f:
         f.write("{\n" + ",\n".join(f"  {json.dumps(k)}: {json.dumps(v)}" for k, v in d.items()) + "\n}\n")
     os.replace(tmp, path)
+
+
+def write_test_files(out_dir, models_dir, split: str = "test", min_visib_fract: float = 0.1) -> dict:
+    """Make a generated split usable by `sixd bop` / `sixd eval` as a held-out test set.
+
+    Writes out_dir/test_targets_bop19.json (instances with visib_fract >= min_visib_fract),
+    out_dir/detections_gt.json (BOP'22 detections from the GT visible boxes, score 1) and links
+    out_dir/models -> models_dir. Returns counts.
+    """
+    out_dir, models_dir = Path(out_dir), Path(models_dir).resolve()
+    targets, dets = [], []
+    for sd in sorted((out_dir / split).iterdir()):
+        if not (sd / "scene_gt.json").is_file():
+            continue
+        gt = json.loads((sd / "scene_gt.json").read_text())
+        info = json.loads((sd / "scene_gt_info.json").read_text())
+        for im in sorted(gt, key=int):
+            count: dict[int, int] = {}
+            for a, inf in zip(gt[im], info[im]):
+                if inf["visib_fract"] >= min_visib_fract and inf["bbox_visib"][2] > 0:
+                    count[a["obj_id"]] = count.get(a["obj_id"], 0) + 1
+                    dets.append({"scene_id": int(sd.name), "image_id": int(im), "category_id": a["obj_id"],
+                                 "score": 1.0, "bbox": inf["bbox_visib"], "time": 0.0})
+            targets += [{"scene_id": int(sd.name), "im_id": int(im), "obj_id": o, "inst_count": n}
+                        for o, n in sorted(count.items())]
+    (out_dir / "test_targets_bop19.json").write_text(json.dumps(targets))
+    (out_dir / "detections_gt.json").write_text(json.dumps(dets))
+    link = out_dir / "models"
+    if not link.exists():
+        link.symlink_to(models_dir, target_is_directory=True)
+    return {"n_targets": len(targets), "n_detections": len(dets)}

@@ -54,7 +54,9 @@ STAGES = ("roi", "initializer", "moc", "encoder", "ddim", "pnp", "total")
 GRAPH_OPS = ("Conv", "ConvTranspose", "MatMul", "Gemm")
 SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512vl", "avx512_vnni",
               "avx512_bf16", "avx_vnni", "amx_tile", "amx_bf16", "amx_int8", "neon", "asimd", "sve")
-DEFAULT_DATASET = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo"
+# ../shared/data/lmo beside the checkout (editable install), else relative to the working directory
+_CHECKOUT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo"
+DEFAULT_DATASET = _CHECKOUT_DATA if _CHECKOUT_DATA.is_dir() else Path("..") / "shared" / "data" / "lmo"
 DEFAULT_CACHE = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "sixd" / "bench"
 
 Progress = Callable[[str], None]
@@ -340,20 +342,22 @@ class TorchSession:
     graph: "initializer" | "encoder" | "step", modules from the checkpoint (eval, inference_mode).
     """
 
-    def __init__(self, graph: str, init, den, torch):
-        self.graph, self.torch = graph, torch
+    def __init__(self, graph: str, init, den, torch, device: str = "cpu"):
+        self.graph, self.torch, self.device = graph, torch, device
         self.fn = {"initializer": lambda f: init(f["roi"]), "encoder": lambda f: (den.encoder(f["f_app"]),),
                    "step": lambda f: (den.step(f["d_k"], f["k"], f["f_enc"]),)}[graph]
 
     def run(self, _outputs, feeds: dict) -> list[np.ndarray]:
         t = self.torch
         with t.inference_mode():
-            out = self.fn({k: t.from_numpy(np.ascontiguousarray(v)) for k, v in feeds.items()})
-        return [o.numpy() for o in out]
+            out = self.fn({k: t.from_numpy(np.ascontiguousarray(v)).to(self.device) for k, v in feeds.items()})
+            return [o.cpu().numpy() for o in out]
 
 
-def torch_estimator(est, checkpoint: Path | str, threads: int = 2):
-    """A copy of a PoseEstimator whose three graphs run in torch eager from `checkpoint` (needs torch)."""
+def torch_estimator(est, checkpoint: Path | str, threads: int = 2, device: str = "cpu"):
+    """A copy of a PoseEstimator whose three graphs run in torch eager from `checkpoint` (needs torch).
+
+    device "cuda" runs them on the GPU when torch has one (else the CPU)."""
     _torch_threads_passive()
     import torch
     from sixd_models.train import load_checkpoint, models_from_checkpoint
@@ -365,8 +369,11 @@ def torch_estimator(est, checkpoint: Path | str, threads: int = 2):
     if cfg.n_keypoints != len(est.kp3d) or cfg.roi_size != est.roi_size:
         raise SixdError(f"checkpoint {checkpoint} does not match bundle {est.bundle.path} "
                         f"(N {cfg.n_keypoints} vs {len(est.kp3d)}, R {cfg.roi_size} vs {est.roi_size})")
+    dev = "cuda" if device == "cuda" and torch.cuda.is_available() else "cpu"
+    init, den = init.to(dev), den.to(dev)
     te = copy.copy(est)
-    te.sessions = {g: TorchSession(g, init, den, torch) for g in ("initializer", "encoder", "step")}
+    te.sessions = {g: TorchSession(g, init, den, torch, dev) for g in ("initializer", "encoder", "step")}
+    te.torch_device = dev
     return te
 
 
@@ -608,7 +615,7 @@ def child_peak_rss(cmd: Sequence[str], timeout_s: float = 300.0) -> dict:
 
 
 def predict_peak_rss(bundle_dir: Path, frame: Frame, box, threads: int, steps=None, samples=None,
-                     timeout_s: float = 300.0) -> dict:
+                     device: str = "cpu", timeout_s: float = 300.0) -> dict:
     """Peak RSS of `sixd predict` on one real ROI, run as a subprocess (the installed console script when
     on PATH, else the same app through this Python)."""
     import shutil
@@ -619,6 +626,8 @@ def predict_peak_rss(bundle_dir: Path, frame: Frame, box, threads: int, steps=No
         args += ["--steps", str(steps)]
     if samples:
         args += ["--samples", str(samples)]
+    if device != "cpu":
+        args += ["--device", device]
     exe = shutil.which("sixd", path=str(Path(sys.executable).parent)) or shutil.which("sixd")
     cmd = [exe] if exe else [sys.executable, "-c", "from sixd_cli.main import app; app()"]
     r = child_peak_rss(cmd + args, timeout_s)
@@ -676,14 +685,19 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None) -> dict:
         res["notes"].append(f"untrained {opt.config} bundle (random weights): keypoints are garbage, so PnP "
                             "mostly takes its fallback path; its time is an upper bound")
     else:
-        bdir = load_bundle(opt.bundle, opt.model_dir).path
+        try:
+            bdir = load_bundle(opt.bundle, opt.model_dir).path
+        except SixdError as e:
+            raise SixdError(f"{e} (bench: --bundle NAME|DIR, --model-dir DIR, or --config small|paper for an "
+                            "untrained bundle)") from None
     est = PoseEstimator.from_bundle(bdir, threads=opt.threads, device=opt.device)
     m = opt.samples or est.default_samples
     steps = opt.steps or est.default_steps
     res["bundle"] = {"path": str(bdir), "obj_id": est.obj_id, "obj_name": est.obj_name, "roi_size": est.roi_size,
                      "n_keypoints": len(est.kp3d), "samples": m, "steps": steps, "checkpoint": checkpoint,
                      "model_config": est.bundle.manifest.get("model_config", {}).get("name"),
-                     "trained": not est.bundle.manifest.get("recipe", {}).get("untrained", False)}
+                     "trained": not est.bundle.manifest.get("recipe", {}).get("untrained", False),
+                     "ort_provider": est.sessions["initializer"].get_providers()[0]}
     frames = load_frames(opt.dataset, opt.detections, est.obj_id, opt.split_images)
     say(f"{len(frames)} images, {sum(len(f.boxes) for f in frames)} detections")
     images = ImageCache()
@@ -705,12 +719,13 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None) -> dict:
     if opt.split:
         say(f"whole split ({len(frames)} images)")
         res["split"] = _split(est, frames, opt.steps, opt.samples)
-    res["memory"] = {"bench_ort_peak_rss_mb": maxrss_mb()}       # before torch is imported
+    res["memory"] = {"bench_ort_peak_rss_mb": maxrss_mb(),      # before torch is imported (unless a
+                     "torch_imported_before": "torch" in sys.modules}   # random bundle was just built)
     if opt.predict_rss:
         say("sixd predict peak RSS (subprocess)")
         f = next((f for f in frames if f.own), frames[0])
         res["memory"]["sixd_predict"] = predict_peak_rss(bdir, f, f.boxes[f.own[0]] if f.own else f.boxes[0],
-                                                         opt.threads, opt.steps, opt.samples)
+                                                         opt.threads, opt.steps, opt.samples, opt.device)
     te = None
     if opt.torch:
         if checkpoint is None:
@@ -719,7 +734,8 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None) -> dict:
             res["notes"].append("no torch baseline: torch is not installed")
         else:
             say("torch eager baseline")
-            te = torch_estimator(est, checkpoint, opt.threads)
+            te = torch_estimator(est, checkpoint, opt.threads, opt.device)
+            res["machine"]["torch_device"] = te.torch_device
             t_single, kp_t = _single(te, frames, images, opt.repeats, opt.steps, opt.samples)
             t_batched = _batched(te, frames, images, opt.repeats, opt.steps, opt.samples)
             res["single"]["torch"], res["batched"]["torch"] = t_single, t_batched
@@ -727,7 +743,11 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None) -> dict:
                 o, t = res[mode]["ort"]["stages"], res[mode]["torch"]["stages"]
                 res[mode]["torch_over_ort"] = {s: t[s]["median"] / o[s]["median"] for s in o
                                                if s in t and o[s]["median"] > 0}
-            res["single"]["keypoints_max_diff_px"] = float(max(np.abs(a - b).max() for a, b in zip(kp_ort, kp_t)))
+            diff = float(max(np.abs(a - b).max() for a, b in zip(kp_ort, kp_t)))
+            res["single"]["keypoints_max_diff_px"] = diff
+            if not diff < 0.5:
+                res["notes"].append(f"torch and onnxruntime keypoints differ by up to {diff:.2f} px: "
+                                    f"is {checkpoint} the checkpoint this bundle was exported from?")
 
     flops_ok = _version("onnx") is not None
     if not flops_ok:

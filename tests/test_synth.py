@@ -127,3 +127,24 @@ def test_bad_input(tmp_path):
         generate(MODELS, [], 1, tmp_path / "o")
     with pytest.raises(SixdError):
         generate(MODELS, [9], 1, tmp_path / "o", dist_range_mm=(0, 10))
+
+
+def test_test_split_files_match_the_ground_truth(tmp_path):
+    """A generated test split has targets and GT-box detections that the BOP reader accepts."""
+    from sixd_infer.bop import BopDataset, load_detections
+    from sixd_models.synth import generate, write_test_files
+    models = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "lmo" / "models"
+    if not models.is_dir():
+        pytest.skip("LM-O models not found")
+    generate(models, [9], 3, tmp_path, seed=11, backend="numpy", split="test", n_distractors=(0, 0))
+    c = write_test_files(tmp_path, models)
+    ds = BopDataset(tmp_path)
+    tg = ds.targets()
+    dets = load_detections(tmp_path / "detections_gt.json")
+    assert len(tg) == c["n_targets"] == 3
+    info = json.loads((tmp_path / "test" / "000000" / "scene_gt_info.json").read_text())
+    for t in tg:
+        (d,) = dets[(t.scene_id, t.im_id)]
+        assert list(d.bbox) == info[str(t.im_id)][0]["bbox_visib"]
+        assert len(ds.gt(t.scene_id, t.im_id, 9)) == 1
+    assert ds.object_info(9).diameter > 100
