@@ -1,6 +1,7 @@
 """Synthetic generator tests: BOP schema, masks vs gt_info, reprojection vs bbox, reproducibility."""
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
