@@ -84,15 +84,15 @@ def render(res: dict, command: str | None = None, out=None) -> None:
             highlight=False)
 
     pk = res["matmul"]
-    g = Table(title=f"ONNX graphs alone; matmul peak {pk['gflops']:.0f} GFLOP/s (numpy float32 {pk['n']}^2, median; "
-                    f"{pk['gflops_before']:.0f} before, {pk['gflops_after']:.0f} after)")
-    for col in ("graph", "B", "M", "GFLOP", "ort ms\nmed / p90", "GFLOP/s", "% of\npeak", "torch ms\nmedian",
-                "torch /\nort"):
+    g = Table(title=f"ONNX graphs alone, in turns with a numpy float32 {pk['n']}^2 matmul "
+                    f"(peak {pk['gflops']:.0f} GFLOP/s median, {pk['gflops_best']:.0f} best)")
+    for col in ("graph", "B", "M", "GFLOP", "ort ms\nmed / p90", "GFLOP/s", "matmul\nGFLOP/s", "% of\npeak",
+                "torch ms\nmedian", "torch /\nort"):
         g.add_column(col, justify="left" if col == "graph" else "right")
     for r in res["graphs"]:
         g.add_row(r["graph"], str(r["B"]), "-" if r["M"] is None else str(r["M"]),
                   f"{r['flops'] / 1e9:.3f}" if "flops" in r else "-", _ms(r["ort_ms"]),
-                  f"{r['gflops_per_s']:.1f}" if "gflops_per_s" in r else "-",
+                  f"{r['gflops_per_s']:.1f}" if "gflops_per_s" in r else "-", f"{r['peak_gflops']:.0f}",
                   f"{100 * r['efficiency']:.0f}%" if "efficiency" in r else "-",
                   f"{r['torch_ms']['median']:.1f}" if "torch_ms" in r else "-", _x(r.get("torch_over_ort")))
     c.print(g)

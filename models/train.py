@@ -32,6 +32,22 @@ def _log(run_dir: Path, rec: dict) -> None:
         f.write(json.dumps(rec) + "\n")
 
 
+def _optimise(opt, loss, clip_params=None) -> None:
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if clip_params is not None:
+        torch.nn.utils.clip_grad_norm_(clip_params, 1.0)
+    opt.step()
+
+
+def _report(run_dir: Path, stage: int, it: int, total: int, loss: float, opt, wall_s: float, tcfg: TrainConfig,
+            progress: Progress | None) -> None:
+    if progress:
+        progress(f"stage{stage}", it, total, loss)
+    if it % tcfg.log_every == 0:
+        _log(run_dir, {"stage": stage, "iter": it, "loss": loss, "lr": opt.param_groups[0]["lr"], "wall_s": wall_s})
+
+
 def _lr(base: float, it: int, total: int, warmup: int = 100) -> float:
     """Linear warm-up then cosine decay to 5% of base."""
     if it < warmup:
@@ -92,14 +108,8 @@ def stage1(run_dir: Path, data_roots, obj_id: int, keypoints_3d: np.ndarray, cfg
         b = sampler.sample(tcfg.batch_size, rng)
         hm, _ = init(torch.from_numpy(b["roi"]))
         loss = heatmap_loss(hm, torch.from_numpy(b["heatmaps"]))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if progress:
-            progress("stage1", it + 1, total, loss.item())
-        if (it + 1) % tcfg.log_every == 0:
-            _log(run_dir, {"stage": 1, "iter": it + 1, "loss": loss.item(), "lr": opt.param_groups[0]["lr"],
-                           "wall_s": wall0 + time.time() - t0})
+        _optimise(opt, loss)
+        _report(run_dir, 1, it + 1, total, loss.item(), opt, wall0 + time.time() - t0, tcfg, progress)
         if (it + 1) % tcfg.checkpoint_every == 0 or it + 1 == total:
             save_checkpoint(ck_path, initializer=init.state_dict(), opt=opt.state_dict(), iteration=it + 1,
                             model_cfg=asdict(cfg), train_cfg=asdict(tcfg), obj_id=obj_id,
@@ -153,15 +163,8 @@ def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | No
         bt = diffusion_batch(init, sampler, cfg, tcfg, abar, rng)
         pred = den(bt["d_k"], bt["k"], bt["f_app"])
         loss = F.mse_loss(pred, bt["d0"])
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(den.parameters(), 1.0)
-        opt.step()
-        if progress:
-            progress("stage2", it + 1, total, loss.item())
-        if (it + 1) % tcfg.log_every == 0:
-            _log(run_dir, {"stage": 2, "iter": it + 1, "loss": loss.item(), "lr": opt.param_groups[0]["lr"],
-                           "wall_s": wall0 + time.time() - t0})
+        _optimise(opt, loss, clip_params=den.parameters())
+        _report(run_dir, 2, it + 1, total, loss.item(), opt, wall0 + time.time() - t0, tcfg, progress)
         if (it + 1) % tcfg.checkpoint_every == 0 or it + 1 == total:
             save_checkpoint(ck_path, initializer=init.state_dict(), denoiser=den.state_dict(), opt=opt.state_dict(),
                             iteration=it + 1, model_cfg=s1["model_cfg"], train_cfg=asdict(tcfg),

@@ -5,22 +5,23 @@
 
 What is measured, all in one process and one run (so ratios hold on a noisy machine):
 
+* ``sweep``: keypoints (graphs + MoC + DDIM) for B = 1, 2, 4, 8 real ROIs: objects/s vs batch size.
+* ``split``: whole-split throughput, objects/s, image read + batched pipeline, image by image.
+* ``memory``: peak RSS (``ru_maxrss``) of this process after those two, before torch is imported,
+  and after the torch baseline; and of a ``sixd predict`` subprocess (:func:`child_peak_rss`).
 * ``single``: one object per call, ``PoseEstimator.predict`` on real ROIs (the bundle's object's
   detections in the LM-O photographs, cycled); per stage roi / initializer / moc / encoder / ddim /
   pnp / total, median and p90 in ms over ``repeats`` calls after one warm-up call.
 * ``batched``: all detections of one image (top ``inst_count`` per target, as ``sixd bop`` picks
   them) as one batch through the graphs (``PoseEstimator.keypoints`` with B > 1), then PnP per
-  object; per batch and per object. Every ROI goes through the benchmark's bundle whatever its
-  detected class: the cost of a ROI does not depend on the object (PnP aside).
-* ``sweep``: keypoints (graphs + MoC + DDIM) for B = 1, 2, 4, 8 real ROIs: objects/s vs batch size.
-* ``split``: whole-split throughput, objects/s, image read + batched pipeline, image by image.
-* ``graphs``: each ONNX graph timed alone at B = 1 and the median image batch, its FLOPs
-  (:func:`count_flops`) and achieved GFLOP/s, beside a float32 numpy matmul peak measured in the
-  same run (:func:`matmul_peak`, before and after the graphs; efficiency = GFLOP/s / peak).
-* ``torch``: the same pipeline code with the three graphs run by torch eager on the same
-  checkpoint (:class:`TorchSession` stands in for the onnxruntime sessions), ratio torch / ort.
-* ``memory``: peak RSS (``ru_maxrss``) of this process before torch is imported, after the torch
-  baseline, and of a ``sixd predict`` subprocess (``os.wait4`` rusage of that child alone).
+  object (:func:`predict_batch`); per batch and per object. Every ROI goes through the benchmark's
+  bundle whatever its detected class: a ROI's cost does not depend on the object (PnP aside).
+* ``torch``: in ``single`` and ``batched``, the same pipeline code with the three graphs run by torch
+  eager on the same checkpoint (:class:`TorchSession` stands in for the onnxruntime sessions); the
+  two backends take turns call by call, ratio torch / ort per stage.
+* ``graphs``: each ONNX graph alone at B = 1 and the median image batch, its FLOPs
+  (:func:`count_flops`) and achieved GFLOP/s, beside a float32 numpy matmul peak (2048^3, numpy's
+  BLAS on all cores) timed in turns with it; efficiency = GFLOP/s / peak of the same minutes.
 
 Untrained bundles (``config="paper"|"small"``, random weights) give garbage keypoints, so PnP
 mostly takes its slow fallback path there: their PnP figures are an upper bound. The graph,
@@ -41,7 +42,7 @@ import shlex
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from importlib import metadata
 from pathlib import Path
 from typing import Callable, Sequence
@@ -113,34 +114,6 @@ def machine_info() -> dict:
             "versions": {"numpy": np.__version__, "onnxruntime": ort.__version__, "opencv": cv2.__version__,
                          "torch": _version("torch"), "onnx": _version("onnx")},
             "ort_providers": ort.get_available_providers()}
-
-
-def matmul_peak(n: int = 2048, repeats: int = 5) -> dict:
-    """float32 numpy matmul n x n @ n x n (2 n^3 FLOP), timed `repeats` times after a warm-up.
-
-    -> {gflops (median), gflops_best, ms (median), samples_ms}. Uses numpy's BLAS with its default
-    thread count (all cores).
-    """
-    rng = np.random.default_rng(0)
-    a = rng.standard_normal((n, n), dtype=np.float32)
-    b = rng.standard_normal((n, n), dtype=np.float32)
-    out = np.empty((n, n), dtype=np.float32)
-    np.matmul(a, b, out=out)
-    ts = []
-    for _ in range(max(1, int(repeats))):
-        t0 = time.perf_counter()
-        np.matmul(a, b, out=out)
-        ts.append((time.perf_counter() - t0) * 1e3)
-    flop = 2.0 * n ** 3
-    return {"n": n, "gflops": flop / np.median(ts) / 1e6, "gflops_best": flop / min(ts) / 1e6,
-            "ms": float(np.median(ts)), "samples_ms": [round(t, 3) for t in ts]}
-
-
-def _pool_peaks(a: dict, b: dict) -> dict:
-    ts = a["samples_ms"] + b["samples_ms"]
-    flop = 2.0 * a["n"] ** 3
-    return {"n": a["n"], "gflops": flop / np.median(ts) / 1e6, "gflops_best": flop / min(ts) / 1e6,
-            "gflops_before": a["gflops"], "gflops_after": b["gflops"], "ms": float(np.median(ts)), "samples_ms": ts}
 
 
 # ---------------------------------------------------------------------------------- FLOP count
@@ -474,35 +447,53 @@ def predict_batch(est, image: np.ndarray, K: np.ndarray, boxes: Sequence, *, ste
     return poses, tm
 
 
-def _single(est, frames, images, repeats, steps, samples) -> tuple[dict, list]:
-    """repeats + 1 (warm-up) predict() calls cycling over the object's ROIs."""
+def _order(backends: dict, r: int) -> list:
+    """Backends in alternating order per repeat, so slow drifts of a shared machine hit them alike."""
+    names = list(backends)
+    return names if r % 2 == 0 else names[::-1]
+
+
+def _single(backends: dict, frames, images, repeats, steps, samples) -> tuple[dict, dict]:
+    """repeats + 1 (warm-up) predict() calls per backend, cycling over the object's ROIs; the backends
+    take turns on each ROI. -> ({backend: result}, {backend: [keypoints_2d per call]})."""
     jobs = [(f, f.boxes[i]) for f in frames for i in f.own] or [(f, f.boxes[0]) for f in frames]
-    runs, paths, kps = [], {}, []
+    runs = {n: [] for n in backends}
+    paths = {n: {} for n in backends}
+    kps = {n: [] for n in backends}
     for r in range(repeats + 1):
         f, box = jobs[r % len(jobs)]
-        pose = est.predict(images[f.path], f.K, box, steps=steps, samples=samples, seed=r)
-        if r:
-            runs.append(dict(pose.timings_ms))
-            paths[pose.pnp_path] = paths.get(pose.pnp_path, 0) + 1
-        kps.append(pose.keypoints_2d)
-    return {"stages": _stage_stats(runs), "pnp_paths": paths, "n_rois": len(jobs),
-            "objects_per_s": 1e3 / stats([r["total"] for r in runs])["median"]}, kps
+        for n in _order(backends, r):
+            pose = backends[n].predict(images[f.path], f.K, box, steps=steps, samples=samples, seed=r)
+            if r:
+                runs[n].append(dict(pose.timings_ms))
+                paths[n][pose.pnp_path] = paths[n].get(pose.pnp_path, 0) + 1
+            kps[n].append(pose.keypoints_2d)
+    out = {n: {"stages": _stage_stats(runs[n]), "pnp_paths": paths[n], "n_rois": len(jobs),
+               "objects_per_s": 1e3 / stats([x["total"] for x in runs[n]])["median"]} for n in backends}
+    return out, kps
 
 
-def _batched(est, frames, images, repeats, steps, samples) -> dict:
-    runs, per_obj, sizes, paths = [], [], [], {}
+def _batched(backends: dict, frames, images, repeats, steps, samples) -> dict:
+    """repeats + 1 (warm-up) images per backend, all their detections as one batch; backends take turns."""
+    runs = {n: [] for n in backends}
+    per_obj = {n: [] for n in backends}
+    paths = {n: {} for n in backends}
+    sizes = []
     for r in range(repeats + 1):
         f = frames[r % len(frames)]
-        poses, tm = predict_batch(est, images[f.path], f.K, f.boxes, steps=steps, samples=samples, seed=r)
         if r:
-            runs.append(tm)
-            per_obj.append({k: v / len(f.boxes) for k, v in tm.items()})
             sizes.append(len(f.boxes))
-            for p in poses:
-                paths[p.pnp_path] = paths.get(p.pnp_path, 0) + 1
-    n_obj, t_tot = sum(sizes), sum(r["total"] for r in runs)
-    return {"stages": _stage_stats(runs), "per_object": _stage_stats(per_obj), "batch_sizes": stats(sizes),
-            "objects_per_s": 1e3 * n_obj / t_tot, "pnp_paths": paths}
+        for n in _order(backends, r):
+            poses, tm = predict_batch(backends[n], images[f.path], f.K, f.boxes, steps=steps, samples=samples,
+                                      seed=r)
+            if r:
+                runs[n].append(tm)
+                per_obj[n].append({k: v / len(f.boxes) for k, v in tm.items()})
+                for p in poses:
+                    paths[n][p.pnp_path] = paths[n].get(p.pnp_path, 0) + 1
+    return {n: {"stages": _stage_stats(runs[n]), "per_object": _stage_stats(per_obj[n]),
+                "batch_sizes": stats(sizes), "objects_per_s": 1e3 * sum(sizes) / sum(x["total"] for x in runs[n]),
+                "pnp_paths": paths[n]} for n in backends}
 
 
 def _sweep(est, crops: np.ndarray, batch_sizes, repeats, steps, samples) -> list[dict]:
@@ -549,35 +540,48 @@ def _graph_feeds(est, crops: np.ndarray, m: int) -> dict:
     return {"initializer": {"roi": roi}, "encoder": {"f_app": f_app}, "step": {"d_k": d_k, "k": k, "f_enc": f_enc}}
 
 
-def _time_graph(sess, feeds, repeats) -> dict:
-    sess.run(None, feeds)
-    ts = []
-    for _ in range(max(1, repeats)):
-        t0 = time.perf_counter()
-        sess.run(None, feeds)
-        ts.append((time.perf_counter() - t0) * 1e3)
-    return stats(ts)
-
-
-def _graphs(est, crops, batches, m, repeats, flops_ok: bool, torch_est=None) -> list[dict]:
-    rows = []
+def _graphs(backends: dict, crops, batches, m, repeats, flops_ok: bool, matmul_n: int) -> tuple[list, list]:
+    """Each graph alone at each batch size: per repeat one run per backend and one matmul peak sample,
+    in turns, so each row's efficiency compares with the peak of the same minutes.
+    -> (rows, all matmul samples ms)."""
+    est = backends["ort"]
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((matmul_n, matmul_n), dtype=np.float32)
+    b = rng.standard_normal((matmul_n, matmul_n), dtype=np.float32)
+    c = np.empty_like(a)
+    np.matmul(a, b, out=c)
+    mm_flop = 2.0 * matmul_n ** 3
+    rows, all_mm = [], []
     for B in batches:
         feeds = _graph_feeds(est, crops[np.arange(B) % len(crops)], m)
         for g in ("initializer", "encoder", "step"):
             shapes = {k: list(v.shape) for k, v in feeds[g].items()}
+            ts, mm = {n: [] for n in backends}, []
+            for n in backends:                                        # warm-up
+                backends[n].sessions[g].run(None, feeds[g])
+            for r in range(max(1, repeats)):
+                for n in _order(backends, r):
+                    t0 = time.perf_counter()
+                    backends[n].sessions[g].run(None, feeds[g])
+                    ts[n].append((time.perf_counter() - t0) * 1e3)
+                t0 = time.perf_counter()
+                np.matmul(a, b, out=c)
+                mm.append((time.perf_counter() - t0) * 1e3)
+            all_mm += mm
             row = {"graph": g, "B": int(B), "M": int(m) if g == "step" else None, "shapes": shapes,
-                   "ort_ms": _time_graph(est.sessions[g], feeds[g], repeats)}
+                   "ort_ms": stats(ts["ort"]), "peak_gflops": mm_flop / np.median(mm) / 1e6}
             if flops_ok:
                 fl = count_flops(est.bundle.graph(g), shapes)
                 row["flops"], row["flops_by_op"] = fl["total"], fl["by_op"]
                 row["gflops_per_s"] = fl["total"] / row["ort_ms"]["median"] / 1e6
+                row["efficiency"] = row["gflops_per_s"] / row["peak_gflops"]
                 if fl["unresolved"]:
                     row["flops_unresolved"] = fl["unresolved"]
-            if torch_est is not None:
-                row["torch_ms"] = _time_graph(torch_est.sessions[g], feeds[g], repeats)
+            if "torch" in backends:
+                row["torch_ms"] = stats(ts["torch"])
                 row["torch_over_ort"] = row["torch_ms"]["median"] / row["ort_ms"]["median"]
             rows.append(row)
-    return rows
+    return rows, all_mm
 
 
 def maxrss_mb(who: int = resource.RUSAGE_SELF) -> float:
@@ -709,13 +713,9 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None) -> dict:
             break
     crops = np.stack(crops[:need])
 
-    say("one object per call (onnxruntime)")
-    single, kp_ort = _single(est, frames, images, opt.repeats, opt.steps, opt.samples)
-    say("one image as a batch (onnxruntime)")
-    batched = _batched(est, frames, images, opt.repeats, opt.steps, opt.samples)
+    # phase 1, onnxruntime only (torch not imported): batch sweep, whole split, memory
     say("batch-size sweep")
-    sweep = _sweep(est, crops, opt.batch_sizes, max(1, opt.repeats // 2), opt.steps, opt.samples)
-    res.update(single={"ort": single}, batched={"ort": batched}, sweep=sweep)
+    res["sweep"] = _sweep(est, crops, opt.batch_sizes, max(1, opt.repeats // 2), opt.steps, opt.samples)
     if opt.split:
         say(f"whole split ({len(frames)} images)")
         res["split"] = _split(est, frames, opt.steps, opt.samples)
@@ -726,43 +726,41 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None) -> dict:
         f = next((f for f in frames if f.own), frames[0])
         res["memory"]["sixd_predict"] = predict_peak_rss(bdir, f, f.boxes[f.own[0]] if f.own else f.boxes[0],
                                                          opt.threads, opt.steps, opt.samples, opt.device)
-    te = None
+    # phase 2: onnxruntime and the torch eager baseline taking turns
+    backends = {"ort": est}
     if opt.torch:
         if checkpoint is None:
             res["notes"].append("no torch baseline: pass --checkpoint stage2.pt of this bundle (or use --config)")
         elif _version("torch") is None:
             res["notes"].append("no torch baseline: torch is not installed")
         else:
-            say("torch eager baseline")
-            te = torch_estimator(est, checkpoint, opt.threads, opt.device)
-            res["machine"]["torch_device"] = te.torch_device
-            t_single, kp_t = _single(te, frames, images, opt.repeats, opt.steps, opt.samples)
-            t_batched = _batched(te, frames, images, opt.repeats, opt.steps, opt.samples)
-            res["single"]["torch"], res["batched"]["torch"] = t_single, t_batched
-            for mode in ("single", "batched"):
-                o, t = res[mode]["ort"]["stages"], res[mode]["torch"]["stages"]
-                res[mode]["torch_over_ort"] = {s: t[s]["median"] / o[s]["median"] for s in o
-                                               if s in t and o[s]["median"] > 0}
-            diff = float(max(np.abs(a - b).max() for a, b in zip(kp_ort, kp_t)))
-            res["single"]["keypoints_max_diff_px"] = diff
-            if not diff < 0.5:
-                res["notes"].append(f"torch and onnxruntime keypoints differ by up to {diff:.2f} px: "
-                                    f"is {checkpoint} the checkpoint this bundle was exported from?")
-
+            say("loading the torch eager baseline")
+            backends["torch"] = torch_estimator(est, checkpoint, opt.threads, opt.device)
+            res["machine"]["torch_device"] = backends["torch"].torch_device
+    say("one object per call")
+    res["single"], kps = _single(backends, frames, images, opt.repeats, opt.steps, opt.samples)
+    say("one image as a batch")
+    res["batched"] = _batched(backends, frames, images, opt.repeats, opt.steps, opt.samples)
+    if "torch" in backends:
+        for mode in ("single", "batched"):
+            o, t = res[mode]["ort"]["stages"], res[mode]["torch"]["stages"]
+            res[mode]["torch_over_ort"] = {s: t[s]["median"] / o[s]["median"] for s in o
+                                           if s in t and o[s]["median"] > 0}
+        diff = float(max(np.abs(a - b).max() for a, b in zip(kps["ort"], kps["torch"])))
+        res["single"]["keypoints_max_diff_px"] = diff
+        if not diff < 0.5:
+            res["notes"].append(f"torch and onnxruntime keypoints differ by up to {diff:.2f} px: "
+                                f"is {checkpoint} the checkpoint this bundle was exported from?")
     flops_ok = _version("onnx") is not None
     if not flops_ok:
         res["notes"].append("onnx is not installed: no FLOP counts (pip install onnx)")
-    say("graphs alone, between two matmul peak measurements")
-    n_peak = max(3, min(opt.repeats, 10))
-    peak0 = matmul_peak(opt.matmul_n, n_peak)
-    med_b = int(round(batched["batch_sizes"]["median"]))
-    graphs = _graphs(est, crops, sorted({1, med_b}), m, opt.repeats, flops_ok, torch_est=te)
-    peak = _pool_peaks(peak0, matmul_peak(opt.matmul_n, n_peak))
-    for g in graphs:
-        if "gflops_per_s" in g:
-            g["efficiency"] = g["gflops_per_s"] / peak["gflops"]
-    res.update(matmul=peak, graphs=graphs)
-    if te is not None:
+    say("graphs alone, in turns with a matmul peak")
+    med_b = int(round(res["batched"]["ort"]["batch_sizes"]["median"]))
+    res["graphs"], mm = _graphs(backends, crops, sorted({1, med_b}), m, opt.repeats, flops_ok, opt.matmul_n)
+    flop = 2.0 * opt.matmul_n ** 3
+    res["matmul"] = {"n": opt.matmul_n, "gflops": flop / np.median(mm) / 1e6, "gflops_best": flop / min(mm) / 1e6,
+                     "ms": float(np.median(mm)), "samples_ms": [round(t, 3) for t in mm]}
+    if "torch" in backends:
         res["memory"]["bench_with_torch_peak_rss_mb"] = maxrss_mb()
     res["machine"]["loadavg_1m_end"] = round(os.getloadavg()[0], 2)
     return res
