@@ -237,10 +237,10 @@ def test_tless_two_instances_found():
     # Measured (OpenCV 5.1): GT1 2.8 deg / 14.6 mm (304 points), GT0 9.6 deg / 19.2 mm (211 points), and a
     # third pose (77 points, 46 % footprint coverage) right of GT0 where no GT instance is annotated.
     assert r1 < 10.0 and t1 < 20.0
-    # GT0 meets the 10 deg / 20 mm with the default settings, but only just: its correspondences
-    # support a ridge of poses (see the next test), so other RANSAC settings land at 8.8 deg / 26.5 mm or
-    # 13 deg / 11.5 mm. The bound below is the one that holds across them.
-    assert r0 < 15.0 and t0 < 30.0
+    # GT0 meets the 10 deg / 20 mm with the default settings (OpenCV's RANSAC is deterministic for
+    # fixed input), but only just: its correspondences support a ridge of poses (see the next test), so
+    # other RANSAC settings land at 8.8 deg / 26.5 mm or 13 deg / 11.5 mm.
+    assert r0 < 10.0 and t0 < 20.0
     # no slot is spent on the 180-degree flip of GT1 (240 correspondences support it)
     assert all(min(rotation_error_deg(g[:, :3], r.R) for g in gt) < 60.0 or r.n_inliers < 100 for r in out)
     centres = [r.t for r in out]
