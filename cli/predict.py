@@ -122,3 +122,22 @@ def predict(
     """6D pose of one known object in a photo, given its box and the camera intrinsics."""
     run_guarded(_predict, image, obj, bbox, K, camera, model, model_dir, out, overlay, seed, no_diffusion, steps,
                 samples, device, threads)
+
+
+@app.command("models")
+def models_cmd(model_dir: Optional[Path] = typer.Option(None, "--model-dir", help="Extra folder of bundles.")):
+    """List the model bundles found by name (shipped, $SIXD_MODEL_DIR, --model-dir)."""
+    from sixd_infer.bundle import list_bundles
+
+    def go():
+        t = Table(title="model bundles")
+        for c in ("object", "id", "config", "keypoints", "ROI", "accuracy", "path"):
+            t.add_column(c)
+        for b in list_bundles(model_dir):
+            m = b.manifest
+            acc = m.get("accuracy", {})
+            acc_s = ", ".join(f"{k} {v}" for k, v in acc.items() if isinstance(v, (int, float)))
+            t.add_row(b.obj_name, str(b.obj_id), m.get("model_config", {}).get("name", "?"), str(m["n_keypoints"]),
+                      str(m["roi_size"]), acc_s or "-", str(b.path))
+        console.print(t)
+    run_guarded(go)

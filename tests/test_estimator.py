@@ -80,3 +80,14 @@ print('OK', p.t.shape)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "OK (3,)" in r.stdout
+
+
+def test_no_runtime_module_imports_torch():
+    import pkgutil
+
+    import sixd_infer
+    mods = [m.name for m in pkgutil.iter_modules(sixd_infer.__path__)]
+    code = ("import sys, importlib; sys.modules['torch'] = None\n"
+            + "".join(f"importlib.import_module('sixd_infer.{m}')\n" for m in mods) + "print('OK')")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "OK" in r.stdout, r.stderr
