@@ -84,7 +84,7 @@ def render(res: dict, command: str | None = None, out=None) -> None:
             highlight=False)
 
     pk = res["matmul"]
-    g = Table(title=f"ONNX graphs alone, in turns with a numpy float32 {pk['n']}^2 matmul "
+    g = Table(title=f"ONNX graphs alone, between samples of a numpy float32 {pk['n']}^2 matmul "
                     f"(peak {pk['gflops']:.0f} GFLOP/s median, {pk['gflops_best']:.0f} best)")
     for col in ("graph", "B", "M", "GFLOP", "ort ms\nmed / p90", "GFLOP/s", "matmul\nGFLOP/s", "% of\npeak",
                 "torch ms\nmedian", "torch /\nort"):
@@ -173,7 +173,9 @@ def bench(
                            steps=steps, device=device, split_images=split_images,
                            batch_sizes=parse_batch_sizes(batch_sizes), torch=not no_torch,
                            predict_rss=not no_predict_rss, split=not no_split)
-        command = shlex.join(["sixd" if Path(sys.argv[0]).name == "sixd" else Path(sys.argv[0]).name] + sys.argv[1:])
+        argv0 = sys.argv[0]
+        head = ["python", argv0] if argv0.endswith(".py") else ["sixd"]
+        command = shlex.join(head + sys.argv[1:])
         with console.status("benchmarking") as status:
             res = run_benchmark(opt, progress=lambda s: status.update(f"benchmarking: {s}"))
         res["command"] = command

@@ -35,16 +35,12 @@ def run_guarded(fn, *args, **kw):
 from . import predict as _predict  # noqa: E402  (commands register themselves on app)
 from . import train_cmds as _train  # noqa: E402,F401
 
-try:
-    from .evaluate import eval_command
-    app.command("eval", help="ADD(-S) recall at 0.1 d and AUC of a BOP results CSV.")(eval_command)
-except ImportError:  # pragma: no cover - during development
-    pass
+from .evaluate import eval_command  # noqa: E402
 
-try:
-    from . import bop_cmd as _bop  # noqa: F401
-except ImportError:  # pragma: no cover
-    pass
+app.command("eval", help="ADD(-S) recall at 0.1 d and AUC of a BOP results CSV.")(eval_command)
+
+from . import bop_cmd as _bop  # noqa: E402,F401
+from . import bench_cmd as _bench  # noqa: E402,F401
 
 
 def main() -> None:  # pragma: no cover

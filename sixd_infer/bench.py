@@ -21,7 +21,7 @@ What is measured, all in one process and one run (so ratios hold on a noisy mach
   two backends take turns call by call, ratio torch / ort per stage.
 * ``graphs``: each ONNX graph alone at B = 1 and the median image batch, its FLOPs
   (:func:`count_flops`) and achieved GFLOP/s, beside a float32 numpy matmul peak (2048^3, numpy's
-  BLAS on all cores) timed in turns with it; efficiency = GFLOP/s / peak of the same minutes.
+  BLAS on all cores) timed just before and after it; efficiency = GFLOP/s / peak of the same minutes.
 
 Untrained bundles (``config="paper"|"small"``, random weights) give garbage keypoints, so PnP
 mostly takes its slow fallback path there: their PnP figures are an upper bound. The graph,
@@ -540,34 +540,44 @@ def _graph_feeds(est, crops: np.ndarray, m: int) -> dict:
     return {"initializer": {"roi": roi}, "encoder": {"f_app": f_app}, "step": {"d_k": d_k, "k": k, "f_enc": f_enc}}
 
 
+def _block(fn, repeats: int, warm_s: float = 0.05) -> list[float]:
+    """ms of `repeats` back-to-back calls of fn, after warm-up calls for at least warm_s seconds (so
+    the BLAS threads of a preceding matmul have stopped spinning and the caches hold this graph)."""
+    t_end = time.perf_counter() + warm_s
+    fn()
+    while time.perf_counter() < t_end:
+        fn()
+    ts = []
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        fn()
+        ts.append((time.perf_counter() - t0) * 1e3)
+    return ts
+
+
 def _graphs(backends: dict, crops, batches, m, repeats, flops_ok: bool, matmul_n: int) -> tuple[list, list]:
-    """Each graph alone at each batch size: per repeat one run per backend and one matmul peak sample,
-    in turns, so each row's efficiency compares with the peak of the same minutes.
-    -> (rows, all matmul samples ms)."""
+    """Each graph alone at each batch size, `repeats` back-to-back runs per backend, between blocks of
+    matmul peak samples (before the first graph, between graphs, after the last): a row's efficiency is
+    its GFLOP/s over the peak of the blocks just before and after it. -> (rows, all matmul samples ms)."""
     est = backends["ort"]
     rng = np.random.default_rng(0)
     a = rng.standard_normal((matmul_n, matmul_n), dtype=np.float32)
     b = rng.standard_normal((matmul_n, matmul_n), dtype=np.float32)
     c = np.empty_like(a)
-    np.matmul(a, b, out=c)
+    n_mm = max(3, min(int(repeats), 5))
+
+    def mm_block():
+        return _block(lambda: np.matmul(a, b, out=c), n_mm, warm_s=0.0)
+
     mm_flop = 2.0 * matmul_n ** 3
-    rows, all_mm = [], []
+    rows, blocks = [], [mm_block()]
     for B in batches:
         feeds = _graph_feeds(est, crops[np.arange(B) % len(crops)], m)
         for g in ("initializer", "encoder", "step"):
             shapes = {k: list(v.shape) for k, v in feeds[g].items()}
-            ts, mm = {n: [] for n in backends}, []
-            for n in backends:                                        # warm-up
-                backends[n].sessions[g].run(None, feeds[g])
-            for r in range(max(1, repeats)):
-                for n in _order(backends, r):
-                    t0 = time.perf_counter()
-                    backends[n].sessions[g].run(None, feeds[g])
-                    ts[n].append((time.perf_counter() - t0) * 1e3)
-                t0 = time.perf_counter()
-                np.matmul(a, b, out=c)
-                mm.append((time.perf_counter() - t0) * 1e3)
-            all_mm += mm
+            ts = {n: _block(lambda: backends[n].sessions[g].run(None, feeds[g]), repeats) for n in backends}
+            blocks.append(mm_block())
+            mm = blocks[-2] + blocks[-1]
             row = {"graph": g, "B": int(B), "M": int(m) if g == "step" else None, "shapes": shapes,
                    "ort_ms": stats(ts["ort"]), "peak_gflops": mm_flop / np.median(mm) / 1e6}
             if flops_ok:
@@ -581,7 +591,7 @@ def _graphs(backends: dict, crops, batches, m, repeats, flops_ok: bool, matmul_n
                 row["torch_ms"] = stats(ts["torch"])
                 row["torch_over_ort"] = row["torch_ms"]["median"] / row["ort_ms"]["median"]
             rows.append(row)
-    return rows, all_mm
+    return rows, [t for bl in blocks for t in bl]
 
 
 def maxrss_mb(who: int = resource.RUSAGE_SELF) -> float:
@@ -754,7 +764,7 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None) -> dict:
     flops_ok = _version("onnx") is not None
     if not flops_ok:
         res["notes"].append("onnx is not installed: no FLOP counts (pip install onnx)")
-    say("graphs alone, in turns with a matmul peak")
+    say("graphs alone, between matmul peak samples")
     med_b = int(round(res["batched"]["ort"]["batch_sizes"]["median"]))
     res["graphs"], mm = _graphs(backends, crops, sorted({1, med_b}), m, opt.repeats, flops_ok, opt.matmul_n)
     flop = 2.0 * opt.matmul_n ** 3

@@ -95,7 +95,7 @@ def find_bundle(name_or_path: str | Path, model_dir: Path | str | None = None) -
         if b.obj_id == oid:
             return b.path
     raise SixdError(f"no model bundle for object {obj_name(oid)} ({oid}) in {[str(d) for d in model_dirs(model_dir)]}: "
-                    "pass --model BUNDLE_DIR or set SIXD_MODEL_DIR")
+                    "pass a bundle folder (--model / --model-dir) or set SIXD_MODEL_DIR")
 
 
 def load_bundle(name_or_path: str | Path, model_dir: Path | str | None = None, verify: bool = True) -> Bundle:

@@ -1,0 +1,3 @@
+from sixd_cli.main import app
+
+app()
