@@ -422,29 +422,8 @@ class ImageCache(dict):
 # ------------------------------------------------------------------------------------ pipelines
 def predict_batch(est, image: np.ndarray, K: np.ndarray, boxes: Sequence, *, steps=None, samples=None,
                   seed: int = 0) -> tuple[list, dict]:
-    """All boxes of one image as one batch through the graphs, then PnP per object.
-
-    -> (poses, timings ms of the whole batch: roi, initializer, moc, encoder, ddim, pnp, total).
-    """
-    from .estimator import check_inputs
-    from .roi import roi_from_bbox
-    tm: dict = {}
-    t0 = time.perf_counter()
-    rois, bbs = [], []
-    for b in boxes:
-        _, _, bb = check_inputs(image, K, b)
-        rois.append(roi_from_bbox(bb, est.roi_size, est.pad_ratio))
-        bbs.append(bb)
-    crops = np.stack([r.crop(image) for r in rois])
-    tm["roi"] = (time.perf_counter() - t0) * 1e3
-    kp, smp = est.keypoints(crops, steps=steps, samples=samples, seed=seed, timings=tm)
-    t1 = time.perf_counter()
-    poses = []
-    for i, (r, bb) in enumerate(zip(rois, bbs)):
-        poses.append(est._solve(r, kp[i], smp[i], np.asarray(K, np.float64), bb, {}, t1))
-    tm["pnp"] = (time.perf_counter() - t1) * 1e3
-    tm["total"] = (time.perf_counter() - t0) * 1e3
-    return poses, tm
+    """All boxes of one image as one batch (PoseEstimator.predict_batch); -> (poses, timings ms)."""
+    return est.predict_batch(image, K, boxes, steps=steps, samples=samples, seed=seed)
 
 
 def _order(backends: dict, r: int) -> list:

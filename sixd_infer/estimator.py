@@ -155,6 +155,29 @@ class PoseEstimator:
         kp, smp = self.keypoints(crop, diffusion=diffusion, steps=steps, samples=samples, seed=seed, timings=tm)
         return self._solve(roi, kp[0], None if smp is None else smp[0], K, bb, tm, t0)
 
+    def predict_batch(self, image: np.ndarray, K: np.ndarray, boxes, *, diffusion: bool = True,
+                      steps: int | None = None, samples: int | None = None, seed: int = 0) -> tuple[list, dict]:
+        """All boxes of one image as one batch through the graphs, then PnP per box.
+
+        -> (list of Pose, timings in ms of the whole batch: roi, initializer, moc, encoder, ddim, pnp, total).
+        """
+        tm: dict = {}
+        t0 = time.perf_counter()
+        checked = [check_inputs(image, K, b) for b in boxes]
+        if not checked:
+            return [], tm
+        image, K = checked[0][0], checked[0][1]
+        rois = [roi_from_bbox(bb, self.roi_size, self.pad_ratio) for _, _, bb in checked]
+        crops = np.stack([r.crop(image) for r in rois])
+        tm["roi"] = (time.perf_counter() - t0) * 1e3
+        kp, smp = self.keypoints(crops, diffusion=diffusion, steps=steps, samples=samples, seed=seed, timings=tm)
+        t1 = time.perf_counter()
+        poses = [self._solve(r, kp[i], None if smp is None else smp[i], K, c[2], {}, t1)
+                 for i, (r, c) in enumerate(zip(rois, checked))]
+        tm["pnp"] = (time.perf_counter() - t1) * 1e3
+        tm["total"] = (time.perf_counter() - t0) * 1e3
+        return poses, tm
+
     def _solve(self, roi: Roi, kp_norm, samples_norm, K, bb, tm, t0) -> Pose:
         t = time.perf_counter()
         kp_img = roi.norm_to_image(kp_norm)

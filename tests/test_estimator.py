@@ -91,3 +91,16 @@ def test_no_runtime_module_imports_torch():
             + "".join(f"importlib.import_module('sixd_infer.{m}')\n" for m in mods) + "print('OK')")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "OK" in r.stdout, r.stderr
+
+
+def test_predict_batch_equals_one_by_one(tiny_bundle, sample):
+    from sixd_infer import PoseEstimator
+    est = PoseEstimator.from_bundle(tiny_bundle)
+    img, bb = sample
+    boxes = [bb, [bb[0] + 3, bb[1] - 2, bb[2], bb[3]]]
+    poses, tm = est.predict_batch(img, K, boxes, seed=0, samples=1)
+    assert len(poses) == 2 and "ddim" in tm
+    assert all(p.keypoints_2d.shape == (8, 2) and p.samples_2d.shape == (1, 8, 2) for p in poses)
+    nd, _ = est.predict_batch(img, K, boxes, diffusion=False)
+    nd1 = est.predict(img, K, boxes[1], diffusion=False)
+    assert np.allclose(nd[1].keypoints_2d, nd1.keypoints_2d, atol=1e-4)
