@@ -153,3 +153,19 @@ def export_cmd(
         worst = max(v for r in m["parity_max_abs_diff"].values() for v in r.values())
         console.print(f"bundle for {m['obj_name']} written to {out} (parity max abs diff {worst:.1e})")
     run_guarded(go)
+
+
+@app.command()
+def quantize(
+    bundle: Path = typer.Argument(..., help="fp32 bundle folder."),
+    out: Path = typer.Option(..., "--out", help="int8 bundle folder to write."),
+    data: List[Path] = typer.Option(..., "--data", help="Synthetic BOP data for calibration (from `sixd synth`)."),
+    n_calib: int = typer.Option(64, "--n-calib", help="Calibration ROIs."),
+):
+    """Static int8 (QDQ) initializer, calibrated on synthetic ROIs; encoder and step stay fp32."""
+    def go():
+        _need_train_extra()
+        from sixd_export.quantize import quantize_bundle
+        quantize_bundle(bundle, out, data, n_calib)
+        console.print(f"int8 bundle written to {out}")
+    run_guarded(go)

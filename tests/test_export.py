@@ -37,3 +37,20 @@ def test_export_refuses_stage1_checkpoint(tiny_run, tmp_path):
     from sixd_infer.errors import SixdError
     with pytest.raises(SixdError, match="stage-1"):
         export_bundle(tiny_run / "stage1.pt", tmp_path / "b")
+
+
+def test_int8_bundle_loads_and_stays_close(tiny_bundle, tiny_data, tmp_path):
+    """The static-QDQ initializer keeps the fp32 heatmaps' peaks and the bundle stays loadable."""
+    import onnx
+    from sixd_export.quantize import calibration_rois, quantize_bundle
+    from sixd_infer import PoseEstimator
+    from sixd_infer.bundle import load_bundle
+    m = quantize_bundle(tiny_bundle, tmp_path / "q", [tiny_data], n_calib=8)
+    assert "int8" in m["precision"]["initializer"]
+    ops = {n.op_type for n in onnx.load(str(tmp_path / "q" / "initializer.onnx")).graph.node}
+    assert "QuantizeLinear" in ops and "DequantizeLinear" in ops
+    e32, e8 = PoseEstimator.from_bundle(tiny_bundle), PoseEstimator.from_bundle(tmp_path / "q")
+    x = calibration_rois([tiny_data], load_bundle(tiny_bundle), 4, seed=1)
+    h32 = e32.sessions["initializer"].run(None, {"roi": x})[0]
+    h8 = e8.sessions["initializer"].run(None, {"roi": x})[0]
+    assert np.abs(h8 - h32).max() < 0.25 * (np.abs(h32).max() + 1e-6)

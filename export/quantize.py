@@ -1,0 +1,70 @@
+"""Static int8 (QDQ) variant of a bundle's initializer, calibrated on synthetic ROIs.
+
+Dynamic int8 slows convolutions down on this kind of CPU; static QDQ with per-channel weights is
+what speeds the CNN up (DESIGN.md). The encoder and step graphs stay fp32 (small matmuls, and the
+keypoint regression is sensitive to their precision).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from sixd_infer.bundle import MANIFEST, load_bundle
+from sixd_infer.errors import SixdError
+
+
+class RoiReader:
+    """onnxruntime CalibrationDataReader over ROIs (B,3,R,R) float32 in [0,1]."""
+
+    def __init__(self, rois: np.ndarray, batch: int = 8):
+        self.batches = [rois[i:i + batch] for i in range(0, len(rois), batch)]
+        self.i = 0
+
+    def get_next(self):
+        if self.i >= len(self.batches):
+            return None
+        self.i += 1
+        return {"roi": self.batches[self.i - 1]}
+
+    def rewind(self):
+        self.i = 0
+
+
+def calibration_rois(data_roots, bundle, n: int = 64, seed: int = 0) -> np.ndarray:
+    """n ROIs of the bundle's object cropped around GT visible boxes of synthetic BOP scenes."""
+    from sixd_models.config import TrainConfig, config_from_dict
+    from sixd_models.datasets import RoiSampler, load_instances
+    cfg = config_from_dict(bundle.manifest["model_config"])
+    s = RoiSampler(load_instances(data_roots, bundle.obj_id, 0.3), bundle.keypoints_3d, cfg, TrainConfig(),
+                   cache_images=False)
+    return s.sample(n, np.random.default_rng(seed), augment=True)["roi"]
+
+
+def quantize_bundle(bundle_dir: Path, out_dir: Path, data_roots, n_calib: int = 64) -> dict:
+    """Copy a bundle and replace initializer.onnx by a static QDQ int8 version; update the manifest."""
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+    b = load_bundle(bundle_dir)
+    out_dir = Path(out_dir)
+    if out_dir.resolve() == Path(bundle_dir).resolve():
+        raise SixdError("--out must differ from the source bundle")
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    shutil.copytree(b.path, out_dir)
+    rois = calibration_rois(data_roots, b, n_calib)
+    pre = out_dir / "initializer.pre.onnx"
+    quant_pre_process(str(b.graph("initializer")), str(pre), skip_symbolic_shape=True)
+    quantize_static(str(pre), str(out_dir / "initializer.onnx"), RoiReader(rois), quant_format=QuantFormat.QDQ,
+                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
+                    calibrate_method=CalibrationMethod.MinMax)
+    pre.unlink()
+    m = json.loads((out_dir / MANIFEST).read_text())
+    m["graphs"]["initializer"]["sha256"] = hashlib.sha256((out_dir / "initializer.onnx").read_bytes()).hexdigest()
+    m["precision"] = {"initializer": "int8 static QDQ (per-channel weights, uint8 activations, MinMax calibration "
+                                     f"on {len(rois)} synthetic ROIs)", "encoder": "fp32", "step": "fp32"}
+    (out_dir / MANIFEST).write_text(json.dumps(m, indent=1))
+    return m
