@@ -167,7 +167,10 @@ class Encoder(nn.Module):
 
 
 class Step(nn.Module):
-    """One denoiser evaluation: d_k (B,M,N,2), k (B,) float, f_enc (B,T,d) -> d0_hat (B,M,N,2)."""
+    """One denoiser evaluation: d_k (B,M,N,2), k (B,) float, f_enc (B,T,d) -> d0_hat (B,M,N,2).
+
+    The prediction is d0_hat = d_k + correction, so the low-noise steps start from the identity.
+    """
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -179,6 +182,8 @@ class Step(nn.Module):
         self.layers = nn.ModuleList(DecoderLayer(d, cfg.n_heads, cfg.ff_dim) for _ in range(cfg.dec_layers))
         self.norm = nn.LayerNorm(d)
         self.out = nn.Linear(d, 2)
+        nn.init.zeros_(self.out.weight)        # starts as the identity d0_hat = d_k
+        nn.init.zeros_(self.out.bias)
 
     def forward(self, d_k, k, f_enc):
         b, m, n, _ = d_k.shape
@@ -187,7 +192,8 @@ class Step(nn.Module):
         x = torch.cat([tk, kp], dim=2)                                   # (B,M,N+1,d)
         for layer in self.layers:
             x = layer(x, f_enc)
-        return self.out(self.norm(x[:, :, 1:]))
+        # x0 parameterisation with a residual: d0_hat = d_k + correction (exact at k -> 0).
+        return d_k + self.out(self.norm(x[:, :, 1:]))
 
 
 class Denoiser(nn.Module):
