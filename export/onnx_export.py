@@ -2,7 +2,7 @@
 
 Graphs (no random ops; the runtime feeds noise in):
   initializer: roi (B,3,R,R) float32 RGB [0,1] -> heatmaps (B,N,h,h), f_app (B,C,s,s)
-  encoder:     f_app (B,C,s,s) -> f_enc (B,T,d)
+  encoder:     f_app (B,C,s,s) [, anchor (B,N,2) heatmap argmax] -> f_enc (B,T,d)
   step:        d_k (B,M,N,2), k (B,) float32, f_enc (B,T,d) -> d0_hat (B,M,N,2)
 """
 from __future__ import annotations
@@ -42,6 +42,7 @@ def example_inputs(cfg, batch: int, m: int, seed: int = 0) -> dict[str, np.ndarr
     """Random inputs of the three graphs at a batch size (B ROIs, M sample sets)."""
     g = np.random.default_rng(seed)
     return {"roi": g.random((batch, 3, cfg.roi_size, cfg.roi_size), dtype=np.float32),
+            "anchor": g.uniform(-1, 1, (batch, cfg.n_keypoints, 2)).astype(np.float32),
             "d_k": g.uniform(-1, 1, (batch, m, cfg.n_keypoints, 2)).astype(np.float32),
             "k": g.integers(1, cfg.diffusion_steps + 1, batch).astype(np.float32)}
 
@@ -57,12 +58,16 @@ def parity(init, den, out_dir: Path, cfg, batches=(1, 3), m: int | None = None) 
     report = {}
     for b in batches:
         x = example_inputs(cfg, b, m, seed=b)
+        anchor = torch.from_numpy(x["anchor"]) if cfg.condition != "none" else None
         with torch.no_grad():
             hm, f_app = init(torch.from_numpy(x["roi"]))
-            f_enc = den.encoder(f_app)
+            f_enc = den.encoder(f_app, anchor)
             d0 = den.step(torch.from_numpy(x["d_k"]), torch.from_numpy(x["k"]), f_enc)
         o_hm, o_f = sess["initializer"].run(None, {"roi": x["roi"]})
-        (o_enc,) = sess["encoder"].run(None, {"f_app": f_app.numpy()})
+        enc_feed = {"f_app": f_app.numpy()}
+        if anchor is not None:
+            enc_feed["anchor"] = x["anchor"]
+        (o_enc,) = sess["encoder"].run(None, enc_feed)
         (o_d0,) = sess["step"].run(None, {"d_k": x["d_k"], "k": x["k"], "f_enc": f_enc.numpy()})
         report[str(b)] = {"heatmaps": float(np.abs(o_hm - hm.numpy()).max()),
                           "f_app": float(np.abs(o_f - f_app.numpy()).max()),
@@ -83,13 +88,18 @@ def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None,
     out_dir.mkdir(parents=True, exist_ok=True)
     x = example_inputs(cfg, export_batch, max(2, cfg.n_samples))
     roi = torch.from_numpy(x["roi"])
+    anchor = torch.from_numpy(x["anchor"]) if cfg.condition != "none" else None
     with torch.no_grad():
         _, f_app = init(roi)
-        f_enc = den.encoder(f_app)
+        f_enc = den.encoder(f_app, anchor)
     _export(init, (roi,), out_dir / "initializer.onnx", ["roi"], ["heatmaps", "f_app"],
             {"roi": {0: "B"}, "heatmaps": {0: "B"}, "f_app": {0: "B"}})
-    _export(den.encoder, (f_app,), out_dir / "encoder.onnx", ["f_app"], ["f_enc"],
-            {"f_app": {0: "B"}, "f_enc": {0: "B"}})
+    if anchor is None:
+        _export(den.encoder, (f_app,), out_dir / "encoder.onnx", ["f_app"], ["f_enc"],
+                {"f_app": {0: "B"}, "f_enc": {0: "B"}})
+    else:
+        _export(den.encoder, (f_app, anchor), out_dir / "encoder.onnx", ["f_app", "anchor"], ["f_enc"],
+                {"f_app": {0: "B"}, "anchor": {0: "B"}, "f_enc": {0: "B"}})
     _export(den.step, (torch.from_numpy(x["d_k"]), torch.from_numpy(x["k"]), f_enc), out_dir / "step.onnx",
             ["d_k", "k", "f_enc"], ["d0_hat"],
             {"d_k": {0: "B", 1: "M"}, "k": {0: "B"}, "f_enc": {0: "B"}, "d0_hat": {0: "B", 1: "M"}})
@@ -113,6 +123,7 @@ def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None,
         "pad_ratio": cfg.pad_ratio, "n_keypoints": cfg.n_keypoints,
         "feat_channels": int(f_app.shape[1]), "d_model": cfg.d_model,
         "moc": {"n_kernels": cfg.n_kernels, "n_iter": cfg.moc_iters},
+        "condition": cfg.condition,
         "diffusion": {**schedule_metadata(cfg.diffusion_steps, cfg.clip), "ddim_steps": cfg.ddim_steps,
                       "n_samples": cfg.n_samples},
         "graphs": {n: {"file": f"{n}.onnx", "sha256": _sha256(out_dir / f"{n}.onnx")}

@@ -36,6 +36,9 @@ class ModelConfig:
     n_samples: int = 5                  # M
     clip: float = 1.5                   # |d| clip in normalised ROI coords, train and test
     heatmap_sigma: float = 1.0          # Gaussian target sigma, heatmap cells
+    # "heatmap_argmax": the denoiser also sees each keypoint's heatmap argmax as an encoder token
+    # (the paper's "heatmaps as condition" variant); "none": f_app only (the paper's full method).
+    condition: str = "heatmap_argmax"
 
     @property
     def heatmap_size(self) -> int:
@@ -69,7 +72,7 @@ PRESETS: dict[str, ModelConfig] = {
     "paper": ModelConfig(
         name="paper", roi_size=256, n_keypoints=128, blocks=(3, 4, 6, 3),
         widths=(64, 128, 256, 512), deconv_channels=256, d_model=128, n_heads=8,
-        enc_layers=3, dec_layers=3, ff_dim=512,
+        enc_layers=3, dec_layers=3, ff_dim=512, condition="none",
     ),
     "small": ModelConfig(),
     "tiny": ModelConfig(

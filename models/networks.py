@@ -148,10 +148,18 @@ class DecoderLayer(nn.Module):
 
 
 class Encoder(nn.Module):
-    """f_app (B,C,s,s) -> f_enc (B, s*s, d)."""
+    """f_app (B,C,s,s) [, anchor (B,N,2)] -> f_enc (B, s*s [+ N], d).
+
+    With cfg.condition == "heatmap_argmax", N anchor tokens (each keypoint's heatmap argmax in
+    normalised ROI coords + a per-keypoint embedding) follow the s*s image tokens.
+    """
 
     def __init__(self, cfg: ModelConfig, in_channels: int):
         super().__init__()
+        self.use_anchor = cfg.condition == "heatmap_argmax"
+        if self.use_anchor:
+            self.anchor_in = nn.Linear(2, cfg.d_model)
+            self.anchor_embed = nn.Parameter(torch.randn(cfg.n_keypoints, cfg.d_model) * 0.02)
         self.proj = nn.Conv2d(in_channels, cfg.d_model, 1)
         self.register_buffer("pos", positional_encoding_2d(cfg.feat_size, cfg.feat_size, cfg.d_model),
                              persistent=False)
@@ -159,8 +167,10 @@ class Encoder(nn.Module):
                                     for _ in range(cfg.enc_layers))
         self.norm = nn.LayerNorm(cfg.d_model)
 
-    def forward(self, f_app):
+    def forward(self, f_app, anchor=None):
         x = self.proj(f_app).flatten(2).transpose(1, 2) + self.pos
+        if self.use_anchor:
+            x = torch.cat([x, self.anchor_in(anchor) + self.anchor_embed], dim=1)
         for layer in self.layers:
             x = layer(x)
         return self.norm(x)
@@ -176,6 +186,7 @@ class Step(nn.Module):
         super().__init__()
         d = cfg.d_model
         self.d = d
+        self.n_anchor = cfg.n_keypoints if cfg.condition == "heatmap_argmax" else 0
         self.inp = nn.Linear(2, d)
         self.kp_embed = nn.Parameter(torch.randn(cfg.n_keypoints, d) * 0.02)
         self.t_mlp = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, d))
@@ -188,6 +199,8 @@ class Step(nn.Module):
     def forward(self, d_k, k, f_enc):
         b, m, n, _ = d_k.shape
         kp = self.inp(d_k) + self.kp_embed                               # (B,M,N,d)
+        if self.n_anchor:                                                # keypoint i sees its anchor token
+            kp = kp + f_enc[:, f_enc.shape[1] - self.n_anchor:].unsqueeze(1)
         tk = self.t_mlp(sinusoid(k, self.d)).view(b, 1, 1, self.d).expand(b, m, 1, self.d)
         x = torch.cat([tk, kp], dim=2)                                   # (B,M,N+1,d)
         for layer in self.layers:
@@ -204,8 +217,8 @@ class Denoiser(nn.Module):
         self.encoder = Encoder(cfg, in_channels)
         self.step = Step(cfg)
 
-    def forward(self, d_k, k, f_app):
-        return self.step(d_k, k, self.encoder(f_app))
+    def forward(self, d_k, k, f_app, anchor=None):
+        return self.step(d_k, k, self.encoder(f_app, anchor))
 
 
 def build(cfg: ModelConfig) -> tuple[Initializer, Denoiser]:

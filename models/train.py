@@ -18,7 +18,7 @@ import torch
 from torch.nn import functional as F
 
 from sixd_infer.diffusion import cosine_alpha_bar, forward_sample
-from sixd_infer.moc import fit_moc, sample_moc
+from sixd_infer.moc import fit_moc, heatmap_argmax, sample_moc
 
 from .config import ModelConfig, TrainConfig, config_from_dict, train_config_from_dict
 from .datasets import RoiSampler, load_instances
@@ -125,6 +125,7 @@ def diffusion_batch(init, sampler: RoiSampler, cfg: ModelConfig, tcfg: TrainConf
     with torch.no_grad():
         hm, f_app = init(torch.from_numpy(b["roi"]))
     moc = fit_moc(hm.numpy(), n_kernels=cfg.n_kernels, n_iter=cfg.moc_iters)
+    anchor = torch.from_numpy(heatmap_argmax(hm.numpy()).astype(np.float32)) if cfg.condition != "none" else None
     m = tcfg.stage2_samples
     d_K, mu = sample_moc(moc, m, rng, clip=cfg.clip)                          # (B,M,N,2)
     eps = d_K - mu
@@ -132,7 +133,7 @@ def diffusion_batch(init, sampler: RoiSampler, cfg: ModelConfig, tcfg: TrainConf
     d0 = np.clip(b["keypoints"], -cfg.clip, cfg.clip)[:, None]                 # (B,1,N,2)
     d_k = forward_sample(d0, mu, eps, abar[k][:, None, None, None])
     d_k = np.clip(d_k, -cfg.clip, cfg.clip).astype(np.float32)
-    return {"f_app": f_app, "d_k": torch.from_numpy(d_k), "k": torch.from_numpy(k.astype(np.float32)),
+    return {"f_app": f_app, "anchor": anchor, "d_k": torch.from_numpy(d_k), "k": torch.from_numpy(k.astype(np.float32)),
             "d0": torch.from_numpy(np.broadcast_to(d0, d_k.shape).astype(np.float32))}
 
 
@@ -161,7 +162,7 @@ def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | No
         for g in opt.param_groups:
             g["lr"] = _lr(tcfg.lr * 0.5, it, total)
         bt = diffusion_batch(init, sampler, cfg, tcfg, abar, rng)
-        pred = den(bt["d_k"], bt["k"], bt["f_app"])
+        pred = den(bt["d_k"], bt["k"], bt["f_app"], bt["anchor"])
         loss = F.mse_loss(pred, bt["d0"])
         _optimise(opt, loss, clip_params=den.parameters())
         _report(run_dir, 2, it + 1, total, loss.item(), opt, wall0 + time.time() - t0, tcfg, progress)

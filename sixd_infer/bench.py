@@ -317,7 +317,7 @@ class TorchSession:
 
     def __init__(self, graph: str, init, den, torch, device: str = "cpu"):
         self.graph, self.torch, self.device = graph, torch, device
-        self.fn = {"initializer": lambda f: init(f["roi"]), "encoder": lambda f: (den.encoder(f["f_app"]),),
+        self.fn = {"initializer": lambda f: init(f["roi"]), "encoder": lambda f: (den.encoder(f["f_app"], f.get("anchor")),),
                    "step": lambda f: (den.step(f["d_k"], f["k"], f["f_enc"]),)}[graph]
 
     def run(self, _outputs, feeds: dict) -> list[np.ndarray]:
@@ -512,11 +512,12 @@ def _graph_feeds(est, crops: np.ndarray, m: int) -> dict:
     from .roi import to_network_input
     roi = to_network_input(crops)
     hm, f_app = est.sessions["initializer"].run(None, {"roi": roi})
-    (f_enc,) = est.sessions["encoder"].run(None, {"f_app": f_app})
+    enc_feed = est.encoder_feed(hm, f_app)
+    (f_enc,) = est.sessions["encoder"].run(None, enc_feed)
     moc = fit_moc(hm, n_kernels=est.n_kernels, n_iter=est.moc_iters)
     d_k, _ = sample_moc(moc, m, np.random.default_rng(0), clip=est.clip)
     k = np.full((len(crops),), est.abar.size // 2, dtype=np.float32)
-    return {"initializer": {"roi": roi}, "encoder": {"f_app": f_app}, "step": {"d_k": d_k, "k": k, "f_enc": f_enc}}
+    return {"initializer": {"roi": roi}, "encoder": enc_feed, "step": {"d_k": d_k, "k": k, "f_enc": f_enc}}
 
 
 def _block(fn, repeats: int, warm_s: float = 0.05) -> list[float]:

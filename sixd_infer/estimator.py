@@ -93,6 +93,9 @@ class PoseEstimator:
         self.clip = float(dif["clip"])
         self.default_steps, self.default_samples = int(dif["ddim_steps"]), int(dif["n_samples"])
         self.n_kernels, self.moc_iters = int(m["moc"]["n_kernels"]), int(m["moc"]["n_iter"])
+        self.condition = m.get("condition", "none")
+        if self.condition not in ("none", "heatmap_argmax"):
+            raise SixdError(f"bundle {bundle.path}: denoiser condition {self.condition!r} is not supported")
         self.sessions = {g: make_session(bundle.graph(g), threads=threads, device=device)
                          for g in ("initializer", "encoder", "step")}
         self._check_graphs()
@@ -113,6 +116,13 @@ class PoseEstimator:
         if set(step_in) != {"d_k", "k", "f_enc"} or step_in["d_k"][2] != n:
             raise SixdError(f"bundle {self.bundle.path}: step.onnx does not match the manifest; re-export the bundle")
 
+    def encoder_feed(self, heatmaps: np.ndarray, f_app: np.ndarray) -> dict:
+        """Inputs of the encoder graph: f_app, plus the heatmap argmax (B,N,2) when the bundle is conditioned."""
+        feed = {"f_app": f_app}
+        if self.condition == "heatmap_argmax":
+            feed["anchor"] = heatmap_argmax(heatmaps).astype(np.float32)
+        return feed
+
     # --- stages -----------------------------------------------------------------------------
     def keypoints(self, rois: np.ndarray, *, diffusion: bool = True, steps: int | None = None,
                   samples: int | None = None, seed: int = 0, timings: dict | None = None):
@@ -130,7 +140,7 @@ class PoseEstimator:
         d_K, mu = sample_moc(moc, samples or self.default_samples, np.random.default_rng(seed), clip=self.clip)
         t2 = time.perf_counter()
         tm["moc"] = (t2 - t1) * 1e3
-        (f_enc,) = self.sessions["encoder"].run(None, {"f_app": f_app})
+        (f_enc,) = self.sessions["encoder"].run(None, self.encoder_feed(hm, f_app))
         t3 = time.perf_counter()
         tm["encoder"] = (t3 - t2) * 1e3
         step = self.sessions["step"]

@@ -54,3 +54,30 @@ def test_int8_bundle_loads_and_stays_close(tiny_bundle, tiny_data, tmp_path):
     h32 = e32.sessions["initializer"].run(None, {"roi": x})[0]
     h8 = e8.sessions["initializer"].run(None, {"roi": x})[0]
     assert np.abs(h8 - h32).max() < 0.25 * (np.abs(h32).max() + 1e-6)
+
+
+def test_paper_method_without_condition_exports_and_runs(tmp_path, tiny_run):
+    """condition='none' (f_app only, the paper's full method): encoder takes f_app alone; parity holds."""
+    from dataclasses import asdict, replace
+
+    import onnxruntime as ort
+    from sixd_export.onnx_export import PARITY_TOL, export_bundle, parity
+    from sixd_infer import PoseEstimator
+    from sixd_models.config import PRESETS
+    from sixd_models.networks import build
+    from sixd_models.train import load_checkpoint, save_checkpoint
+    ck = load_checkpoint(tiny_run / "stage2.pt")
+    cfg = replace(PRESETS["tiny"], condition="none")
+    init, den = build(cfg)
+    save_checkpoint(tmp_path / "s2.pt", **{**ck, "model_cfg": asdict(cfg), "initializer": init.state_dict(),
+                                           "denoiser": den.state_dict()})
+    m = export_bundle(tmp_path / "s2.pt", tmp_path / "b")
+    assert m["condition"] == "none"
+    enc = ort.InferenceSession(str(tmp_path / "b" / "encoder.onnx"), providers=["CPUExecutionProvider"])
+    assert [i.name for i in enc.get_inputs()] == ["f_app"]
+    rep = parity(init.eval(), den.eval(), tmp_path / "b", cfg, batches=(1, 2), m=2)
+    assert max(v for r in rep.values() for v in r.values()) <= PARITY_TOL
+    est = PoseEstimator.from_bundle(tmp_path / "b")
+    img = (np.random.default_rng(0).random((120, 160, 3)) * 255).astype(np.uint8)
+    kp, smp = est.keypoints(np.stack([img[:64, :64]]), samples=2)
+    assert kp.shape == (1, 8, 2) and smp.shape == (1, 2, 8, 2)
