@@ -23,7 +23,9 @@ def bop(
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted run of the same file."),
     vis: Optional[Path] = typer.Option(None, "--vis", help="Write overlays (estimate green, GT orange) here."),
     seed: int = typer.Option(0, "--seed"),
-    no_diffusion: bool = typer.Option(False, "--no-diffusion", help="Heatmap argmax only (paper Variant A)."),
+    diffusion: Optional[bool] = typer.Option(None, "--diffusion/--no-diffusion",
+                                             help="Reverse diffusion, or heatmap argmax only (paper Variant A). "
+                                                  "Default: the bundle's default_mode."),
     steps: Optional[int] = typer.Option(None, "--steps"),
     samples: Optional[int] = typer.Option(None, "--samples"),
     device: str = typer.Option("cpu", "--device"),
@@ -42,7 +44,7 @@ def bop(
                 el = pg.tasks[0].elapsed or 1e-9
                 pg.update(task, completed=i, total=total, rate=f"{i / el:.2f} img/s")
             s = run_bop(dataset, detections, out, targets_path=targets, objects=objects, model_dir=model_dir,
-                        limit=limit, resume=resume, vis_dir=vis, diffusion=not no_diffusion, steps=steps,
+                        limit=limit, resume=resume, vis_dir=vis, diffusion=diffusion, steps=steps,
                         samples=samples, seed=seed, threads=threads, device=device, progress=cb)
         for m in s.messages:
             err_console.print(f"[yellow]note:[/] {m}", highlight=False)

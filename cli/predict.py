@@ -48,7 +48,7 @@ def read_image(path: Path) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, seed, no_diffusion, steps,
+def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, seed, diffusion, steps,
              samples, device, threads):
     from sixd_infer.bundle import find_bundle
     from sixd_infer.estimator import PoseEstimator
@@ -67,7 +67,7 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
                                     device=device)
     if oid is not None and est.obj_id != oid:
         raise SixdError(f"bundle {est.bundle.path} is for object {est.obj_id}, not {oid}")
-    pose = est.predict(img, K, bb, diffusion=not no_diffusion, steps=steps, samples=samples, seed=seed)
+    pose = est.predict(img, K, bb, diffusion=diffusion, steps=steps, samples=samples, seed=seed)
     show(pose)
     d = pose.to_dict()
     d["image"] = str(image)
@@ -113,14 +113,16 @@ def predict(
     out: Optional[Path] = typer.Option(None, "--out", help="Write the pose as JSON."),
     overlay: Optional[Path] = typer.Option(None, "--overlay", help="Write an overlay image."),
     seed: int = typer.Option(0, "--seed", help="Seed of the diffusion samples."),
-    no_diffusion: bool = typer.Option(False, "--no-diffusion", help="Heatmap argmax only (paper Variant A)."),
+    diffusion: Optional[bool] = typer.Option(None, "--diffusion/--no-diffusion",
+                                             help="Reverse diffusion, or heatmap argmax only (paper Variant A). "
+                                                  "Default: the bundle's default_mode."),
     steps: Optional[int] = typer.Option(None, "--steps", help="DDIM steps (default: bundle's)."),
     samples: Optional[int] = typer.Option(None, "--samples", help="Sample sets M (default: bundle's)."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
     threads: int = typer.Option(2, "--threads", help="onnxruntime threads."),
 ):
     """6D pose of one known object in a photo, given its box and the camera intrinsics."""
-    run_guarded(_predict, image, obj, bbox, K, camera, model, model_dir, out, overlay, seed, no_diffusion, steps,
+    run_guarded(_predict, image, obj, bbox, K, camera, model, model_dir, out, overlay, seed, diffusion, steps,
                 samples, device, threads)
 
 

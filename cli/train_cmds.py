@@ -143,13 +143,15 @@ def export_cmd(
     checkpoint: Path = typer.Argument(..., help="stage2.pt from `sixd train`."),
     out: Path = typer.Option(..., "--out", help="Bundle folder to write."),
     accuracy: Optional[Path] = typer.Option(None, "--accuracy", help="JSON of measured accuracy for the manifest."),
+    default_mode: str = typer.Option("diffusion", "--default-mode",
+                                     help="diffusion or heatmap: what predict runs when not told."),
 ):
     """Export three ONNX graphs + manifest; fails if onnxruntime does not reproduce torch (1e-4)."""
     def go():
         _need_train_extra()
         from sixd_export.onnx_export import export_bundle
         acc = json.loads(accuracy.read_text()) if accuracy else None
-        m = export_bundle(checkpoint, out, accuracy=acc)
+        m = export_bundle(checkpoint, out, accuracy=acc, default_mode=default_mode)
         worst = max(v for r in m["parity_max_abs_diff"].values() for v in r.values())
         console.print(f"bundle for {m['obj_name']} written to {out} (parity max abs diff {worst:.1e})")
     run_guarded(go)

@@ -76,12 +76,15 @@ def parity(init, den, out_dir: Path, cfg, batches=(1, 3), m: int | None = None) 
     return report
 
 
-def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None, export_batch: int = 2) -> dict:
+def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None, export_batch: int = 2,
+                  default_mode: str = "diffusion") -> dict:
     """Write initializer.onnx, encoder.onnx, step.onnx and manifest.json; fail if parity > 1e-4."""
     checkpoint, out_dir = Path(checkpoint), Path(out_dir)
     if not checkpoint.is_file():
         raise SixdError(f"checkpoint {checkpoint} not found: train with `sixd train` first")
     ck = load_checkpoint(checkpoint)
+    if default_mode not in ("diffusion", "heatmap"):
+        raise SixdError(f"default mode {default_mode!r}: use diffusion or heatmap")
     if "denoiser" not in ck:
         raise SixdError(f"{checkpoint} is a stage-1 checkpoint; export needs stage2.pt (run stage 2 of `sixd train`)")
     cfg, init, den = models_from_checkpoint(ck)
@@ -124,6 +127,7 @@ def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None,
         "feat_channels": int(f_app.shape[1]), "d_model": cfg.d_model,
         "moc": {"n_kernels": cfg.n_kernels, "n_iter": cfg.moc_iters},
         "condition": cfg.condition,
+        "default_mode": default_mode,
         "diffusion": {**schedule_metadata(cfg.diffusion_steps, cfg.clip), "ddim_steps": cfg.ddim_steps,
                       "n_samples": cfg.n_samples},
         "graphs": {n: {"file": f"{n}.onnx", "sha256": _sha256(out_dir / f"{n}.onnx")}

@@ -45,7 +45,7 @@ def select_objects(objects: str | None, model_dir) -> list[int]:
 
 
 def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, objects: str | None = None,
-            model_dir=None, limit: int | None = None, resume: bool = False, vis_dir=None, diffusion: bool = True,
+            model_dir=None, limit: int | None = None, resume: bool = False, vis_dir=None, diffusion: bool | None = None,
             steps: int | None = None, samples: int | None = None, seed: int = 0, threads: int = 2,
             device: str = "cpu", progress: Callable[[int, int, BatchSummary], None] | None = None) -> BatchSummary:
     """Run every target of a BOP split; returns a summary. Rows are flushed image by image."""

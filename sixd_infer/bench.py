@@ -423,7 +423,7 @@ class ImageCache(dict):
 def predict_batch(est, image: np.ndarray, K: np.ndarray, boxes: Sequence, *, steps=None, samples=None,
                   seed: int = 0) -> tuple[list, dict]:
     """All boxes of one image as one batch (PoseEstimator.predict_batch); -> (poses, timings ms)."""
-    return est.predict_batch(image, K, boxes, steps=steps, samples=samples, seed=seed)
+    return est.predict_batch(image, K, boxes, diffusion=True, steps=steps, samples=samples, seed=seed)
 
 
 def _order(backends: dict, r: int) -> list:
@@ -442,7 +442,7 @@ def _single(backends: dict, frames, images, repeats, steps, samples) -> tuple[di
     for r in range(repeats + 1):
         f, box = jobs[r % len(jobs)]
         for n in _order(backends, r):
-            pose = backends[n].predict(images[f.path], f.K, box, steps=steps, samples=samples, seed=r)
+            pose = backends[n].predict(images[f.path], f.K, box, diffusion=True, steps=steps, samples=samples, seed=r)
             if r:
                 runs[n].append(dict(pose.timings_ms))
                 paths[n][pose.pnp_path] = paths[n].get(pose.pnp_path, 0) + 1
@@ -484,7 +484,7 @@ def _sweep(est, crops: np.ndarray, batch_sizes, repeats, steps, samples) -> list
         ts = []
         for r in range(max(1, repeats) + 1):
             t0 = time.perf_counter()
-            est.keypoints(x, steps=steps, samples=samples, seed=r)
+            est.keypoints(x, diffusion=True, steps=steps, samples=samples, seed=r)
             if r:
                 ts.append((time.perf_counter() - t0) * 1e3)
         s = stats(ts)

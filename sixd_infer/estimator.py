@@ -43,6 +43,7 @@ class Pose:
 
     def to_dict(self) -> dict:
         return {"obj_id": self.obj_id, "obj_name": self.obj_name, "success": self.success,
+                "mode": "heatmap" if self.samples_2d is None else "diffusion",
                 "R": [float(v) for v in self.R.reshape(-1)], "t": [float(v) for v in self.t.reshape(-1)],
                 "score": float(self.score), "bbox": [float(v) for v in self.bbox],
                 "K": [float(v) for v in self.K.reshape(-1)],
@@ -92,6 +93,9 @@ class PoseEstimator:
         self.abar = cosine_alpha_bar(int(dif["K"]), float(dif.get("cosine_s", 0.008)))
         self.clip = float(dif["clip"])
         self.default_steps, self.default_samples = int(dif["ddim_steps"]), int(dif["n_samples"])
+        # "diffusion" (heatmaps -> MoC -> DDIM -> PnP) or "heatmap" (argmax -> PnP), chosen per bundle by
+        # accuracy measured on held-out synthetic data; predict(diffusion=True/False) overrides it.
+        self.default_mode = m.get("default_mode", "diffusion")
         self.n_kernels, self.moc_iters = int(m["moc"]["n_kernels"]), int(m["moc"]["n_iter"])
         self.condition = m.get("condition", "none")
         if self.condition not in ("none", "heatmap_argmax"):
@@ -124,10 +128,12 @@ class PoseEstimator:
         return feed
 
     # --- stages -----------------------------------------------------------------------------
-    def keypoints(self, rois: np.ndarray, *, diffusion: bool = True, steps: int | None = None,
+    def keypoints(self, rois: np.ndarray, *, diffusion: bool | None = None, steps: int | None = None,
                   samples: int | None = None, seed: int = 0, timings: dict | None = None):
         """(B,R,R,3) uint8 RGB ROIs -> mean keypoints (B,N,2) and samples (B,M,N,2), normalised coords."""
         tm = timings if timings is not None else {}
+        if diffusion is None:
+            diffusion = self.default_mode == "diffusion"
         t0 = time.perf_counter()
         hm, f_app = self.sessions["initializer"].run(None, {"roi": to_network_input(rois)})
         t1 = time.perf_counter()
@@ -149,9 +155,13 @@ class PoseEstimator:
         tm["ddim"] = (time.perf_counter() - t3) * 1e3
         return d0.mean(axis=1), d0
 
-    def predict(self, image: np.ndarray, K: np.ndarray, bbox, *, diffusion: bool = True, steps: int | None = None,
+    def predict(self, image: np.ndarray, K: np.ndarray, bbox, *, diffusion: bool | None = None, steps: int | None = None,
                 samples: int | None = None, seed: int = 0) -> Pose:
-        """6D pose of the bundle's object in an (H,W,3) uint8 RGB image, given K (3,3) and a box [x,y,w,h] px."""
+        """6D pose of the bundle's object in an (H,W,3) uint8 RGB image, given K (3,3) and a box [x,y,w,h] px.
+
+        diffusion: True runs the reverse diffusion, False the heatmap argmax (Variant A), None the
+        bundle's default_mode.
+        """
         image, K, bb = check_inputs(image, K, bbox)
         if steps is not None and steps < 1:
             raise SixdError("--steps must be >= 1")
@@ -165,7 +175,7 @@ class PoseEstimator:
         kp, smp = self.keypoints(crop, diffusion=diffusion, steps=steps, samples=samples, seed=seed, timings=tm)
         return self._solve(roi, kp[0], None if smp is None else smp[0], K, bb, tm, t0)
 
-    def predict_batch(self, image: np.ndarray, K: np.ndarray, boxes, *, diffusion: bool = True,
+    def predict_batch(self, image: np.ndarray, K: np.ndarray, boxes, *, diffusion: bool | None = None,
                       steps: int | None = None, samples: int | None = None, seed: int = 0) -> tuple[list, dict]:
         """All boxes of one image as one batch through the graphs, then PnP per box.
 
