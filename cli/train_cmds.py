@@ -12,6 +12,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from sixd_infer.errors import SixdError
 
+from sixd_infer.bop import object_meta
+
 from .main import app, console, run_guarded
 
 
@@ -25,22 +27,6 @@ def _need_train_extra():
 def _progress() -> Progress:
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                     TimeElapsedColumn(), TimeRemainingColumn(), console=console)
-
-
-def object_meta(models_dir: Path, obj_id: int) -> dict:
-    """Name, diameter (mm), symmetries and 3D box of an object from a BOP models_info.json."""
-    from sixd_infer.objects import obj_name
-    info_path = models_dir / "models_info.json"
-    if not info_path.is_file():
-        raise SixdError(f"{info_path} not found: --models-dir must be a BOP models folder")
-    info = json.loads(info_path.read_text()).get(str(obj_id))
-    if info is None:
-        raise SixdError(f"object {obj_id} is not in {info_path}")
-    return {"obj_id": obj_id, "obj_name": obj_name(obj_id), "diameter": float(info["diameter"]),
-            "symmetries_discrete": info.get("symmetries_discrete", []),
-            "symmetries_continuous": info.get("symmetries_continuous", []),
-            "bbox_3d": {k: float(info[k]) for k in ("min_x", "min_y", "min_z", "size_x", "size_y", "size_z")},
-            "model_path": str(models_dir / f"obj_{obj_id:06d}.ply")}
 
 
 @app.command()

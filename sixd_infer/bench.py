@@ -49,6 +49,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from .bop import object_meta
 from .errors import SixdError
 
 STAGES = ("roi", "initializer", "moc", "encoder", "ddim", "pnp", "total")
@@ -231,22 +232,6 @@ def _matmul_flops(a: list, b: list) -> int:
 
 
 # ------------------------------------------------------------------------------- random bundles
-def _object_meta(models_dir: Path, obj_id: int) -> dict:
-    """Name, diameter (mm), symmetries and 3D box of an object from a BOP models_info.json."""
-    from .objects import obj_name
-    info_path = Path(models_dir) / "models_info.json"
-    if not info_path.is_file():
-        raise SixdError(f"{info_path} not found: --dataset must be a BOP root with models/")
-    info = json.loads(info_path.read_text()).get(str(obj_id))
-    if info is None:
-        raise SixdError(f"object {obj_id} is not in {info_path}")
-    return {"obj_id": obj_id, "obj_name": obj_name(obj_id), "diameter": float(info["diameter"]),
-            "symmetries_discrete": info.get("symmetries_discrete", []),
-            "symmetries_continuous": info.get("symmetries_continuous", []),
-            "bbox_3d": {k: float(info[k]) for k in ("min_x", "min_y", "min_z", "size_x", "size_y", "size_z")},
-            "model_path": str(Path(models_dir) / f"obj_{obj_id:06d}.ply")}
-
-
 def random_bundle(preset: str, cache_dir: Path | str, models_dir: Path | str, obj_id: int = 9, seed: int = 0,
                   progress: Progress | None = None) -> tuple[Path, Path]:
     """An untrained (random-weight) bundle of a model preset, built once into cache_dir (needs torch).
@@ -278,7 +263,7 @@ def random_bundle(preset: str, cache_dir: Path | str, models_dir: Path | str, ob
     root.mkdir(parents=True, exist_ok=True)
     if progress:
         progress(f"building an untrained {preset} bundle in {root} (once)")
-    meta = _object_meta(Path(models_dir), obj_id)
+    meta = object_meta(Path(models_dir), obj_id)
     mesh = load_mesh(meta["model_path"])
     kp = surface_keypoints(mesh.vertices, mesh.faces, cfg.n_keypoints)
     torch.manual_seed(seed)

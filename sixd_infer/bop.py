@@ -844,3 +844,21 @@ def write_results(path: str | Path, estimates: Sequence[Estimate], overwrite: bo
     finally:
         w.close()
     w.finish()
+
+
+def object_meta(models_dir: str | Path, obj_id: int) -> dict:
+    """Name, diameter (mm), symmetries and 3D box of an object from a BOP models_info.json
+    (what a model bundle's manifest records about its object)."""
+    from .objects import obj_name
+    models_dir = Path(models_dir)
+    info_path = models_dir / "models_info.json"
+    if not info_path.is_file():
+        raise SixdError(f"{info_path} not found: give a BOP models folder (obj_XXXXXX.ply + models_info.json)")
+    info = read_json(info_path, "models_info.json").get(str(obj_id))
+    if info is None:
+        raise SixdError(f"object {obj_id} is not in {info_path}")
+    return {"obj_id": obj_id, "obj_name": obj_name(obj_id), "diameter": float(info["diameter"]),
+            "symmetries_discrete": info.get("symmetries_discrete", []),
+            "symmetries_continuous": info.get("symmetries_continuous", []),
+            "bbox_3d": {k: float(info[k]) for k in ("min_x", "min_y", "min_z", "size_x", "size_y", "size_z")},
+            "model_path": str(models_dir / f"obj_{obj_id:06d}.ply")}
