@@ -95,6 +95,7 @@ def show(pose) -> None:
     t.add_row("R", "\n".join("  ".join(f"{v:+.5f}" for v in row) for row in R))
     t.add_row("t (mm)", "  ".join(f"{v:.2f}" for v in pose.t))
     t.add_row("score", f"{pose.score:.3f}")
+    t.add_row("mode", "diffusion (MoC -> DDIM)" if pose.samples_2d is not None else "heatmap argmax")
     t.add_row("PnP", f"{pose.pnp_path}, {pose.n_inliers} inliers, RMSE {pose.rmse_px:.2f} px"
               + ("" if pose.spread_px is None else f", sample spread {pose.spread_px:.2f} px"))
     t.add_row("time (ms)", ", ".join(f"{k} {v:.1f}" for k, v in pose.timings_ms.items()))
