@@ -138,6 +138,15 @@ def parse_batch_sizes(text: str) -> tuple[int, ...]:
     return vals
 
 
+def torch_side():
+    """sixd_export.torch_baseline where torch is installed (it imports torch only when used), else None."""
+    import importlib.util
+    if importlib.util.find_spec("torch") is None:
+        return None
+    from sixd_export import torch_baseline
+    return torch_baseline
+
+
 @app.command()
 def bench(
     bundle: str = typer.Option("duck", "--bundle", help="Bundle: object name (duck) or folder."),
@@ -177,7 +186,7 @@ def bench(
         head = ["python", argv0] if argv0.endswith(".py") else ["sixd"]
         command = shlex.join(head + sys.argv[1:])
         with console.status("benchmarking") as status:
-            res = run_benchmark(opt, progress=lambda s: status.update(f"benchmarking: {s}"))
+            res = run_benchmark(opt, progress=lambda s: status.update(f"benchmarking: {s}"), torch_side=torch_side())
         res["command"] = command
         render(res, command)
         if json_out:

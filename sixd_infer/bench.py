@@ -17,8 +17,8 @@ What is measured, all in one process and one run (so ratios hold on a noisy mach
   object (:func:`predict_batch`); per batch and per object. Every ROI goes through the benchmark's
   bundle whatever its detected class: a ROI's cost does not depend on the object (PnP aside).
 * ``torch``: in ``single`` and ``batched``, the same pipeline code with the three graphs run by torch
-  eager on the same checkpoint (:class:`TorchSession` stands in for the onnxruntime sessions); the
-  two backends take turns call by call, ratio torch / ort per stage.
+  eager on the same checkpoint (``sixd_export.torch_baseline.TorchSession`` stands in for the
+  onnxruntime sessions); the two backends take turns call by call, ratio torch / ort per stage.
 * ``graphs``: each ONNX graph alone at B = 1 and the median image batch, its FLOPs
   (:func:`count_flops`) and achieved GFLOP/s, beside a float32 numpy matmul peak (2048^3, numpy's
   BLAS on all cores) timed just before and after it; efficiency = GFLOP/s / peak of the same minutes.
@@ -27,13 +27,13 @@ Untrained bundles (``config="paper"|"small"``, random weights) give garbage keyp
 mostly takes its slow fallback path there: their PnP figures are an upper bound. The graph,
 MoC and DDIM costs do not depend on the weights.
 
-torch and onnx are imported lazily, only by the parts that need them (random bundles and the
-torch baseline need torch; the FLOP count needs the ``onnx`` package).
+This module never imports torch: the torch side (random-weight bundles, the torch eager baseline)
+lives in ``sixd_export.torch_baseline`` and is passed in as ``run_benchmark(..., torch_side=...)``.
+The FLOP count imports the ``onnx`` package lazily.
 """
 from __future__ import annotations
 
 import copy
-import hashlib
 import json
 import os
 import platform
@@ -49,7 +49,6 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .bop import object_meta
 from .errors import SixdError
 
 STAGES = ("roi", "initializer", "moc", "encoder", "ddim", "pnp", "total")
@@ -229,110 +228,6 @@ def _matmul_flops(a: list, b: list) -> int:
     M, K, N = a[-2], a[-1], b[-1]
     batch = np.broadcast_shapes(tuple(a[:-2]), tuple(b[:-2]))
     return 2 * int(np.prod(batch, dtype=np.int64)) * M * K * N
-
-
-# ------------------------------------------------------------------------------- random bundles
-def random_bundle(preset: str, cache_dir: Path | str, models_dir: Path | str, obj_id: int = 9, seed: int = 0,
-                  progress: Progress | None = None) -> tuple[Path, Path]:
-    """An untrained (random-weight) bundle of a model preset, built once into cache_dir (needs torch).
-
-    The checkpoint has the format of sixd_models.train (model_cfg, initializer, denoiser, keypoints_3d,
-    meta, obj_id, ...); keypoints by FPS on the object's PLY, meta from models_info.json. The folder
-    name carries a hash of the config, so a changed preset rebuilds. -> (bundle dir, checkpoint path).
-    """
-    if _version("torch") is None:
-        raise SixdError("--config builds a random-weight bundle and needs torch: pip install 'sixd[train]'")
-    from sixd_models.config import PRESETS, TrainConfig, get_config, to_dict   # no torch import
-
-    if preset not in PRESETS:
-        raise SixdError(f"unknown --config {preset!r}: use one of {sorted(PRESETS)}")
-    cfg = get_config(preset)
-    cfg_d = to_dict(cfg)
-    tag = hashlib.sha1(json.dumps([cfg_d, obj_id, seed], sort_keys=True).encode()).hexdigest()[:8]
-    root = Path(cache_dir) / f"random_{preset}_obj{obj_id}_{tag}"
-    ck_path, bdir = root / "stage2.pt", root / "bundle"
-    if ck_path.is_file() and (bdir / "manifest.json").is_file():
-        return bdir, ck_path                    # cached: torch is not imported
-    _torch_threads_passive()
-    import torch
-    from sixd_export.onnx_export import export_bundle
-    from sixd_models.keypoints import surface_keypoints
-    from sixd_models.networks import build
-    from sixd_models.render import load_mesh
-
-    root.mkdir(parents=True, exist_ok=True)
-    if progress:
-        progress(f"building an untrained {preset} bundle in {root} (once)")
-    meta = object_meta(Path(models_dir), obj_id)
-    mesh = load_mesh(meta["model_path"])
-    kp = surface_keypoints(mesh.vertices, mesh.faces, cfg.n_keypoints)
-    torch.manual_seed(seed)
-    init, den = build(cfg)
-    init.eval()
-    den.eval()
-    ck = {"model_cfg": cfg_d, "initializer": init.state_dict(), "denoiser": den.state_dict(),
-          "keypoints_3d": kp, "meta": {**meta, "recipe": {"untrained": True, "seed": seed}}, "obj_id": obj_id,
-          "train_cfg": asdict(TrainConfig()), "iteration": 0, "wall_s": 0.0}
-    tmp = ck_path.with_suffix(".tmp")
-    torch.save(ck, tmp)
-    tmp.replace(ck_path)
-    export_bundle(ck_path, bdir)
-    return bdir, ck_path
-
-
-# ------------------------------------------------------------------------------ torch baseline
-def _torch_threads_passive() -> str:
-    """OMP_WAIT_POLICY=PASSIVE for torch's OpenMP threads unless the user set it (read when torch loads).
-
-    The runtime's onnxruntime sessions run with thread spinning off; torch's OpenMP threads spin by
-    default, which on a machine that is busy with other work (or beside onnxruntime's threads in
-    this process) made tiny graphs 100x slower here. Passive waiting is the like-for-like baseline.
-    -> the policy in effect ("default" if torch was imported before and the variable is unset).
-    """
-    if "torch" not in sys.modules:
-        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    return os.environ.get("OMP_WAIT_POLICY", "default")
-
-
-class TorchSession:
-    """Torch eager stand-in for an onnxruntime session of one graph: ``run(None, feeds) -> [arrays]``.
-
-    graph: "initializer" | "encoder" | "step", modules from the checkpoint (eval, inference_mode).
-    """
-
-    def __init__(self, graph: str, init, den, torch, device: str = "cpu"):
-        self.graph, self.torch, self.device = graph, torch, device
-        self.fn = {"initializer": lambda f: init(f["roi"]), "encoder": lambda f: (den.encoder(f["f_app"], f.get("anchor")),),
-                   "step": lambda f: (den.step(f["d_k"], f["k"], f["f_enc"]),)}[graph]
-
-    def run(self, _outputs, feeds: dict) -> list[np.ndarray]:
-        t = self.torch
-        with t.inference_mode():
-            out = self.fn({k: t.from_numpy(np.ascontiguousarray(v)).to(self.device) for k, v in feeds.items()})
-            return [o.cpu().numpy() for o in out]
-
-
-def torch_estimator(est, checkpoint: Path | str, threads: int = 2, device: str = "cpu"):
-    """A copy of a PoseEstimator whose three graphs run in torch eager from `checkpoint` (needs torch).
-
-    device "cuda" runs them on the GPU when torch has one (else the CPU)."""
-    _torch_threads_passive()
-    import torch
-    from sixd_models.train import load_checkpoint, models_from_checkpoint
-    torch.set_num_threads(int(threads))
-    ck = load_checkpoint(Path(checkpoint))
-    if "denoiser" not in ck:
-        raise SixdError(f"{checkpoint} is a stage-1 checkpoint; the torch baseline needs stage2.pt")
-    cfg, init, den = models_from_checkpoint(ck)
-    if cfg.n_keypoints != len(est.kp3d) or cfg.roi_size != est.roi_size:
-        raise SixdError(f"checkpoint {checkpoint} does not match bundle {est.bundle.path} "
-                        f"(N {cfg.n_keypoints} vs {len(est.kp3d)}, R {cfg.roi_size} vs {est.roi_size})")
-    dev = "cuda" if device == "cuda" and torch.cuda.is_available() else "cpu"
-    init, den = init.to(dev), den.to(dev)
-    te = copy.copy(est)
-    te.sessions = {g: TorchSession(g, init, den, torch, dev) for g in ("initializer", "encoder", "step")}
-    te.torch_device = dev
-    return te
 
 
 # ---------------------------------------------------------------------------------- real inputs
@@ -641,8 +536,12 @@ class BenchOptions:
     matmul_n: int = 2048
 
 
-def run_benchmark(opt: BenchOptions, progress: Progress | None = None) -> dict:
-    """Run every measurement of the module docstring; -> a JSON-serialisable dict."""
+def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_side=None) -> dict:
+    """Run every measurement of the module docstring; -> a JSON-serialisable dict.
+
+    torch_side: the module ``sixd_export.torch_baseline`` (or None where torch is not installed),
+    which builds random-weight bundles for ``opt.config`` and the torch eager baseline.
+    """
     from .bundle import load_bundle
     from .estimator import PoseEstimator
     say = progress or (lambda s: None)
@@ -655,11 +554,13 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None) -> dict:
     if any(int(b) < 1 for b in opt.batch_sizes):
         raise SixdError("--batch-sizes must be positive integers")
     res: dict = {"options": asdict(opt), "machine": machine_info(), "notes": []}
-    if opt.torch:
-        res["machine"]["torch_omp_wait_policy"] = _torch_threads_passive()
+    if opt.torch and torch_side is not None:
+        res["machine"]["torch_omp_wait_policy"] = torch_side.torch_threads_passive()
     checkpoint = opt.checkpoint
     if opt.config:
-        bdir, ck = random_bundle(opt.config, opt.cache, Path(opt.dataset) / "models", progress=say)
+        if torch_side is None:
+            raise SixdError("--config builds a random-weight bundle and needs torch: pip install 'sixd[train]'")
+        bdir, ck = torch_side.random_bundle(opt.config, opt.cache, Path(opt.dataset) / "models", progress=say)
         checkpoint = checkpoint or str(ck)
         res["notes"].append(f"untrained {opt.config} bundle (random weights): keypoints are garbage, so PnP "
                             "mostly takes its fallback path; its time is an upper bound")
@@ -706,11 +607,11 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None) -> dict:
     if opt.torch:
         if checkpoint is None:
             res["notes"].append("no torch baseline: pass --checkpoint stage2.pt of this bundle (or use --config)")
-        elif _version("torch") is None:
+        elif torch_side is None:
             res["notes"].append("no torch baseline: torch is not installed")
         else:
             say("loading the torch eager baseline")
-            backends["torch"] = torch_estimator(est, checkpoint, opt.threads, opt.device)
+            backends["torch"] = torch_side.torch_estimator(est, checkpoint, opt.threads, opt.device)
             res["machine"]["torch_device"] = backends["torch"].torch_device
     say("one object per call")
     res["single"], kps = _single(backends, frames, images, opt.repeats, opt.steps, opt.samples)

@@ -60,7 +60,8 @@ def _step_flops(cfg, B, M) -> int:
 def tiny_random(tmp_path_factory, lmo_root):
     pytest.importorskip("torch")
     cache = tmp_path_factory.mktemp("bench_cache")
-    return cache, bench.random_bundle("tiny", cache, lmo_root / "models")
+    from sixd_export.torch_baseline import random_bundle
+    return cache, random_bundle("tiny", cache, lmo_root / "models")
 
 
 def test_step_graph_flops_match_the_network(tiny_random):
@@ -78,7 +79,8 @@ def test_benchmark_end_to_end_tiny(tiny_random, lmo_root, tmp_path):
     cache, (bdir, ck) = tiny_random
     opt = bench.BenchOptions(config="tiny", cache=str(cache), dataset=str(lmo_root), repeats=2, split_images=2,
                              batch_sizes=(1, 2), matmul_n=256)
-    res = bench.run_benchmark(opt)
+    from sixd_export import torch_baseline
+    res = bench.run_benchmark(opt, torch_side=torch_baseline)
     assert res["bundle"]["path"] == str(bdir) and res["bundle"]["checkpoint"] == str(ck)
     assert not res["bundle"]["trained"]
     for mode in ("single", "batched"):

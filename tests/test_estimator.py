@@ -104,3 +104,21 @@ def test_predict_batch_equals_one_by_one(tiny_bundle, sample):
     nd, _ = est.predict_batch(img, K, boxes, diffusion=False)
     nd1 = est.predict(img, K, boxes[1], diffusion=False)
     assert np.allclose(nd[1].keypoints_2d, nd1.keypoints_2d, atol=1e-4)
+
+
+def test_runtime_sources_never_import_the_torch_side():
+    """Not even lazily inside a function: torch, sixd_models and sixd_export stay out of sixd_infer."""
+    import ast
+    from pathlib import Path
+
+    import sixd_infer
+    banned = ("torch", "sixd_models", "sixd_export")
+    for path in Path(sixd_infer.__file__).parent.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                names = [node.module or ""]
+            else:
+                continue
+            assert not any(n.split(".")[0] in banned for n in names), f"{path.name}:{node.lineno} imports {names}"
