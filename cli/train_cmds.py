@@ -119,9 +119,9 @@ def train(
 
 
 def _hardware() -> str:
-    import os
-    import platform
-    return f"{platform.machine()} {os.cpu_count()} cores, {platform.processor() or 'cpu'}"
+    from sixd_infer.bench import machine_info
+    m = machine_info()
+    return f"{m['cpu']}, {m['cores']} cores, torch {m['versions']['torch']}"
 
 
 @app.command("export")

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from sixd_infer.errors import SixdError
+from sixd_infer.pnp import project
 from sixd_infer.roi import dynamic_zoom_in, roi_from_bbox
 
 from .config import ModelConfig, TrainConfig
@@ -50,13 +51,6 @@ def load_instances(roots, obj_id: int, min_visib: float = 0.3) -> list[Instance]
         raise SixdError(f"no training instances of object {obj_id} under {list(map(str, roots))}: "
                         "generate data with `sixd synth` first")
     return out
-
-
-def project(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pinhole projection (N,3) mm -> (N,2) px."""
-    x = points @ R.T + t
-    uv = x @ K.T
-    return uv[:, :2] / uv[:, 2:3]
 
 
 def gaussian_heatmaps(kp_norm: np.ndarray, h: int, sigma: float) -> np.ndarray:

@@ -124,8 +124,9 @@ def diffusion_batch(init, sampler: RoiSampler, cfg: ModelConfig, tcfg: TrainConf
     b = sampler.sample(tcfg.batch_size, rng)
     with torch.no_grad():
         hm, f_app = init(torch.from_numpy(b["roi"]))
-    moc = fit_moc(hm.numpy(), n_kernels=cfg.n_kernels, n_iter=cfg.moc_iters)
-    anchor = torch.from_numpy(heatmap_argmax(hm.numpy()).astype(np.float32)) if cfg.condition != "none" else None
+    hm = hm.numpy()
+    moc = fit_moc(hm, n_kernels=cfg.n_kernels, n_iter=cfg.moc_iters)
+    anchor = torch.from_numpy(heatmap_argmax(hm).astype(np.float32)) if cfg.condition != "none" else None
     m = tcfg.stage2_samples
     d_K, mu = sample_moc(moc, m, rng, clip=cfg.clip)                          # (B,M,N,2)
     eps = d_K - mu

@@ -49,9 +49,10 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
             steps: int | None = None, samples: int | None = None, seed: int = 0, threads: int = 2,
             device: str = "cpu", progress: Callable[[int, int, BatchSummary], None] | None = None) -> BatchSummary:
     """Run every target of a BOP split; returns a summary. Rows are flushed image by image."""
-    from .estimator import PoseEstimator
+    from .estimator import PoseEstimator, check_options
     from .overlay import draw_pose
 
+    check_options(steps, samples)          # once here: inside the loop a SixdError means a bad detection box
     ds = BopDataset(dataset_root)
     ids = select_objects(objects, model_dir)
     estimators = {o: PoseEstimator.from_bundle(find_bundle(str(o), model_dir), threads=threads, device=device)
@@ -97,6 +98,10 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
                     summary.n_no_detection += 1
                     continue
                 est = estimators[tg.obj_id]
+                bb3 = est.bundle.manifest["bbox_3d"]
+                if vis is not None:
+                    for g in ds.gt(scene, im, tg.obj_id):
+                        vis = draw_pose(vis, g.R, g.t, K, bb3, 0.5 * est.diameter, color=(255, 128, 0))
                 for d in top:
                     det_time = max(det_time, d.time or 0.0)
                     try:
@@ -113,9 +118,6 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
                     rows.append(Estimate(scene, im, tg.obj_id, float(d.score * max(pose.score, 1e-6)), pose.R,
                                          pose.t))
                     if vis is not None:
-                        bb3 = est.bundle.manifest["bbox_3d"]
-                        for g in ds.gt(scene, im, tg.obj_id) if ds.has_gt(scene, im) else []:
-                            vis = draw_pose(vis, g.R, g.t, K, bb3, 0.5 * est.diameter, color=(255, 128, 0))
                         vis = draw_pose(vis, pose.R, pose.t, K, bb3, 0.5 * est.diameter, color=(0, 255, 0),
                                         label=obj_name(tg.obj_id))
             elapsed = time.perf_counter() - t_img + det_time

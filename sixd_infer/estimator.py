@@ -76,6 +76,14 @@ def check_inputs(image: np.ndarray, K: np.ndarray, bbox) -> tuple[np.ndarray, np
     return image, K, bb
 
 
+def check_options(steps: int | None, samples: int | None) -> None:
+    """DDIM steps and sample sets, when given, are positive."""
+    if steps is not None and steps < 1:
+        raise SixdError("--steps must be >= 1")
+    if samples is not None and samples < 1:
+        raise SixdError("--samples must be >= 1")
+
+
 class PoseEstimator:
     """The torch-free 6D-Diff runtime for one object's bundle. Sessions are built once."""
 
@@ -116,6 +124,10 @@ class PoseEstimator:
         if "roi" not in ins or ins["roi"][2:] != [self.roi_size, self.roi_size] or outs.get("heatmaps", [0, 0])[1] != n:
             raise SixdError(f"bundle {self.bundle.path}: initializer.onnx does not match the manifest "
                             f"(roi {ins.get('roi')}, heatmaps {outs.get('heatmaps')}); re-export the bundle")
+        enc_in = {i.name for i in self.sessions["encoder"].get_inputs()}
+        if enc_in != ({"f_app", "anchor"} if self.condition == "heatmap_argmax" else {"f_app"}):
+            raise SixdError(f"bundle {self.bundle.path}: encoder.onnx inputs {sorted(enc_in)} do not match the "
+                            f"manifest's condition {self.condition!r}; re-export the bundle")
         step_in = {i.name: i.shape for i in self.sessions["step"].get_inputs()}
         if set(step_in) != {"d_k", "k", "f_enc"} or step_in["d_k"][2] != n:
             raise SixdError(f"bundle {self.bundle.path}: step.onnx does not match the manifest; re-export the bundle")
@@ -163,10 +175,7 @@ class PoseEstimator:
         bundle's default_mode.
         """
         image, K, bb = check_inputs(image, K, bbox)
-        if steps is not None and steps < 1:
-            raise SixdError("--steps must be >= 1")
-        if samples is not None and samples < 1:
-            raise SixdError("--samples must be >= 1")
+        check_options(steps, samples)
         tm: dict = {}
         t0 = time.perf_counter()
         roi = roi_from_bbox(bb, self.roi_size, self.pad_ratio)
@@ -183,6 +192,7 @@ class PoseEstimator:
         """
         tm: dict = {}
         t0 = time.perf_counter()
+        check_options(steps, samples)
         checked = [check_inputs(image, K, b) for b in boxes]
         if not checked:
             return [], tm

@@ -4,6 +4,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .pnp import project
+
 
 def box_corners(bbox_3d: dict) -> np.ndarray:
     """(8,3) mm corners from a models_info-style box {min_x, min_y, min_z, size_x, size_y, size_z}."""
@@ -15,13 +17,6 @@ def box_corners(bbox_3d: dict) -> np.ndarray:
 _EDGES = [(0, 1), (0, 2), (1, 3), (2, 3), (4, 5), (4, 6), (5, 7), (6, 7), (0, 4), (1, 5), (2, 6), (3, 7)]
 
 
-def project(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(N,3) mm -> (N,2) px, pinhole."""
-    x = np.asarray(points, float) @ np.asarray(R, float).T + np.asarray(t, float).reshape(1, 3)
-    uv = x @ np.asarray(K, float).T
-    return uv[:, :2] / np.maximum(uv[:, 2:3], 1e-9)
-
-
 def draw_pose(image_bgr: np.ndarray, R, t, K, bbox_3d: dict, axis_len: float, color=(0, 255, 0),
               keypoints_2d: np.ndarray | None = None, label: str | None = None) -> np.ndarray:
     """Draw box edges, RGB axes (x red, y green, z blue) and keypoints on a BGR image copy."""
@@ -29,12 +24,15 @@ def draw_pose(image_bgr: np.ndarray, R, t, K, bbox_3d: dict, axis_len: float, co
     if np.asarray(t, float).reshape(-1)[2] <= 0:
         return img
     c = project(box_corners(bbox_3d), R, t, K)
+    if not np.isfinite(c).all():          # part of the box behind the camera: nothing sensible to draw
+        return img
     for a, b in _EDGES:
         cv2.line(img, tuple(np.round(c[a]).astype(int)), tuple(np.round(c[b]).astype(int)), color, 2, cv2.LINE_AA)
     ax = project(np.array([[0, 0, 0], [axis_len, 0, 0], [0, axis_len, 0], [0, 0, axis_len]], float), R, t, K)
     o = tuple(np.round(ax[0]).astype(int))
     for i, col in ((1, (0, 0, 255)), (2, (0, 255, 0)), (3, (255, 0, 0))):
-        cv2.line(img, o, tuple(np.round(ax[i]).astype(int)), col, 2, cv2.LINE_AA)
+        if np.isfinite(ax[i]).all():
+            cv2.line(img, o, tuple(np.round(ax[i]).astype(int)), col, 2, cv2.LINE_AA)
     if keypoints_2d is not None:
         for p in np.asarray(keypoints_2d):
             if np.all(np.isfinite(p)):

@@ -53,3 +53,10 @@ def test_cli_bop_then_eval(tiny_bundle, lmo_root, dets, tmp_path):
     import json
     e = json.loads((tmp_path / "e.json").read_text())
     assert e["objects"]["9"]["n_targets"] > 0 and 0 <= e["objects"]["9"]["add_s_01d"] <= 100
+
+
+def test_bad_switch_is_an_error_not_a_run_of_failed_poses(tiny_bundle, lmo_root, dets, tmp_path):
+    from sixd_infer.errors import SixdError
+    with pytest.raises(SixdError, match="--steps"):
+        run_bop(lmo_root, dets, tmp_path / "r.csv", objects="duck", model_dir=tiny_bundle.parent, limit=1, steps=0)
+    assert not (tmp_path / "r.csv").exists()
