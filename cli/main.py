@@ -1,11 +1,6 @@
 """`sixd` command line: thin over sixd_infer (runtime) and sixd_models / sixd_export (training)."""
 from __future__ import annotations
 
-import json
-import sys
-from pathlib import Path
-from typing import Optional
-
 import typer
 from rich.console import Console
 
@@ -32,7 +27,7 @@ def run_guarded(fn, *args, **kw):
         fail("interrupted", 130)
 
 
-from . import predict as _predict  # noqa: E402  (commands register themselves on app)
+from . import predict as _predict  # noqa: E402,F401  (commands register themselves on app)
 from . import train_cmds as _train  # noqa: E402,F401
 
 from .evaluate import eval_command  # noqa: E402

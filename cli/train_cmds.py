@@ -18,10 +18,9 @@ from .main import app, console, run_guarded
 
 
 def _need_train_extra():
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        raise SixdError("this command needs the training extra: pip install 'sixd[train]'") from None
+    import importlib.util
+    if importlib.util.find_spec("torch") is None:
+        raise SixdError("this command needs the training extra: pip install 'sixd[train]'")
 
 
 def _progress() -> Progress:

@@ -6,7 +6,7 @@ Presets: ``paper`` (the 6D-Diff paper's sizes), ``small`` (CPU training, the shi
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 
@@ -98,11 +98,6 @@ def config_from_dict(d: dict) -> ModelConfig:
     names = {f.name for f in fields(ModelConfig)}
     kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names}
     return replace(PRESETS["small"], **kw)
-
-
-def train_config_from_dict(d: dict) -> TrainConfig:
-    names = {f.name for f in fields(TrainConfig)}
-    return TrainConfig(**{k: v for k, v in d.items() if k in names})
 
 
 def to_dict(cfg) -> dict:

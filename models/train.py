@@ -20,7 +20,7 @@ from torch.nn import functional as F
 from sixd_infer.diffusion import cosine_alpha_bar, forward_sample
 from sixd_infer.moc import fit_moc, heatmap_argmax, sample_moc
 
-from .config import ModelConfig, TrainConfig, config_from_dict, train_config_from_dict
+from .config import ModelConfig, TrainConfig, config_from_dict
 from .datasets import RoiSampler, load_instances
 from .networks import build
 

@@ -1,6 +1,5 @@
 """ROI crop, dynamic zoom-in and the exact inverse map."""
 import numpy as np
-import pytest
 
 from sixd_infer.roi import Roi, dynamic_zoom_in, roi_from_bbox
 
