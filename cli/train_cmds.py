@@ -40,6 +40,8 @@ def synth(
     distractors: int = typer.Option(3, "--distractors", help="Max distractor shapes per image."),
     backend: str = typer.Option("auto", "--backend", help="auto, gl (moderngl EGL) or numpy."),
     split: str = typer.Option("train", "--split", help="train, or test: also writes targets + GT-box detections."),
+    backgrounds: Optional[Path] = typer.Option(None, "--backgrounds",
+                                               help="Folder of photos/textures used for half the backgrounds."),
 ):
     """Render synthetic training images in BOP format (rgb, depth, mask_visib, scene_gt*, camera)."""
     def go():
@@ -52,7 +54,7 @@ def synth(
         with _progress() as pg:
             task = pg.add_task("synth", total=n, info="")
             generate(models_dir, ids, n, out, seed=seed, scene_id=scene_id, objects_per_image=(1, per_image),
-                     n_distractors=(0, distractors), backend=backend, split=split,
+                     n_distractors=(0, distractors), backend=backend, split=split, backgrounds_dir=backgrounds,
                      progress=lambda i, tot: pg.update(task, completed=i))
         console.print(f"{n} images written under {out}")
         if split == "test":
@@ -66,7 +68,7 @@ def synth(
 @app.command()
 def train(
     data: List[Path] = typer.Argument(..., help="Dataset roots with BOP scenes (from `sixd synth`)."),
-    obj: str = typer.Option(..., "--obj"),
+    obj: List[str] = typer.Option(..., "--obj", help="Object(s); repeat to train one network for several."),
     models_dir: Path = typer.Option(..., "--models-dir", help="BOP models folder (PLY + models_info.json)."),
     out: Path = typer.Option(..., "--out", help="Run folder: checkpoints, keypoints, log.jsonl."),
     config: str = typer.Option("small", "--config", help="paper, small, tiny or a JSON file."),
@@ -77,6 +79,8 @@ def train(
     lr: Optional[float] = typer.Option(None, "--lr"),
     threads: int = typer.Option(2, "--threads"),
     seed: int = typer.Option(0, "--seed"),
+    init_from: Optional[Path] = typer.Option(None, "--init-from",
+                                             help="Start stage 1 from the matching weights of another run's checkpoint."),
 ):
     """Train the initializer (stage 1) and the denoiser (stage 2); resumes from the run folder."""
     def go():
@@ -86,22 +90,29 @@ def train(
         from sixd_models.config import TrainConfig, get_config
         from sixd_models.keypoints import surface_keypoints
         from sixd_models.render import load_mesh
-        oid = resolve_obj(obj)
+        ids = list(dict.fromkeys(resolve_obj(o) for o in obj))
         cfg = get_config(config)
+        if stage not in ("1", "2", "all"):
+            raise SixdError(f"--stage {stage!r}: use 1, 2 or all")
+        if init_from is not None and not init_from.is_file():
+            raise SixdError(f"--init-from {init_from} not found: give a stage1.pt or stage2.pt")
         tc = TrainConfig(threads=threads, seed=seed)
         kw = {k: v for k, v in dict(stage1_iters=stage1_iters, stage2_iters=stage2_iters, batch_size=batch, lr=lr).items()
               if v is not None}
         tc = replace(tc, **kw)
-        meta = object_meta(models_dir, oid)
-        meta["recipe"] = {"config": cfg.name, "data": [str(d) for d in data], "hardware": _hardware()}
+        metas = [object_meta(models_dir, o) for o in ids]
+        recipe = {"config": cfg.name, "data": [str(d) for d in data], "hardware": _hardware()}
         out.mkdir(parents=True, exist_ok=True)
         kp_path = out / "keypoints.json"
-        if kp_path.exists():
-            kp = np.array(json.loads(kp_path.read_text()))
-        else:
-            mesh = load_mesh(Path(meta["model_path"]))
-            kp = surface_keypoints(mesh.vertices, mesh.faces, cfg.n_keypoints, seed=seed)
-            kp_path.write_text(json.dumps(kp.round(5).tolist()))
+        saved = json.loads(kp_path.read_text()) if kp_path.exists() else {}
+        if isinstance(saved, list):                      # one-object runs of session 1
+            saved = {str(ids[0]): saved}
+        for o, m in zip(ids, metas):
+            if str(o) not in saved:
+                mesh = load_mesh(Path(m["model_path"]))
+                saved[str(o)] = surface_keypoints(mesh.vertices, mesh.faces, cfg.n_keypoints, seed=seed).round(5).tolist()
+        kp_path.write_text(json.dumps(saved))
+        kp = np.array([saved[str(o)] for o in ids])
         with _progress() as pg:
             tasks = {}
 
@@ -110,7 +121,7 @@ def train(
                     tasks[st] = pg.add_task(st, total=total, info="")
                 pg.update(tasks[st], completed=i, info=f"loss {loss:.4f}")
             if stage in ("1", "all"):
-                tr.stage1(out, data, oid, kp, cfg, tc, meta, progress=cb)
+                tr.stage1(out, data, ids, kp, cfg, tc, metas, progress=cb, recipe=recipe, init_from=init_from)
             if stage in ("2", "all"):
                 tr.stage2(out, data, tc, progress=cb)
         console.print(f"checkpoints in {out}")
@@ -126,19 +137,32 @@ def _hardware() -> str:
 @app.command("export")
 def export_cmd(
     checkpoint: Path = typer.Argument(..., help="stage2.pt from `sixd train`."),
-    out: Path = typer.Option(..., "--out", help="Bundle folder to write."),
-    accuracy: Optional[Path] = typer.Option(None, "--accuracy", help="JSON of measured accuracy for the manifest."),
+    out: Path = typer.Option(..., "--out", help="Bundle folder to write (multi-object: a folder per object inside)."),
+    obj: List[str] = typer.Option([], "--obj", help="Object(s) of a multi-object checkpoint (default: all)."),
+    accuracy: Optional[Path] = typer.Option(None, "--accuracy",
+                                            help="JSON of measured accuracy for the manifest (multi-object: keyed by name)."),
     default_mode: str = typer.Option("diffusion", "--default-mode",
                                      help="diffusion or heatmap: what predict runs when not told."),
 ):
-    """Export three ONNX graphs + manifest; fails if onnxruntime does not reproduce torch (1e-4)."""
+    """Export three ONNX graphs + manifest per object; fails if onnxruntime does not reproduce torch (1e-4)."""
     def go():
         _need_train_extra()
         from sixd_export.onnx_export import export_bundle
+        from sixd_infer.objects import obj_name, resolve_obj
+        from sixd_models.train import checkpoint_objects, load_checkpoint
+        if not checkpoint.is_file():
+            raise SixdError(f"checkpoint {checkpoint} not found: train with `sixd train` first")
         acc = json.loads(accuracy.read_text()) if accuracy else None
-        m = export_bundle(checkpoint, out, accuracy=acc, default_mode=default_mode)
-        worst = max(v for r in m["parity_max_abs_diff"].values() for v in r.values())
-        console.print(f"bundle for {m['obj_name']} written to {out} (parity max abs diff {worst:.1e})")
+        ids = [o for o, _, _ in checkpoint_objects(load_checkpoint(checkpoint))]
+        if len(ids) == 1 and not obj:
+            jobs = [(None, out, acc)]
+        else:
+            want = [resolve_obj(o) for o in obj] or ids
+            jobs = [(o, out / obj_name(o), (acc or {}).get(obj_name(o))) for o in want]
+        for o, dst, a in jobs:
+            m = export_bundle(checkpoint, dst, accuracy=a, default_mode=default_mode, obj=o)
+            worst = max(v for r in m["parity_max_abs_diff"].values() for v in r.values())
+            console.print(f"bundle for {m['obj_name']} written to {dst} (parity max abs diff {worst:.1e})")
     run_guarded(go)
 
 

@@ -18,7 +18,8 @@ import torch
 from sixd_infer.bundle import MANIFEST, BUNDLE_FORMAT, BUNDLE_VERSION
 from sixd_infer.diffusion import schedule_metadata
 from sixd_infer.errors import SixdError
-from sixd_models.train import load_checkpoint, models_from_checkpoint
+from sixd_models.networks import specialise
+from sixd_models.train import checkpoint_objects, load_checkpoint, models_from_checkpoint
 
 PARITY_TOL = 1e-4
 
@@ -77,8 +78,11 @@ def parity(init, den, out_dir: Path, cfg, batches=(1, 3), m: int | None = None) 
 
 
 def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None, export_batch: int = 2,
-                  default_mode: str = "diffusion") -> dict:
-    """Write initializer.onnx, encoder.onnx, step.onnx and manifest.json; fail if parity > 1e-4."""
+                  default_mode: str = "diffusion", obj: int | None = None) -> dict:
+    """Write initializer.onnx, encoder.onnx, step.onnx and manifest.json; fail if parity > 1e-4.
+
+    obj: the BOP id to export from a multi-object checkpoint (the graphs are specialised to it,
+    so a bundle always serves one object); may be None for a single-object checkpoint."""
     checkpoint, out_dir = Path(checkpoint), Path(out_dir)
     if not checkpoint.is_file():
         raise SixdError(f"checkpoint {checkpoint} not found: train with `sixd train` first")
@@ -87,7 +91,16 @@ def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None,
         raise SixdError(f"default mode {default_mode!r}: use diffusion or heatmap")
     if "denoiser" not in ck:
         raise SixdError(f"{checkpoint} is a stage-1 checkpoint; export needs stage2.pt (run stage 2 of `sixd train`)")
-    cfg, init, den = models_from_checkpoint(ck)
+    objects = checkpoint_objects(ck)
+    ids = [o for o, _, _ in objects]
+    if obj is None and len(ids) > 1:
+        raise SixdError(f"{checkpoint} serves objects {ids}: name one with --obj")
+    index = 0 if obj is None else ids.index(int(obj)) if int(obj) in ids else -1
+    if index < 0:
+        raise SixdError(f"{checkpoint} has no object {obj}; it serves {ids}")
+    obj_id, keypoints_3d, meta = objects[index]
+    cfg_all, init, den = models_from_checkpoint(ck)
+    cfg, init, den = specialise(cfg_all, init, den, index)
     out_dir.mkdir(parents=True, exist_ok=True)
     x = example_inputs(cfg, export_batch, max(2, cfg.n_samples))
     roi = torch.from_numpy(x["roi"])
@@ -112,12 +125,12 @@ def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None,
         for n in ("initializer", "encoder", "step"):
             (out_dir / f"{n}.onnx").unlink(missing_ok=True)
         raise ExportError(f"ONNX parity check failed: max abs diff {worst:.2e} > {PARITY_TOL:.0e} ({rep})")
-    meta = ck["meta"]
+    recipe = ck.get("recipe") or meta.get("recipe", {})
     manifest = {
         "format": BUNDLE_FORMAT, "version": BUNDLE_VERSION,
-        "obj_id": int(ck["obj_id"]), "obj_name": meta.get("obj_name", str(ck["obj_id"])),
+        "obj_id": obj_id, "obj_name": meta.get("obj_name", str(obj_id)),
         "units": "mm",
-        "keypoints_3d": np.asarray(ck["keypoints_3d"]).round(5).tolist(),
+        "keypoints_3d": np.asarray(keypoints_3d).round(5).tolist(),
         "diameter": float(meta["diameter"]),
         "symmetries_discrete": meta.get("symmetries_discrete", []),
         "symmetries_continuous": meta.get("symmetries_continuous", []),
@@ -133,11 +146,12 @@ def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None,
         "graphs": {n: {"file": f"{n}.onnx", "sha256": _sha256(out_dir / f"{n}.onnx")}
                    for n in ("initializer", "encoder", "step")},
         "parity_max_abs_diff": rep,
-        "model_config": ck["model_cfg"],
+        "model_config": {**ck["model_cfg"], "n_objects": 1},
+        "network_objects": ids,
         "recipe": {"train_cfg": ck["train_cfg"], "stage1_train_cfg": ck.get("stage1_train_cfg"),
                    "stage1_iters": ck.get("stage1_iters"), "stage2_iters": ck["iteration"],
                    "stage1_wall_s": round(ck.get("stage1_wall_s", 0.0), 1), "stage2_wall_s": round(ck.get("wall_s", 0.0), 1),
-                   "n_train_instances": ck.get("n_instances"), **meta.get("recipe", {})},
+                   "n_train_instances": ck.get("n_instances"), "init_from": ck.get("init_from"), **recipe},
         "accuracy": accuracy or {},
     }
     (out_dir / MANIFEST).write_text(json.dumps(manifest, indent=1))

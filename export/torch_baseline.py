@@ -108,12 +108,17 @@ def torch_estimator(est, checkpoint: Path | str, threads: int = 2, device: str =
     device "cuda" runs them on the GPU when torch has one (else the CPU)."""
     torch_threads_passive()
     import torch
-    from sixd_models.train import load_checkpoint, models_from_checkpoint
+    from sixd_models.networks import specialise
+    from sixd_models.train import checkpoint_objects, load_checkpoint, models_from_checkpoint
     torch.set_num_threads(int(threads))
     ck = load_checkpoint(Path(checkpoint))
     if "denoiser" not in ck:
         raise SixdError(f"{checkpoint} is a stage-1 checkpoint; the torch baseline needs stage2.pt")
     cfg, init, den = models_from_checkpoint(ck)
+    ids = [o for o, _, _ in checkpoint_objects(ck)]
+    if est.bundle.obj_id not in ids:
+        raise SixdError(f"checkpoint {checkpoint} has no object {est.bundle.obj_id}; it serves {ids}")
+    cfg, init, den = specialise(cfg, init, den, ids.index(est.bundle.obj_id))
     if cfg.n_keypoints != len(est.kp3d) or cfg.roi_size != est.roi_size:
         raise SixdError(f"checkpoint {checkpoint} does not match bundle {est.bundle.path} "
                         f"(N {cfg.n_keypoints} vs {len(est.kp3d)}, R {cfg.roi_size} vs {est.roi_size})")

@@ -39,6 +39,9 @@ class ModelConfig:
     # "heatmap_argmax": the denoiser also sees each keypoint's heatmap argmax as an encoder token
     # (the paper's "heatmaps as condition" variant); "none": f_app only (the paper's full method).
     condition: str = "heatmap_argmax"
+    # Objects served by one network (GDR-Net style): a shared backbone and denoiser, per-object
+    # heatmap channels and keypoint embeddings. Export specialises it to one object per bundle.
+    n_objects: int = 1
 
     @property
     def heatmap_size(self) -> int:

@@ -22,6 +22,7 @@ class Instance:
     R: np.ndarray        # (3,3) model -> camera
     t: np.ndarray        # (3,) mm
     bbox: np.ndarray     # (4,) visible-part box [x, y, w, h] px
+    obj: int = 0         # index into the network's object list
 
 
 def scene_dirs(root: Path) -> list[Path]:
@@ -29,8 +30,11 @@ def scene_dirs(root: Path) -> list[Path]:
     return sorted(p.parent for p in Path(root).rglob("scene_gt.json"))
 
 
-def load_instances(roots, obj_id: int, min_visib: float = 0.3) -> list[Instance]:
-    """All annotated instances of obj_id with visib_fract >= min_visib under the given roots."""
+def load_instances(roots, obj_ids, min_visib: float = 0.3) -> list[Instance]:
+    """All annotated instances of the BOP ids obj_ids (an int or a list; Instance.obj is the index
+    in that list) with visib_fract >= min_visib under the given roots."""
+    ids = [int(obj_ids)] if np.isscalar(obj_ids) else [int(o) for o in obj_ids]
+    index = {o: i for i, o in enumerate(ids)}
     out = []
     for root in roots:
         for sd in scene_dirs(Path(root)):
@@ -43,12 +47,14 @@ def load_instances(roots, obj_id: int, min_visib: float = 0.3) -> list[Instance]
                     img = img.with_suffix(".jpg")
                 K = np.array(cam[im]["cam_K"], dtype=np.float64).reshape(3, 3)
                 for a, inf in zip(anns, info[im]):
-                    if a["obj_id"] != obj_id or inf["visib_fract"] < min_visib or inf["bbox_visib"][2] <= 1:
+                    if a["obj_id"] not in index or inf["visib_fract"] < min_visib or inf["bbox_visib"][2] <= 1:
                         continue
                     out.append(Instance(img, K, np.array(a["cam_R_m2c"], float).reshape(3, 3),
-                                        np.array(a["cam_t_m2c"], float), np.array(inf["bbox_visib"], float)))
-    if not out:
-        raise SixdError(f"no training instances of object {obj_id} under {list(map(str, roots))}: "
+                                        np.array(a["cam_t_m2c"], float), np.array(inf["bbox_visib"], float),
+                                        index[a["obj_id"]]))
+    missing = sorted(set(ids) - {ids[i.obj] for i in out})
+    if missing:
+        raise SixdError(f"no training instances of object(s) {missing} under {list(map(str, roots))}: "
                         "generate data with `sixd synth` first")
     return out
 
@@ -73,11 +79,17 @@ def color_jitter(roi: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 class RoiSampler:
-    """Random training batches: ROI (B,3,R,R) in [0,1], heatmaps (B,N,h,h), keypoints (B,N,2) normalised."""
+    """Random training batches: ROI (B,3,R,R) in [0,1], heatmaps (B,N,h,h), keypoints (B,N,2)
+    normalised, obj (B,) int64 object index. Objects are drawn uniformly, then an instance of it.
+
+    keypoints_3d: (O,N,3) mm, one set per object (or (N,3) for one object)."""
 
     def __init__(self, instances: list[Instance], keypoints_3d: np.ndarray, cfg: ModelConfig,
                  tcfg: TrainConfig, cache_images: bool = True):
-        self.inst, self.kp3d, self.cfg, self.tcfg = instances, keypoints_3d, cfg, tcfg
+        self.inst, self.cfg, self.tcfg = instances, cfg, tcfg
+        self.kp3d = np.asarray(keypoints_3d, np.float64).reshape(-1, cfg.n_keypoints, 3)
+        objs = np.array([i.obj for i in instances])
+        self.by_obj = [np.flatnonzero(objs == o) for o in range(len(self.kp3d))]
         self.cache: dict[Path, np.ndarray] = {}
         self.cache_images = cache_images
 
@@ -96,7 +108,9 @@ class RoiSampler:
         cfg, R = self.cfg, self.cfg.roi_size
         rois = np.empty((batch, R, R, 3), np.uint8)
         kps = np.empty((batch, cfg.n_keypoints, 2), np.float32)
-        for b, i in enumerate(rng.integers(0, len(self.inst), batch)):
+        pools = [p for p in self.by_obj if len(p)]
+        picks = [pools[o][rng.integers(len(pools[o]))] for o in rng.integers(0, len(pools), batch)]
+        for b, i in enumerate(picks):
             it = self.inst[i]
             if augment:
                 roi = dynamic_zoom_in(it.bbox, R, rng, cfg.pad_ratio, self.tcfg.dzi_scale, self.tcfg.dzi_shift)
@@ -104,7 +118,8 @@ class RoiSampler:
                 roi = roi_from_bbox(it.bbox, R, cfg.pad_ratio)
             crop = roi.crop(self.image(it.image))
             rois[b] = color_jitter(crop, rng) if augment else crop
-            kps[b] = roi.image_to_norm(project(self.kp3d, it.R, it.t, it.K))
+            kps[b] = roi.image_to_norm(project(self.kp3d[it.obj], it.R, it.t, it.K))
         heat = np.stack([gaussian_heatmaps(k, cfg.heatmap_size, cfg.heatmap_sigma) for k in kps])
         x = rois.astype(np.float32).transpose(0, 3, 1, 2) / 255.0
-        return {"roi": np.ascontiguousarray(x), "heatmaps": heat, "keypoints": kps}
+        obj = np.array([self.inst[i].obj for i in picks], np.int64)
+        return {"roi": np.ascontiguousarray(x), "heatmaps": heat, "keypoints": kps, "obj": obj}

@@ -63,7 +63,10 @@ class Backbone(nn.Module):
 
 
 class Initializer(nn.Module):
-    """ROI (B,3,R,R) RGB in [0,1] -> heatmaps (B,N,R/4,R/4), f_app (B,C,R/16,R/16)."""
+    """ROI (B,3,R,R) RGB in [0,1] -> heatmaps (B,O*N,R/4,R/4), f_app (B,C,R/16,R/16).
+
+    With O = cfg.n_objects > 1, channels [o*N, (o+1)*N) are object o's keypoint heatmaps.
+    """
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -72,7 +75,7 @@ class Initializer(nn.Module):
         self.head = nn.Sequential(
             nn.ConvTranspose2d(c, dc, 4, 2, 1, bias=False), nn.BatchNorm2d(dc), nn.ReLU(inplace=True),
             nn.ConvTranspose2d(dc, dc, 4, 2, 1, bias=False), nn.BatchNorm2d(dc), nn.ReLU(inplace=True),
-            nn.Conv2d(dc, cfg.n_keypoints, 1),
+            nn.Conv2d(dc, cfg.n_objects * cfg.n_keypoints, 1),
         )
         self.register_buffer("mean", torch.tensor(MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(STD).view(1, 3, 1, 1), persistent=False)
@@ -147,11 +150,16 @@ class DecoderLayer(nn.Module):
         return x + self.ff(self.n3(x))
 
 
+def object_rows(table: torch.Tensor, obj) -> torch.Tensor:
+    """Per-object embeddings: table (O,N,d), obj (B,) long or None (object 0) -> (B|1,N,d)."""
+    return table[:1] if obj is None else table[obj]
+
+
 class Encoder(nn.Module):
-    """f_app (B,C,s,s) [, anchor (B,N,2)] -> f_enc (B, s*s [+ N], d).
+    """f_app (B,C,s,s) [, anchor (B,N,2)] [, obj (B,) long] -> f_enc (B, s*s [+ N], d).
 
     With cfg.condition == "heatmap_argmax", N anchor tokens (each keypoint's heatmap argmax in
-    normalised ROI coords + a per-keypoint embedding) follow the s*s image tokens.
+    normalised ROI coords + a per-object, per-keypoint embedding) follow the s*s image tokens.
     """
 
     def __init__(self, cfg: ModelConfig, in_channels: int):
@@ -159,7 +167,7 @@ class Encoder(nn.Module):
         self.use_anchor = cfg.condition == "heatmap_argmax"
         if self.use_anchor:
             self.anchor_in = nn.Linear(2, cfg.d_model)
-            self.anchor_embed = nn.Parameter(torch.randn(cfg.n_keypoints, cfg.d_model) * 0.02)
+            self.anchor_embed = nn.Parameter(torch.randn(cfg.n_objects, cfg.n_keypoints, cfg.d_model) * 0.02)
         self.proj = nn.Conv2d(in_channels, cfg.d_model, 1)
         self.register_buffer("pos", positional_encoding_2d(cfg.feat_size, cfg.feat_size, cfg.d_model),
                              persistent=False)
@@ -167,17 +175,18 @@ class Encoder(nn.Module):
                                     for _ in range(cfg.enc_layers))
         self.norm = nn.LayerNorm(cfg.d_model)
 
-    def forward(self, f_app, anchor=None):
+    def forward(self, f_app, anchor=None, obj=None):
         x = self.proj(f_app).flatten(2).transpose(1, 2) + self.pos
         if self.use_anchor:
-            x = torch.cat([x, self.anchor_in(anchor) + self.anchor_embed], dim=1)
+            x = torch.cat([x, self.anchor_in(anchor) + object_rows(self.anchor_embed, obj)], dim=1)
         for layer in self.layers:
             x = layer(x)
         return self.norm(x)
 
 
 class Step(nn.Module):
-    """One denoiser evaluation: d_k (B,M,N,2), k (B,) float, f_enc (B,T,d) -> d0_hat (B,M,N,2).
+    """One denoiser evaluation: d_k (B,M,N,2), k (B,) float, f_enc (B,T,d) [, obj (B,) long]
+    -> d0_hat (B,M,N,2).
 
     The prediction is d0_hat = d_k + correction, so the low-noise steps start from the identity.
     """
@@ -188,7 +197,7 @@ class Step(nn.Module):
         self.d = d
         self.n_anchor = cfg.n_keypoints if cfg.condition == "heatmap_argmax" else 0
         self.inp = nn.Linear(2, d)
-        self.kp_embed = nn.Parameter(torch.randn(cfg.n_keypoints, d) * 0.02)
+        self.kp_embed = nn.Parameter(torch.randn(cfg.n_objects, cfg.n_keypoints, d) * 0.02)
         self.t_mlp = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, d))
         self.layers = nn.ModuleList(DecoderLayer(d, cfg.n_heads, cfg.ff_dim) for _ in range(cfg.dec_layers))
         self.norm = nn.LayerNorm(d)
@@ -196,9 +205,9 @@ class Step(nn.Module):
         nn.init.zeros_(self.out.weight)        # starts as the identity d0_hat = d_k
         nn.init.zeros_(self.out.bias)
 
-    def forward(self, d_k, k, f_enc):
+    def forward(self, d_k, k, f_enc, obj=None):
         b, m, n, _ = d_k.shape
-        kp = self.inp(d_k) + self.kp_embed                               # (B,M,N,d)
+        kp = self.inp(d_k) + object_rows(self.kp_embed, obj).unsqueeze(1)  # (B,M,N,d)
         if self.n_anchor:                                                # keypoint i sees its anchor token
             kp = kp + f_enc[:, f_enc.shape[1] - self.n_anchor:].unsqueeze(1)
         tk = self.t_mlp(sinusoid(k, self.d)).view(b, 1, 1, self.d).expand(b, m, 1, self.d)
@@ -217,10 +226,43 @@ class Denoiser(nn.Module):
         self.encoder = Encoder(cfg, in_channels)
         self.step = Step(cfg)
 
-    def forward(self, d_k, k, f_app, anchor=None):
-        return self.step(d_k, k, self.encoder(f_app, anchor))
+    def forward(self, d_k, k, f_app, anchor=None, obj=None):
+        return self.step(d_k, k, self.encoder(f_app, anchor, obj), obj)
 
 
 def build(cfg: ModelConfig) -> tuple[Initializer, Denoiser]:
     init = Initializer(cfg)
     return init, Denoiser(cfg, init.backbone.out_channels)
+
+
+def select_heatmaps(heatmaps: torch.Tensor, obj: torch.Tensor, n: int) -> torch.Tensor:
+    """(B,O*N,h,h) all objects' heatmaps, obj (B,) long -> (B,N,h,h) each ROI's own object's."""
+    b, _, h, w = heatmaps.shape
+    return heatmaps.view(b, -1, n, h, w)[torch.arange(b), obj]
+
+
+# Per-object parameters: name -> how to take object o's slice of it (N keypoints per object).
+_OBJECT_SLICES = {
+    "head.6.weight": lambda t, o, n: t[o * n:(o + 1) * n],
+    "head.6.bias": lambda t, o, n: t[o * n:(o + 1) * n],
+    "encoder.anchor_embed": lambda t, o, n: t[o:o + 1],
+    "step.kp_embed": lambda t, o, n: t[o:o + 1],
+}
+
+
+def upgrade_state(state: dict) -> dict:
+    """Checkpoints written before n_objects existed hold (N,d) embeddings; make them (1,N,d)."""
+    return {k: (v.unsqueeze(0) if k.endswith(("anchor_embed", "kp_embed")) and v.dim() == 2 else v)
+            for k, v in state.items()}
+
+
+def specialise(cfg: ModelConfig, init: Initializer, den: Denoiser, o: int):
+    """The single-object networks (n_objects = 1) that compute exactly object o's outputs."""
+    from dataclasses import replace
+    one = replace(cfg, n_objects=1)
+    init1, den1 = build(one)
+    n = cfg.n_keypoints
+    for src, dst in ((init, init1), (den, den1)):
+        sd = {k: _OBJECT_SLICES[k](v, o, n) if k in _OBJECT_SLICES else v for k, v in src.state_dict().items()}
+        dst.load_state_dict(sd)
+    return one, init1.eval(), den1.eval()

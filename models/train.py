@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Callable
 
@@ -22,7 +22,7 @@ from sixd_infer.moc import fit_moc, heatmap_argmax, sample_moc
 
 from .config import ModelConfig, TrainConfig, config_from_dict
 from .datasets import RoiSampler, load_instances
-from .networks import build
+from .networks import build, select_heatmaps, upgrade_state
 
 Progress = Callable[[str, int, int, float], None]   # (stage, iteration, total, loss)
 
@@ -78,17 +78,42 @@ def models_from_checkpoint(ck: dict):
     init, den = build(cfg)
     init.load_state_dict(ck["initializer"])
     if "denoiser" in ck:
-        den.load_state_dict(ck["denoiser"])
+        den.load_state_dict(upgrade_state(ck["denoiser"]))
     return cfg, init.eval(), den.eval()
 
 
-def stage1(run_dir: Path, data_roots, obj_id: int, keypoints_3d: np.ndarray, cfg: ModelConfig,
-           tcfg: TrainConfig, meta: dict, progress: Progress | None = None) -> Path:
-    """Train the initializer; writes run_dir/stage1.pt every checkpoint_every iterations."""
+def checkpoint_objects(ck: dict) -> list[tuple[int, np.ndarray, dict]]:
+    """[(BOP obj_id, keypoints_3d (N,3) mm, object meta)] in the network's object order."""
+    if "obj_ids" not in ck:                       # single-object checkpoints of session 1
+        return [(int(ck["obj_id"]), np.asarray(ck["keypoints_3d"]), ck["meta"])]
+    kp = np.asarray(ck["keypoints_3d"])
+    return [(int(o), kp[i], m) for i, (o, m) in enumerate(zip(ck["obj_ids"], ck["metas"]))]
+
+
+def _warm_start(init, path: Path) -> int:
+    """Copy every same-named, same-shaped initializer tensor from another run's checkpoint."""
+    src = load_checkpoint(Path(path))["initializer"]
+    own = init.state_dict()
+    take = {k: v for k, v in src.items() if k in own and own[k].shape == v.shape}
+    own.update(take)
+    init.load_state_dict(own)
+    return len(take)
+
+
+def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: ModelConfig,
+           tcfg: TrainConfig, metas, progress: Progress | None = None, recipe: dict | None = None,
+           init_from: Path | None = None) -> Path:
+    """Train the initializer for one object (obj_ids an int, keypoints_3d (N,3), metas a dict) or
+    several (lists, keypoints_3d (O,N,3)); writes run_dir/stage1.pt every checkpoint_every
+    iterations. init_from: a checkpoint whose matching initializer tensors start the run."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(tcfg.threads)
     torch.manual_seed(tcfg.seed)
+    ids = [int(obj_ids)] if np.isscalar(obj_ids) else [int(o) for o in obj_ids]
+    metas = [metas] if isinstance(metas, dict) else list(metas)
+    keypoints_3d = np.asarray(keypoints_3d, np.float64).reshape(len(ids), cfg.n_keypoints, 3)
+    cfg = replace(cfg, n_objects=len(ids))
     ck_path = run_dir / "stage1.pt"
     init, _ = build(cfg)
     opt = torch.optim.AdamW(init.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
@@ -98,7 +123,9 @@ def stage1(run_dir: Path, data_roots, obj_id: int, keypoints_3d: np.ndarray, cfg
         init.load_state_dict(ck["initializer"])
         opt.load_state_dict(ck["opt"])
         it0, wall0 = ck["iteration"], ck.get("wall_s", 0.0)
-    sampler = RoiSampler(load_instances(data_roots, obj_id, tcfg.min_visib_fract), keypoints_3d, cfg, tcfg)
+    elif init_from is not None:
+        _warm_start(init, init_from)
+    sampler = RoiSampler(load_instances(data_roots, ids, tcfg.min_visib_fract), keypoints_3d, cfg, tcfg)
     rng = np.random.default_rng([tcfg.seed, 1, it0])
     init.train()
     t0, total = time.time(), tcfg.stage1_iters
@@ -107,14 +134,16 @@ def stage1(run_dir: Path, data_roots, obj_id: int, keypoints_3d: np.ndarray, cfg
             g["lr"] = _lr(tcfg.lr, it, total)
         b = sampler.sample(tcfg.batch_size, rng)
         hm, _ = init(torch.from_numpy(b["roi"]))
+        hm = select_heatmaps(hm, torch.from_numpy(b["obj"]), cfg.n_keypoints)
         loss = heatmap_loss(hm, torch.from_numpy(b["heatmaps"]))
         _optimise(opt, loss)
         _report(run_dir, 1, it + 1, total, loss.item(), opt, wall0 + time.time() - t0, tcfg, progress)
         if (it + 1) % tcfg.checkpoint_every == 0 or it + 1 == total:
             save_checkpoint(ck_path, initializer=init.state_dict(), opt=opt.state_dict(), iteration=it + 1,
-                            model_cfg=asdict(cfg), train_cfg=asdict(tcfg), obj_id=obj_id,
-                            keypoints_3d=keypoints_3d, meta=meta, wall_s=wall0 + time.time() - t0,
-                            n_instances=len(sampler.inst))
+                            model_cfg=asdict(cfg), train_cfg=asdict(tcfg), obj_ids=ids,
+                            keypoints_3d=keypoints_3d, metas=metas, recipe=recipe or {},
+                            init_from=str(init_from) if init_from else None, wall_s=wall0 + time.time() - t0,
+                            n_instances=[len(p) for p in sampler.by_obj])
     return ck_path
 
 
@@ -122,8 +151,10 @@ def diffusion_batch(init, sampler: RoiSampler, cfg: ModelConfig, tcfg: TrainConf
                     rng: np.random.Generator) -> dict:
     """One stage-2 batch: frozen initializer -> MoC -> forward process. Arrays as torch tensors."""
     b = sampler.sample(tcfg.batch_size, rng)
+    obj = torch.from_numpy(b["obj"])
     with torch.no_grad():
         hm, f_app = init(torch.from_numpy(b["roi"]))
+        hm = select_heatmaps(hm, obj, cfg.n_keypoints)
     hm = hm.numpy()
     moc = fit_moc(hm, n_kernels=cfg.n_kernels, n_iter=cfg.moc_iters)
     anchor = torch.from_numpy(heatmap_argmax(hm).astype(np.float32)) if cfg.condition != "none" else None
@@ -134,7 +165,7 @@ def diffusion_batch(init, sampler: RoiSampler, cfg: ModelConfig, tcfg: TrainConf
     d0 = np.clip(b["keypoints"], -cfg.clip, cfg.clip)[:, None]                 # (B,1,N,2)
     d_k = forward_sample(d0, mu, eps, abar[k][:, None, None, None])
     d_k = np.clip(d_k, -cfg.clip, cfg.clip).astype(np.float32)
-    return {"f_app": f_app, "anchor": anchor, "d_k": torch.from_numpy(d_k), "k": torch.from_numpy(k.astype(np.float32)),
+    return {"f_app": f_app, "anchor": anchor, "obj": obj, "d_k": torch.from_numpy(d_k), "k": torch.from_numpy(k.astype(np.float32)),
             "d0": torch.from_numpy(np.broadcast_to(d0, d_k.shape).astype(np.float32))}
 
 
@@ -153,8 +184,9 @@ def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | No
         den.load_state_dict(ck["denoiser"])
         opt.load_state_dict(ck["opt"])
         it0, wall0 = ck["iteration"], ck.get("wall_s", 0.0)
-    sampler = RoiSampler(load_instances(data_roots, s1["obj_id"], tcfg.min_visib_fract), s1["keypoints_3d"],
-                         cfg, tcfg)
+    objects = checkpoint_objects(s1)
+    sampler = RoiSampler(load_instances(data_roots, [o for o, _, _ in objects], tcfg.min_visib_fract),
+                         np.stack([kp for _, kp, _ in objects]), cfg, tcfg)
     abar = cosine_alpha_bar(cfg.diffusion_steps)
     rng = np.random.default_rng([tcfg.seed, 2, it0])
     den.train()
@@ -163,7 +195,7 @@ def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | No
         for g in opt.param_groups:
             g["lr"] = _lr(tcfg.lr * 0.5, it, total)
         bt = diffusion_batch(init, sampler, cfg, tcfg, abar, rng)
-        pred = den(bt["d_k"], bt["k"], bt["f_app"], bt["anchor"])
+        pred = den(bt["d_k"], bt["k"], bt["f_app"], bt["anchor"], bt["obj"])
         loss = F.mse_loss(pred, bt["d0"])
         _optimise(opt, loss, clip_params=den.parameters())
         _report(run_dir, 2, it + 1, total, loss.item(), opt, wall0 + time.time() - t0, tcfg, progress)
@@ -171,7 +203,9 @@ def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | No
             save_checkpoint(ck_path, initializer=init.state_dict(), denoiser=den.state_dict(), opt=opt.state_dict(),
                             iteration=it + 1, model_cfg=s1["model_cfg"], train_cfg=asdict(tcfg),
                             stage1_train_cfg=s1["train_cfg"], stage1_iters=s1["iteration"],
-                            stage1_wall_s=s1.get("wall_s", 0.0), obj_id=s1["obj_id"],
-                            keypoints_3d=s1["keypoints_3d"], meta=s1["meta"], wall_s=wall0 + time.time() - t0,
-                            n_instances=len(sampler.inst))
+                            stage1_wall_s=s1.get("wall_s", 0.0), obj_ids=[o for o, _, _ in objects],
+                            keypoints_3d=np.stack([kp for _, kp, _ in objects]), metas=[m for _, _, m in objects],
+                            recipe=s1.get("recipe", s1.get("meta", {}).get("recipe", {})),
+                            init_from=s1.get("init_from"), wall_s=wall0 + time.time() - t0,
+                            n_instances=[len(p) for p in sampler.by_obj])
     return ck_path

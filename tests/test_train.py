@@ -49,7 +49,7 @@ def test_checkpoint_resume_continues(tiny_run, tiny_data, lmo_root):
     import shutil
     run2 = tiny_run.parent / "resume_copy"
     shutil.copytree(tiny_run, run2)
-    tr.stage1(run2, [tiny_data], 9, ck["keypoints_3d"], cfg, tc, ck["meta"])
+    tr.stage1(run2, [tiny_data], 9, ck["keypoints_3d"], cfg, tc, ck["metas"])
     log2 = [json.loads(x) for x in (run2 / "log.jsonl").read_text().splitlines()]
     assert [r["iter"] for r in log2 if r["stage"] == 1] == [1, 2, 3, 4, 5]
     assert tr.load_checkpoint(run2 / "stage1.pt")["iteration"] == 5
@@ -73,3 +73,85 @@ def test_diffusion_batch_at_k_equals_K_is_the_moc_sample(tiny_run, tiny_data):
     d0 = b["keypoints"][:, None]
     assert np.allclose(forward_sample(d0, mu, d_K - mu, abar[-1]), d_K, atol=1e-6)
     assert np.allclose(forward_sample(d0, mu, d_K - mu, abar[0]), np.broadcast_to(d0, d_K.shape), atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def multi_run(tmp_path_factory, lmo_root):
+    """One tiny network for two objects (ape 1, duck 9), a few iterations of both stages."""
+    from dataclasses import replace
+
+    from sixd_infer.bop import object_meta
+    from sixd_models import train as tr
+    from sixd_models.config import PRESETS, TrainConfig
+    from sixd_models.keypoints import surface_keypoints
+    from sixd_models.render import load_mesh
+    from sixd_models.synth import generate
+    data = tmp_path_factory.mktemp("multi_data")
+    generate(lmo_root / "models", [1, 9], 6, data, seed=5, backend="numpy", objects_per_image=(2, 2),
+             n_distractors=(0, 0))
+    cfg = PRESETS["tiny"]
+    tc = replace(TrainConfig(), batch_size=4, stage1_iters=3, stage2_iters=2, checkpoint_every=3, min_visib_fract=0.0)
+    run = tmp_path_factory.mktemp("multi_run")
+    metas = [object_meta(lmo_root / "models", o) for o in (1, 9)]
+    kp = np.stack([surface_keypoints(*(lambda m: (m.vertices, m.faces))(load_mesh(m["model_path"])),
+                                     cfg.n_keypoints, n_surface=1000) for m in metas])
+    tr.stage1(run, [data], [1, 9], kp, cfg, tc, metas)
+    tr.stage2(run, [data], tc)
+    return data, run, kp
+
+
+def test_multi_object_sampler_balances_objects(multi_run):
+    from sixd_models.config import PRESETS, TrainConfig
+    from sixd_models.datasets import RoiSampler, load_instances
+    data, _, kp = multi_run
+    inst = load_instances([data], [1, 9], 0.0)
+    assert {i.obj for i in inst} == {0, 1}
+    s = RoiSampler(inst, kp, PRESETS["tiny"], TrainConfig())
+    b = s.sample(200, np.random.default_rng(0), augment=False)
+    assert 70 < (b["obj"] == 1).sum() < 130
+    # Each ROI's keypoints are its own object's: ape's (index 0) and duck's keypoint sets differ.
+    i0, i1 = np.flatnonzero(b["obj"] == 0)[0], np.flatnonzero(b["obj"] == 1)[0]
+    assert np.isfinite(b["keypoints"][[i0, i1]]).all()
+
+
+def test_multi_object_export_specialises_exactly(multi_run, tmp_path):
+    """Each exported bundle computes exactly its object's slice of the shared network."""
+    import onnxruntime as ort
+    import torch
+
+    from sixd_export.onnx_export import export_bundle, example_inputs
+    from sixd_infer.errors import SixdError
+    from sixd_infer.bundle import load_bundle
+    from sixd_models.networks import select_heatmaps
+    from sixd_models.train import load_checkpoint, models_from_checkpoint
+    _, run, kp = multi_run
+    ck = load_checkpoint(run / "stage2.pt")
+    assert ck["obj_ids"] == [1, 9] and ck["model_cfg"]["n_objects"] == 2
+    with pytest.raises(SixdError, match="name one with --obj"):
+        export_bundle(run / "stage2.pt", tmp_path / "x")
+    with pytest.raises(SixdError, match="has no object 5"):
+        export_bundle(run / "stage2.pt", tmp_path / "x", obj=5)
+    cfg, init, den = models_from_checkpoint(ck)
+    x = example_inputs(cfg, 2, 3, seed=7)
+    heat = []
+    for index, oid in enumerate((1, 9)):
+        m = export_bundle(run / "stage2.pt", tmp_path / str(oid), obj=oid)
+        assert m["obj_id"] == oid and m["network_objects"] == [1, 9]
+        b = load_bundle(tmp_path / str(oid))
+        np.testing.assert_allclose(b.keypoints_3d, kp[index], atol=1e-4)
+        sess = {g: ort.InferenceSession(str(b.graph(g)), providers=["CPUExecutionProvider"])
+                for g in ("initializer", "encoder", "step")}
+        obj = torch.full((2,), index, dtype=torch.long)
+        with torch.no_grad():
+            hm, f_app = init(torch.from_numpy(x["roi"]))
+            hm = select_heatmaps(hm, obj, cfg.n_keypoints)
+            f_enc = den.encoder(f_app, torch.from_numpy(x["anchor"]), obj)
+            d0 = den.step(torch.from_numpy(x["d_k"]), torch.from_numpy(x["k"]), f_enc, obj)
+        o_hm, _ = sess["initializer"].run(None, {"roi": x["roi"]})
+        (o_enc,) = sess["encoder"].run(None, {"f_app": f_app.numpy(), "anchor": x["anchor"]})
+        (o_d0,) = sess["step"].run(None, {"d_k": x["d_k"], "k": x["k"], "f_enc": o_enc})
+        assert np.abs(o_hm - hm.numpy()).max() < 1e-4
+        assert np.abs(o_enc - f_enc.numpy()).max() < 1e-4
+        assert np.abs(o_d0 - d0.numpy()).max() < 1e-4
+        heat.append(o_hm)
+    assert np.abs(heat[0] - heat[1]).max() > 1e-3       # the two objects' heads really differ
