@@ -29,6 +29,7 @@ def run_guarded(fn, *args, **kw):
 
 from . import predict as _predict  # noqa: E402,F401  (commands register themselves on app)
 from . import train_cmds as _train  # noqa: E402,F401
+from . import diagnose_cmd as _diagnose  # noqa: E402,F401
 
 from .evaluate import eval_command  # noqa: E402
 

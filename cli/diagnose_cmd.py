@@ -1,0 +1,55 @@
+"""`sixd diagnose DATASET --detections FILE`: the error budget (detection, keypoints, PnP) per object."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from .main import app, console, run_guarded
+
+
+@app.command()
+def diagnose(
+    dataset: Path = typer.Argument(..., help="BOP dataset root with ground truth (camera.json, models/, test/)."),
+    detections: Path = typer.Option(..., "--detections", help="Detections: BOP'22 list or CDPN/GDR dict JSON."),
+    objects: Optional[str] = typer.Option(None, "--objects", help="Names or ids, comma separated (default: all with a bundle)."),
+    model_dir: Optional[Path] = typer.Option(None, "--model-dir", help="Folder of bundles."),
+    limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N images."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the figures to this JSON file."),
+    seed: int = typer.Option(0, "--seed"),
+):
+    """Run each target from the detection box and from the GT box, in heatmap and diffusion mode:
+    detection rate and IoU, median keypoint error (px), ADD(-S) at 0.1 d, and PnP headroom (the ADD
+    that PnP reaches on GT keypoints with noise of the measured size)."""
+    from sixd_infer.batch import select_objects
+    from sixd_infer.diagnose import diagnose as run
+
+    def go():
+        ids = select_objects(objects, model_dir)
+        with Progress(TextColumn("targets"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                      console=console, transient=True) as pg:
+            task = pg.add_task("diagnose", total=None)
+            rep = run(dataset, detections, ids, model_dir=model_dir, limit=limit, seed=seed,
+                      progress=lambda i, n: pg.update(task, completed=i, total=n))
+        t = Table(title=f"error budget on {dataset}")
+        t.add_column("figure")
+        for s in rep.values():
+            t.add_column(s["name"], justify="right")
+        rows = [("targets", "n_targets"), ("detected %", "detected"), ("IoU det/GT box, median", "det_iou_median")]
+        for b, bn in (("det", "detection box"), ("gt", "GT box")):
+            for m in ("heatmap", "diffusion"):
+                rows += [(f"keypoint error px, {bn}, {m}", f"kp_err_px_{b}_{m}"),
+                         (f"ADD(-S) 0.1d %, {bn}, {m}", f"add_{b}_{m}")]
+        rows += [(f"PnP headroom %, {m} error", f"pnp_headroom_{m}") for m in ("heatmap", "diffusion")]
+        f = lambda v: "-" if v is None else f"{v:g}"
+        for label, key in rows:
+            t.add_row(label, *(f(s[key]) for s in rep.values()))
+        console.print(t)
+        if json_out is not None:
+            json_out.write_text(json.dumps({str(k): v for k, v in rep.items()}, indent=1) + "\n")
+            console.print(f"wrote {json_out}")
+    run_guarded(go)

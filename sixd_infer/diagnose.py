@@ -1,0 +1,142 @@
+"""Error budget of a BOP split with ground truth: where the accuracy is lost.
+
+For every target (one instance per target: the GT instance the detection overlaps most) the
+pipeline runs twice, from the detector's box and from the ground-truth box (the projected CAD
+model's box), each in heatmap mode and in diffusion mode, and records:
+  - detection: found or not, IoU of the detection box with the GT box;
+  - keypoints: per-keypoint image-px error against the GT projection of the 3D keypoints;
+  - pose: ADD(-S) at 0.1 d (BOP's ADD for asymmetric, ADI for symmetric objects).
+The gap between the two boxes is what the detector costs; the keypoint error on real photographs
+against the same figure on a synthetic split is the domain gap; PnP's share is the difference
+between the ADD of PnP on the predicted keypoints and the ADD a keypoint error of that size allows
+(see ``pnp_headroom``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from .bop import BopDataset, load_detections, top_detections
+from .bundle import find_bundle
+from .errors import SixdError
+from .metrics import add_or_adds, build_tree
+from .pnp import project, solve_pnp
+
+MODES = ("heatmap", "diffusion")
+BOXES = ("det", "gt")
+
+
+def projected_box(pts: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """[x, y, w, h] px of the model points (P,3) mm projected with pose (R, t mm) and K, clipped to the image."""
+    uv = project(pts, R, t, K)
+    x0, y0 = np.clip(uv.min(0), 0, [width, height])
+    x1, y1 = np.clip(uv.max(0), 0, [width, height])
+    return np.array([x0, y0, x1 - x0, y1 - y0], float)
+
+
+def box_iou(a, b) -> float:
+    """Intersection over union of two [x, y, w, h] boxes."""
+    ix = max(0.0, min(a[0] + a[2], b[0] + b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[1] + a[3], b[1] + b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    union = a[2] * a[3] + b[2] * b[3] - inter
+    return float(inter / union) if union > 0 else 0.0
+
+
+def pnp_headroom(kp3d: np.ndarray, pts: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, err_px: float,
+                 rng: np.random.Generator, diameter: float, trials: int = 5) -> float:
+    """Fraction of trials where PnP on the GT projections of kp3d (N,3) plus isotropic Gaussian noise
+    of median norm err_px (px) is within 0.1 d by ADD on the model points pts (P,3): what PnP could
+    reach with a keypoint error of that size and no outliers."""
+    uv = project(kp3d, R, t, K)
+    sigma = err_px / 1.1774                      # median of a 2D Gaussian's norm = 1.1774 sigma
+    ok = 0
+    for _ in range(trials):
+        res = solve_pnp(uv + rng.normal(0, sigma, uv.shape), kp3d, K, diameter_mm=diameter)
+        if res.success:
+            ok += add_or_adds(res.R, res.t, R, t, pts, False) < 0.1 * diameter
+    return ok / trials
+
+
+@dataclass
+class ObjectBudget:
+    obj_id: int
+    name: str
+    n_targets: int = 0
+    n_detected: int = 0
+    iou: list = field(default_factory=list)
+    kp_err: dict = field(default_factory=lambda: {(b, m): [] for b in BOXES for m in MODES})    # median px per target
+    correct: dict = field(default_factory=lambda: {(b, m): [] for b in BOXES for m in MODES})   # bool per target
+    headroom: dict = field(default_factory=lambda: {m: [] for m in MODES})                       # GT box
+
+    def summary(self) -> dict:
+        """Percentages and medians; ADD over all targets (a missed detection counts as wrong)."""
+        pct = lambda v, n: round(100.0 * float(np.sum(v)) / max(n, 1), 1)
+        med = lambda v: round(float(np.median(v)), 2) if len(v) else None
+        out = {"name": self.name, "n_targets": self.n_targets,
+               "detected": pct([1] * self.n_detected, self.n_targets),
+               "det_iou_median": med(self.iou)}
+        for b in BOXES:
+            for m in MODES:
+                out[f"kp_err_px_{b}_{m}"] = med(self.kp_err[(b, m)])
+                out[f"add_{b}_{m}"] = pct(self.correct[(b, m)], self.n_targets)
+        for m in MODES:
+            out[f"pnp_headroom_{m}"] = pct(self.headroom[m], len(self.headroom[m]))
+        return out
+
+
+def diagnose(dataset_root, detections_path, objects: list[int], *, model_dir=None, limit: int | None = None,
+             seed: int = 0, threads: int = 2, progress: Callable[[int, int], None] | None = None) -> dict:
+    """{obj_id: ObjectBudget.summary()} over the targets of the split's test_targets_bop19.json."""
+    from .estimator import PoseEstimator
+    ds = BopDataset(dataset_root)
+    dets = load_detections(detections_path)
+    est = {o: PoseEstimator.from_bundle(find_bundle(str(o), model_dir), threads=threads) for o in objects}
+    targets = [t for t in ds.targets() if t.obj_id in est and ds.has_image(t.scene_id, t.im_id)
+               and ds.has_gt(t.scene_id, t.im_id)]
+    images = sorted({(t.scene_id, t.im_id) for t in targets})
+    if limit is not None:
+        images = images[:limit]
+        targets = [t for t in targets if (t.scene_id, t.im_id) in set(images)]
+    if not targets:
+        raise SixdError(f"no targets with images and ground truth for objects {objects} under {ds.root}")
+    budgets = {o: ObjectBudget(o, est[o].obj_name) for o in objects}
+    pts = {o: ds.model_points(o, max_points=2000) for o in objects}
+    trees = {o: build_tree(pts[o]) for o in objects}
+    rng = np.random.default_rng(seed)
+    for i, t in enumerate(targets):
+        e, bud, info = est[t.obj_id], budgets[t.obj_id], ds.object_info(t.obj_id)
+        img = cv2.cvtColor(cv2.imread(str(ds.image_path(t.scene_id, t.im_id))), cv2.COLOR_BGR2RGB)
+        K = ds.K(t.scene_id, t.im_id)
+        gts = ds.gt(t.scene_id, t.im_id, t.obj_id)
+        gt_boxes = [projected_box(pts[t.obj_id], g.R, g.t, K, img.shape[1], img.shape[0]) for g in gts]
+        det = top_detections(dets, t.scene_id, t.im_id, t.obj_id, 1)
+        bud.n_targets += 1
+        if det:
+            ious = [box_iou(det[0].bbox, b) for b in gt_boxes]
+            gi = int(np.argmax(ious))
+            bud.n_detected += 1
+            bud.iou.append(ious[gi])
+        else:
+            gi = 0
+        g, boxes = gts[gi], {"gt": gt_boxes[gi], "det": det[0].bbox if det else None}
+        gt_uv = project(e.kp3d, g.R, g.t, K)
+        for b in BOXES:
+            for m in MODES:
+                if boxes[b] is None or boxes[b][2] < 2 or boxes[b][3] < 2:
+                    bud.correct[(b, m)].append(False)
+                    continue
+                pose = e.predict(img, K, boxes[b], diffusion=(m == "diffusion"), seed=seed)
+                err = float(np.median(np.linalg.norm(pose.keypoints_2d - gt_uv, axis=1)))
+                bud.kp_err[(b, m)].append(err)
+                ok = pose.success and add_or_adds(pose.R, pose.t, g.R, g.t, pts[t.obj_id], info.symmetric,
+                                                  trees[t.obj_id]) < 0.1 * info.diameter
+                bud.correct[(b, m)].append(bool(ok))
+                if b == "gt":
+                    bud.headroom[m].append(pnp_headroom(e.kp3d, pts[t.obj_id], g.R, g.t, K, err, rng, info.diameter))
+        if progress:
+            progress(i + 1, len(targets))
+    return {o: b.summary() for o, b in budgets.items() if b.n_targets}

@@ -1,0 +1,56 @@
+"""The error budget: boxes from the projected CAD model, IoU, PnP headroom, and a run on real LM-O."""
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from sixd_infer.diagnose import box_iou, diagnose, pnp_headroom, projected_box
+
+K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
+
+
+def test_projected_box_of_a_cube_is_analytic():
+    cube = np.array([[x, y, z] for x in (-50, 50) for y in (-50, 50) for z in (-50, 50)], float)
+    box = projected_box(cube, np.eye(3), np.array([0, 0, 1000.0]), K, 640, 480)
+    # Nearest face (z = 950) spans +-50 mm: u = cx +- fx * 50 / 950.
+    np.testing.assert_allclose(box, [325.3 - 572.4 * 50 / 950, 242.0 - 573.6 * 50 / 950,
+                                     2 * 572.4 * 50 / 950, 2 * 573.6 * 50 / 950], atol=1e-9)
+    clipped = projected_box(cube, np.eye(3), np.array([-600, 0, 1000.0]), K, 640, 480)
+    assert clipped[0] == 0 and clipped[2] < box[2]
+
+
+def test_box_iou():
+    assert box_iou([0, 0, 10, 10], [0, 0, 10, 10]) == 1.0
+    assert box_iou([0, 0, 10, 10], [5, 0, 10, 10]) == pytest.approx(50 / 150)
+    assert box_iou([0, 0, 10, 10], [20, 20, 5, 5]) == 0.0
+
+
+def test_pnp_headroom_falls_with_keypoint_error():
+    rng = np.random.default_rng(0)
+    kp = rng.uniform(-50, 50, (32, 3))
+    R, t = np.eye(3), np.array([0, 0, 800.0])
+    assert pnp_headroom(kp, kp, R, t, K, 0.0, rng, 100.0) == 1.0
+    assert pnp_headroom(kp, kp, R, t, K, 0.5, rng, 100.0, trials=10) == 1.0
+    assert pnp_headroom(kp, kp, R, t, K, 30.0, rng, 100.0, trials=10) < 0.5
+
+
+def test_diagnose_on_real_photos(tiny_bundle, lmo_root, tmp_path):
+    """The detector's boxes agree with boxes projected from the GT poses (independent truth for
+    projected_box and for the GT instance matching); counts follow the targets file."""
+    from sixd_cli.main import app
+    dets = lmo_root / "detections" / "cosypose-maskrcnn-pbr_lmo-test.json"
+    rep = diagnose(lmo_root, dets, [9], model_dir=tiny_bundle.parent, limit=3)
+    s = rep[9]
+    assert s["n_targets"] == 3 and s["detected"] == 100.0
+    assert s["det_iou_median"] > 0.6
+    for key in ("kp_err_px_det_heatmap", "kp_err_px_gt_diffusion"):
+        assert s[key] > 0
+    out = tmp_path / "d.json"
+    r = CliRunner().invoke(app, ["diagnose", str(lmo_root), "--detections", str(dets), "--objects", "duck",
+                                 "--model-dir", str(tiny_bundle.parent), "--limit", "1", "--json", str(out)])
+    assert r.exit_code == 0, r.output
+    assert json.loads(out.read_text())["9"]["n_targets"] == 1
+    r = CliRunner().invoke(app, ["diagnose", str(lmo_root), "--detections", str(tmp_path / "none.json"),
+                                 "--objects", "duck", "--model-dir", str(tiny_bundle.parent)])
+    assert r.exit_code == 1 and "Traceback" not in r.output
