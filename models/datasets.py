@@ -30,9 +30,23 @@ def scene_dirs(root: Path) -> list[Path]:
     return sorted(p.parent for p in Path(root).rglob("scene_gt.json"))
 
 
-def load_instances(roots, obj_ids, min_visib: float = 0.3) -> list[Instance]:
+def canonical_pose(R: np.ndarray, t: np.ndarray, symmetries) -> tuple[np.ndarray, np.ndarray]:
+    """Among the poses equivalent under the discrete symmetries (BOP models_info 4x4 row-major
+    lists, t in mm), the one whose rotation is closest to the identity (max trace of R S_R), so that
+    a symmetric object's keypoint labels are a function of its appearance (as in GDR-Net)."""
+    best, bt = R, t
+    for s in symmetries:
+        S = np.asarray(s, float).reshape(4, 4)
+        Rs = R @ S[:3, :3]
+        if np.trace(Rs) > np.trace(best) + 1e-9:
+            best, bt = Rs, R @ S[:3, 3] + t
+    return best, bt
+
+
+def load_instances(roots, obj_ids, min_visib: float = 0.3, symmetries: dict | None = None) -> list[Instance]:
     """All annotated instances of the BOP ids obj_ids (an int or a list; Instance.obj is the index
-    in that list) with visib_fract >= min_visib under the given roots."""
+    in that list) with visib_fract >= min_visib under the given roots. symmetries: {obj_id: BOP
+    symmetries_discrete}; those objects' poses are replaced by their canonical_pose."""
     ids = [int(obj_ids)] if np.isscalar(obj_ids) else [int(o) for o in obj_ids]
     index = {o: i for i, o in enumerate(ids)}
     out = []
@@ -49,9 +63,10 @@ def load_instances(roots, obj_ids, min_visib: float = 0.3) -> list[Instance]:
                 for a, inf in zip(anns, info[im]):
                     if a["obj_id"] not in index or inf["visib_fract"] < min_visib or inf["bbox_visib"][2] <= 1:
                         continue
-                    out.append(Instance(img, K, np.array(a["cam_R_m2c"], float).reshape(3, 3),
-                                        np.array(a["cam_t_m2c"], float), np.array(inf["bbox_visib"], float),
-                                        index[a["obj_id"]]))
+                    R, t = np.array(a["cam_R_m2c"], float).reshape(3, 3), np.array(a["cam_t_m2c"], float)
+                    if symmetries and symmetries.get(a["obj_id"]):
+                        R, t = canonical_pose(R, t, symmetries[a["obj_id"]])
+                    out.append(Instance(img, K, R, t, np.array(inf["bbox_visib"], float), index[a["obj_id"]]))
     missing = sorted(set(ids) - {ids[i.obj] for i in out})
     if missing:
         raise SixdError(f"no training instances of object(s) {missing} under {list(map(str, roots))}: "

@@ -125,7 +125,8 @@ def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: Mo
         it0, wall0 = ck["iteration"], ck.get("wall_s", 0.0)
     elif init_from is not None:
         _warm_start(init, init_from)
-    sampler = RoiSampler(load_instances(data_roots, ids, tcfg.min_visib_fract), keypoints_3d, cfg, tcfg)
+    syms = {o: m.get("symmetries_discrete", []) for o, m in zip(ids, metas)}
+    sampler = RoiSampler(load_instances(data_roots, ids, tcfg.min_visib_fract, syms), keypoints_3d, cfg, tcfg)
     rng = np.random.default_rng([tcfg.seed, 1, it0])
     init.train()
     t0, total = time.time(), tcfg.stage1_iters
@@ -185,7 +186,8 @@ def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | No
         opt.load_state_dict(ck["opt"])
         it0, wall0 = ck["iteration"], ck.get("wall_s", 0.0)
     objects = checkpoint_objects(s1)
-    sampler = RoiSampler(load_instances(data_roots, [o for o, _, _ in objects], tcfg.min_visib_fract),
+    syms = {o: m.get("symmetries_discrete", []) for o, _, m in objects}
+    sampler = RoiSampler(load_instances(data_roots, [o for o, _, _ in objects], tcfg.min_visib_fract, syms),
                          np.stack([kp for _, kp, _ in objects]), cfg, tcfg)
     abar = cosine_alpha_bar(cfg.diffusion_steps)
     rng = np.random.default_rng([tcfg.seed, 2, it0])

@@ -1,30 +1,56 @@
-"""The shipped duck bundle on the shipped example: the README's first command gives a correct pose."""
+"""The shipped bundles: one per LM-O object, found by name, within the size budget; the README's
+first command names a shipped example and gives a correct pose on it."""
 import json
+import re
 from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-EX = REPO / "examples" / "duck"
+BUNDLES = REPO / "sixd_infer" / "bundles"
+LMO_NAMES = ["ape", "can", "cat", "driller", "duck", "eggbox", "glue", "holepuncher"]
 
 
-def test_shipped_duck_is_found_by_name_and_correct_on_the_example(lmo_root):
+def readme_example():
+    """(image, obj, camera, bbox) of the README's first `sixd predict` command."""
+    readme = (REPO / "README.md").read_text()
+    m = re.search(r"sixd predict (examples/(\w+)/000000\.png) --obj (\w+) --camera (\S+) --bbox (\S+)", readme)
+    assert m, "README has no `sixd predict examples/...` command"
+    assert m.group(2) == m.group(3)
+    return REPO / m.group(1), m.group(3), REPO / m.group(4), [float(v) for v in m.group(5).split(",")]
+
+
+@pytest.mark.parametrize("name", LMO_NAMES)
+def test_every_lmo_object_has_a_shipped_bundle(name, monkeypatch):
+    from sixd_infer.bundle import find_bundle, load_bundle
+    from sixd_infer.objects import resolve_obj
+    monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
+    path = find_bundle(name)
+    assert path.parent == BUNDLES
+    b = load_bundle(path)
+    assert b.obj_id == resolve_obj(name)
+    acc = b.manifest["accuracy"]
+    assert {"synthetic", "real_lmo"} <= set(acc), "manifest must record the measured accuracy"
+
+
+def test_shipped_weights_fit_the_budget():
+    total = sum(p.stat().st_size for p in BUNDLES.rglob("*") if p.is_file())
+    assert total <= 150e6, f"{total / 1e6:.1f} MB"
+
+
+def test_readme_example_is_correct(lmo_root):
     from sixd_infer import PoseEstimator
     from sixd_infer.bop import load_camera, load_model_points
     from sixd_infer.metrics import add
-    est = PoseEstimator.from_bundle("duck")
-    assert est.obj_id == 9 and est.bundle.manifest["accuracy"]
-    gt = json.loads((EX / "gt.json").read_text())
-    img = cv2.cvtColor(cv2.imread(str(EX / "000000.png")), cv2.COLOR_BGR2RGB)
-    pose = est.predict(img, load_camera(EX / "camera.json"), gt["bbox"])
-    pts = load_model_points(lmo_root / "models" / "obj_000009.ply")
+    image, obj, camera, bbox = readme_example()
+    gt = json.loads((image.parent / "gt.json").read_text())
+    assert bbox == [float(v) for v in gt["bbox"]]
+    est = PoseEstimator.from_bundle(obj)
+    assert est.obj_id == gt["obj_id"]
+    img = cv2.cvtColor(cv2.imread(str(image)), cv2.COLOR_BGR2RGB)
+    pose = est.predict(img, load_camera(camera), gt["bbox"])
+    pts = load_model_points(lmo_root / "models" / f"obj_{gt['obj_id']:06d}.ply")
     err = add(pose.R, pose.t, np.array(gt["R"]).reshape(3, 3), np.array(gt["t"]), pts)
     assert err < 0.1 * est.diameter, f"ADD {err:.1f} mm"
-
-
-def test_readme_first_command_is_the_one_tested():
-    readme = (REPO / "README.md").read_text()
-    gt = json.loads((EX / "gt.json").read_text())
-    bb = ",".join(str(v) for v in gt["bbox"])
-    assert f"sixd predict examples/duck/000000.png --obj duck --camera examples/duck/camera.json --bbox {bb}" in readme

@@ -155,3 +155,25 @@ def test_multi_object_export_specialises_exactly(multi_run, tmp_path):
         assert np.abs(o_d0 - d0.numpy()).max() < 1e-4
         heat.append(o_hm)
     assert np.abs(heat[0] - heat[1]).max() > 1e-3       # the two objects' heads really differ
+
+
+def test_canonical_pose_makes_symmetric_labels_consistent():
+    """Two poses of a 180-degree-symmetric object that look the same get the same label pose,
+    and the label pose is equivalent (same model points in the camera, up to the symmetry)."""
+    from scipy.spatial.transform import Rotation
+    from sixd_models.datasets import canonical_pose
+    Sz = np.diag([-1.0, -1.0, 1.0])
+    sym = [np.r_[np.c_[Sz, [0.2, 0.7, 0.0]], [[0, 0, 0, 1]]].reshape(-1).tolist()]
+    S4 = np.array(sym[0]).reshape(4, 4)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        R = Rotation.random(random_state=rng).as_matrix()
+        t = rng.uniform(-100, 100, 3) + [0, 0, 900]
+        R2, t2 = R @ S4[:3, :3], R @ S4[:3, 3] + t          # the same appearance
+        a, b = canonical_pose(R, t, sym), canonical_pose(R2, t2, sym)
+        np.testing.assert_allclose(a[0], b[0], atol=1e-9)
+        np.testing.assert_allclose(a[1], b[1], atol=1e-9)
+        assert np.trace(a[0]) >= max(np.trace(R), np.trace(R2)) - 1e-9
+        # The label pose is one of the two equivalent poses.
+        assert any(np.allclose(a[0], Rx) and np.allclose(a[1], tx) for Rx, tx in ((R, t), (R2, t2)))
+    np.testing.assert_allclose(canonical_pose(np.eye(3), np.zeros(3), [])[0], np.eye(3))
