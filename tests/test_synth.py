@@ -149,3 +149,16 @@ def test_test_split_files_match_the_ground_truth(tmp_path):
         assert list(d.bbox) == info[str(t.im_id)][0]["bbox_visib"]
         assert len(ds.gt(t.scene_id, t.im_id, 9)) == 1
     assert ds.object_info(9).diameter > 100
+
+
+def test_background_extraction_keeps_only_sample_photos(tmp_path):
+    import zipfile
+    from sixd_models.backgrounds import extract
+    whl = tmp_path / "x.whl"
+    with zipfile.ZipFile(whl, "w") as z:
+        z.writestr("skimage/data/coffee.png", b"png")
+        z.writestr("skimage/data/phantom.png", b"tiny synthetic")
+        z.writestr("skimage/data/README.txt", b"text")
+        z.writestr("skimage/io/logo.png", b"not data")
+    got = extract(whl, tmp_path / "bg")
+    assert [p.name for p in got] == ["coffee.png"] and (tmp_path / "bg" / "coffee.png").read_bytes() == b"png"
