@@ -42,8 +42,8 @@ def test_shipped_weights_fit_the_budget():
 
 def test_readme_example_is_correct(lmo_root):
     from sixd_infer import PoseEstimator
-    from sixd_infer.bop import load_camera, load_model_points
-    from sixd_infer.metrics import add
+    from sixd_infer.bop import load_camera, load_model_points, load_models_info
+    from sixd_infer.metrics import add_or_adds
     image, obj, camera, bbox = readme_example()
     gt = json.loads((image.parent / "gt.json").read_text())
     assert bbox == [float(v) for v in gt["bbox"]]
@@ -52,5 +52,6 @@ def test_readme_example_is_correct(lmo_root):
     img = cv2.cvtColor(cv2.imread(str(image)), cv2.COLOR_BGR2RGB)
     pose = est.predict(img, load_camera(camera), gt["bbox"])
     pts = load_model_points(lmo_root / "models" / f"obj_{gt['obj_id']:06d}.ply")
-    err = add(pose.R, pose.t, np.array(gt["R"]).reshape(3, 3), np.array(gt["t"]), pts)
-    assert err < 0.1 * est.diameter, f"ADD {err:.1f} mm"
+    sym = load_models_info(lmo_root / "models" / "models_info.json")[gt["obj_id"]].symmetric
+    err = add_or_adds(pose.R, pose.t, np.array(gt["R"]).reshape(3, 3), np.array(gt["t"]), pts, sym)
+    assert err < 0.1 * est.diameter, f"ADD(-S) {err:.1f} mm"
