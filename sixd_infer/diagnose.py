@@ -47,17 +47,18 @@ def box_iou(a, b) -> float:
 
 
 def pnp_headroom(kp3d: np.ndarray, pts: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, err_px: float,
-                 rng: np.random.Generator, diameter: float, trials: int = 5) -> float:
+                 rng: np.random.Generator, diameter: float, trials: int = 5, symmetric: bool = False,
+                 tree=None) -> float:
     """Fraction of trials where PnP on the GT projections of kp3d (N,3) plus isotropic Gaussian noise
-    of median norm err_px (px) is within 0.1 d by ADD on the model points pts (P,3): what PnP could
-    reach with a keypoint error of that size and no outliers."""
+    of median norm err_px (px) is within 0.1 d by ADD (ADD-S if symmetric) on the model points pts
+    (P,3): what PnP could reach with a keypoint error of that size and no outliers."""
     uv = project(kp3d, R, t, K)
     sigma = err_px / 1.1774                      # median of a 2D Gaussian's norm = 1.1774 sigma
     ok = 0
     for _ in range(trials):
         res = solve_pnp(uv + rng.normal(0, sigma, uv.shape), kp3d, K, diameter_mm=diameter)
         if res.success:
-            ok += add_or_adds(res.R, res.t, R, t, pts, False) < 0.1 * diameter
+            ok += add_or_adds(res.R, res.t, R, t, pts, symmetric, tree) < 0.1 * diameter
     return ok / trials
 
 
@@ -123,20 +124,23 @@ def diagnose(dataset_root, detections_path, objects: list[int], *, model_dir=Non
         else:
             gi = 0
         g, boxes = gts[gi], {"gt": gt_boxes[gi], "det": det[0].bbox if det else None}
-        gt_uv = project(e.kp3d, g.R, g.t, K)
+        # Keypoint error against the closest symmetric-equivalent GT pose (ADD-S spirit).
+        gt_uvs = [project(e.kp3d, g.R, g.t, K)] + [project(e.kp3d, g.R @ S[:3, :3], g.R @ S[:3, 3] + g.t, K)
+                                                   for S in info.symmetries_discrete]
         for b in BOXES:
             for m in MODES:
                 if boxes[b] is None or boxes[b][2] < 2 or boxes[b][3] < 2:
                     bud.correct[(b, m)].append(False)
                     continue
                 pose = e.predict(img, K, boxes[b], diffusion=(m == "diffusion"), seed=seed)
-                err = float(np.median(np.linalg.norm(pose.keypoints_2d - gt_uv, axis=1)))
+                err = min(float(np.median(np.linalg.norm(pose.keypoints_2d - uv, axis=1))) for uv in gt_uvs)
                 bud.kp_err[(b, m)].append(err)
                 ok = pose.success and add_or_adds(pose.R, pose.t, g.R, g.t, pts[t.obj_id], info.symmetric,
                                                   trees[t.obj_id]) < 0.1 * info.diameter
                 bud.correct[(b, m)].append(bool(ok))
                 if b == "gt":
-                    bud.headroom[m].append(pnp_headroom(e.kp3d, pts[t.obj_id], g.R, g.t, K, err, rng, info.diameter))
+                    bud.headroom[m].append(pnp_headroom(e.kp3d, pts[t.obj_id], g.R, g.t, K, err, rng, info.diameter,
+                                                         symmetric=info.symmetric, tree=trees[t.obj_id]))
         if progress:
             progress(i + 1, len(targets))
     return {o: b.summary() for o, b in budgets.items() if b.n_targets}
