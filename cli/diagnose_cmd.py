@@ -39,16 +39,18 @@ def diagnose(
         t.add_column("figure")
         for s in rep.values():
             t.add_column(s["name"], justify="right")
-        rows = [("targets", "n_targets"), ("detected %", "detected"), ("IoU det/GT box, median", "det_iou_median")]
-        for b, bn in (("det", "detection box"), ("gt", "GT box")):
+        rows = [("targets", "n_targets"), ("detected %", "detected"), ("IoU det/GT", "det_iou_median")]
+        for b in ("det", "gt"):
             for m in ("heatmap", "diffusion"):
-                rows += [(f"keypoint error px, {bn}, {m}", f"kp_err_px_{b}_{m}"),
-                         (f"ADD(-S) 0.1d %, {bn}, {m}", f"add_{b}_{m}")]
-        rows += [(f"PnP headroom %, {m} error", f"pnp_headroom_{m}") for m in ("heatmap", "diffusion")]
+                rows += [(f"kp px {b} {m[:4]}", f"kp_err_px_{b}_{m}"), (f"ADD % {b} {m[:4]}", f"add_{b}_{m}")]
+        rows += [(f"PnP room % {m[:4]}", f"pnp_headroom_{m}") for m in ("heatmap", "diffusion")]
         f = lambda v: "-" if v is None else f"{v:g}"
         for label, key in rows:
             t.add_row(label, *(f(s[key]) for s in rep.values()))
         console.print(t)
+        console.print("det / gt: from the detector's box / the projected-CAD GT box; heat / diff: heatmap argmax / "
+                      "diffusion; kp px: median keypoint error, image px; ADD %: ADD(-S) at 0.1 d; PnP room: ADD(-S) "
+                      "% of PnP on GT keypoints + noise of the measured error.")
         if json_out is not None:
             json_out.write_text(json.dumps({str(k): v for k, v in rep.items()}, indent=1) + "\n")
             console.print(f"wrote {json_out}")
