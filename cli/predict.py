@@ -127,6 +127,13 @@ def predict(
                 samples, device, threads)
 
 
+def accuracy_summary(manifest: dict) -> str:
+    """ADD(-S) at 0.1 d of the bundle's default mode on the real and the synthetic split, from its manifest."""
+    acc, mode = manifest.get("accuracy") or {}, manifest.get("default_mode", "diffusion")
+    vals = [acc.get(k, {}).get(mode, {}).get("add_s_01d") for k in ("real_lmo", "synthetic")]
+    return " / ".join("-" if v is None else f"{v:.1f}" for v in vals) if any(v is not None for v in vals) else "-"
+
+
 @app.command("models")
 def models_cmd(model_dir: Optional[Path] = typer.Option(None, "--model-dir", help="Extra folder of bundles.")):
     """List the model bundles found by name (shipped, $SIXD_MODEL_DIR, --model-dir)."""
@@ -134,13 +141,11 @@ def models_cmd(model_dir: Optional[Path] = typer.Option(None, "--model-dir", hel
 
     def go():
         t = Table(title="model bundles")
-        for c in ("object", "id", "config", "keypoints", "ROI", "accuracy", "path"):
+        for c in ("object", "id", "config", "default mode", "ADD(-S) % real / synthetic", "path"):
             t.add_column(c)
         for b in list_bundles(model_dir):
             m = b.manifest
-            acc = m.get("accuracy", {})
-            acc_s = ", ".join(f"{k} {v}" for k, v in acc.items() if isinstance(v, (int, float)))
-            t.add_row(b.obj_name, str(b.obj_id), m.get("model_config", {}).get("name", "?"), str(m["n_keypoints"]),
-                      str(m["roi_size"]), acc_s or "-", str(b.path))
+            t.add_row(b.obj_name, str(b.obj_id), m.get("model_config", {}).get("name", "?"), m.get("default_mode", "?"),
+                      accuracy_summary(m), str(b.path))
         console.print(t)
     run_guarded(go)

@@ -55,3 +55,20 @@ def test_readme_example_is_correct(lmo_root):
     sym = load_models_info(lmo_root / "models" / "models_info.json")[gt["obj_id"]].symmetric
     err = add_or_adds(pose.R, pose.t, np.array(gt["R"]).reshape(3, 3), np.array(gt["t"]), pts, sym)
     assert err < 0.1 * est.diameter, f"ADD(-S) {err:.1f} mm"
+
+
+def test_models_command_lists_every_shipped_object_with_its_accuracy(monkeypatch):
+    from typer.testing import CliRunner
+
+    from sixd_cli.main import app
+    from sixd_cli.predict import accuracy_summary
+    from sixd_infer.bundle import load_bundle
+    monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
+    m = load_bundle(BUNDLES / "eggbox").manifest
+    real = m["accuracy"]["real_lmo"][m["default_mode"]]["add_s_01d"]
+    assert accuracy_summary(m).startswith(f"{real:.1f} / ")
+    assert accuracy_summary({}) == "-"
+    r = CliRunner().invoke(app, ["models"], env={"COLUMNS": "200"})
+    assert r.exit_code == 0, r.output
+    for name in LMO_NAMES:
+        assert name in r.output
