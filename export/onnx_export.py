@@ -95,9 +95,9 @@ def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None,
     ids = [o for o, _, _ in objects]
     if obj is None and len(ids) > 1:
         raise SixdError(f"{checkpoint} serves objects {ids}: name one with --obj")
-    index = 0 if obj is None else ids.index(int(obj)) if int(obj) in ids else -1
-    if index < 0:
+    if obj is not None and int(obj) not in ids:
         raise SixdError(f"{checkpoint} has no object {obj}; it serves {ids}")
+    index = 0 if obj is None else ids.index(int(obj))
     obj_id, keypoints_3d, meta = objects[index]
     cfg_all, init, den = models_from_checkpoint(ck)
     cfg, init, den = specialise(cfg_all, init, den, index)

@@ -28,8 +28,8 @@ def random_bundle(preset: str, cache_dir: Path | str, models_dir: Path | str, ob
                   progress: Progress | None = None) -> tuple[Path, Path]:
     """An untrained (random-weight) bundle of a model preset, built once into cache_dir (needs torch).
 
-    The checkpoint has the format of sixd_models.train (model_cfg, initializer, denoiser, keypoints_3d,
-    meta, obj_id, ...); keypoints by FPS on the object's PLY, meta from models_info.json. The folder
+    The checkpoint has the format of sixd_models.train (model_cfg, initializer, denoiser, obj_ids,
+    keypoints_3d (1,N,3), metas, recipe, ...); keypoints by FPS on the object's PLY, meta from models_info.json. The folder
     name carries a hash of the config, so a changed preset rebuilds. -> (bundle dir, checkpoint path).
     """
     from sixd_models.config import PRESETS, TrainConfig, get_config, to_dict   # no torch import
@@ -61,7 +61,7 @@ def random_bundle(preset: str, cache_dir: Path | str, models_dir: Path | str, ob
     init.eval()
     den.eval()
     ck = {"model_cfg": cfg_d, "initializer": init.state_dict(), "denoiser": den.state_dict(),
-          "keypoints_3d": kp, "meta": {**meta, "recipe": {"untrained": True, "seed": seed}}, "obj_id": obj_id,
+          "keypoints_3d": kp[None], "metas": [meta], "obj_ids": [obj_id], "recipe": {"untrained": True, "seed": seed},
           "train_cfg": asdict(TrainConfig()), "iteration": 0, "wall_s": 0.0}
     tmp = ck_path.with_suffix(".tmp")
     torch.save(ck, tmp)

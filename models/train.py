@@ -90,14 +90,12 @@ def checkpoint_objects(ck: dict) -> list[tuple[int, np.ndarray, dict]]:
     return [(int(o), kp[i], m) for i, (o, m) in enumerate(zip(ck["obj_ids"], ck["metas"]))]
 
 
-def _warm_start(init, path: Path) -> int:
+def _warm_start(init, path: Path) -> None:
     """Copy every same-named, same-shaped initializer tensor from another run's checkpoint."""
     src = load_checkpoint(Path(path))["initializer"]
     own = init.state_dict()
-    take = {k: v for k, v in src.items() if k in own and own[k].shape == v.shape}
-    own.update(take)
+    own.update({k: v for k, v in src.items() if k in own and own[k].shape == v.shape})
     init.load_state_dict(own)
-    return len(take)
 
 
 def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: ModelConfig,

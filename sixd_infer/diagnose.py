@@ -100,17 +100,20 @@ def diagnose(dataset_root, detections_path, objects: list[int], *, model_dir=Non
                and ds.has_gt(t.scene_id, t.im_id)]
     images = sorted({(t.scene_id, t.im_id) for t in targets})
     if limit is not None:
-        images = images[:limit]
-        targets = [t for t in targets if (t.scene_id, t.im_id) in set(images)]
+        kept = set(images[:limit])
+        targets = [t for t in targets if (t.scene_id, t.im_id) in kept]
     if not targets:
         raise SixdError(f"no targets with images and ground truth for objects {objects} under {ds.root}")
     budgets = {o: ObjectBudget(o, est[o].obj_name) for o in objects}
     pts = {o: ds.model_points(o, max_points=2000) for o in objects}
     trees = {o: build_tree(pts[o]) for o in objects}
     rng = np.random.default_rng(seed)
-    for i, t in enumerate(targets):
+    key, img = None, None
+    for i, t in enumerate(sorted(targets, key=lambda t: (t.scene_id, t.im_id))):
         e, bud, info = est[t.obj_id], budgets[t.obj_id], ds.object_info(t.obj_id)
-        img = cv2.cvtColor(cv2.imread(str(ds.image_path(t.scene_id, t.im_id))), cv2.COLOR_BGR2RGB)
+        if key != (t.scene_id, t.im_id):                 # each image is read once
+            key = (t.scene_id, t.im_id)
+            img = cv2.cvtColor(cv2.imread(str(ds.image_path(*key))), cv2.COLOR_BGR2RGB)
         K = ds.K(t.scene_id, t.im_id)
         gts = ds.gt(t.scene_id, t.im_id, t.obj_id)
         gt_boxes = [projected_box(pts[t.obj_id], g.R, g.t, K, img.shape[1], img.shape[0]) for g in gts]

@@ -93,8 +93,8 @@ def multi_run(tmp_path_factory, lmo_root):
     tc = replace(TrainConfig(), batch_size=4, stage1_iters=3, stage2_iters=2, checkpoint_every=3, min_visib_fract=0.0)
     run = tmp_path_factory.mktemp("multi_run")
     metas = [object_meta(lmo_root / "models", o) for o in (1, 9)]
-    kp = np.stack([surface_keypoints(*(lambda m: (m.vertices, m.faces))(load_mesh(m["model_path"])),
-                                     cfg.n_keypoints, n_surface=1000) for m in metas])
+    meshes = [load_mesh(m["model_path"]) for m in metas]
+    kp = np.stack([surface_keypoints(m.vertices, m.faces, cfg.n_keypoints, n_surface=1000) for m in meshes])
     tr.stage1(run, [data], [1, 9], kp, cfg, tc, metas)
     tr.stage2(run, [data], tc)
     return data, run, kp
