@@ -45,39 +45,50 @@ def render(res: dict, command: str | None = None, out=None) -> None:
             f"{'trained' if b['trained'] else 'UNTRAINED (random weights)'}, R={b['roi_size']}, N={b['n_keypoints']}, "
             f"M={b['samples']}, {b['steps']} DDIM steps, {res['options']['threads']} threads", highlight=False,
             soft_wrap=True)
+    if "int8" in b:
+        c.print("int8 bundle: " + b["int8"]["path"] + " - " + "; ".join(f"{g} {p}" for g, p in
+                                                                       b["int8"]["precision"].items()),
+                highlight=False, soft_wrap=True)
 
-    s_ort, s_t = res["single"]["ort"], res["single"].get("torch")
-    b_ort, b_t = res["batched"]["ort"], res["batched"].get("torch")
+    s_ort, s_t, s_8 = res["single"]["ort"], res["single"].get("torch"), res["single"].get("int8")
+    b_ort, b_t, b_8 = res["batched"]["ort"], res["batched"].get("torch"), res["batched"].get("int8")
     n = res["options"]["repeats"]
     t = Table(title=f"one object per call (PoseEstimator.predict), ms over {n} runs after a warm-up")
-    for col in ("stage", "ort\nmedian", "ort\np90") + (("torch\nmedian", "torch\np90", "torch /\nort") if s_t else ()):
+    for col in (("stage", "ort\nmedian", "ort\np90") + (("torch\nmedian", "torch\np90", "torch /\nort") if s_t else ())
+                + (("int8\nmedian", "int8\np90", "ort /\nint8") if s_8 else ())):
         t.add_column(col, justify="left" if col == "stage" else "right")
     for st, label in STAGE_LABELS.items():
         o = s_ort["stages"].get(st)
         if o is None:
             continue
         row = [label, f"{o['median']:.1f}", f"{o['p90']:.1f}"]
-        if s_t:
-            tt = s_t["stages"].get(st)
-            row += ["-", "-", "-"] if tt is None else [f"{tt['median']:.1f}", f"{tt['p90']:.1f}",
-                                                     _x(res["single"]["torch_over_ort"].get(st))]
+        for other, ratio in ((s_t, "torch_over_ort"), (s_8, "ort_over_int8")):
+            if other:
+                tt = other["stages"].get(st)
+                row += ["-", "-", "-"] if tt is None else [f"{tt['median']:.1f}", f"{tt['p90']:.1f}",
+                                                         _x(res["single"][ratio].get(st))]
         t.add_row(*row, style="bold" if st == "total" else None)
     c.print(t)
+    if "torch_over_int8_total" in res["single"]:
+        c.print(f"torch eager (fp32) / onnxruntime int8, total per object: {_x(res['single']['torch_over_int8_total'])}",
+                highlight=False)
     bs = b_ort["batch_sizes"]
     t = Table(title=f"one image's detections as one batch (B = {bs['min']:.0f}..{bs['median']:.0f} median), "
                     f"ms over {n} images")
-    for col in ("stage", "ort batch\nmed / p90", "ort per\nobject") + (
-            ("torch batch\nmed / p90", "torch per\nobject", "torch /\nort") if b_t else ()):
+    for col in (("stage", "ort batch\nmed / p90", "ort per\nobject")
+                + (("torch batch\nmed / p90", "torch per\nobject", "torch /\nort") if b_t else ())
+                + (("int8 batch\nmed / p90", "int8 per\nobject", "ort /\nint8") if b_8 else ())):
         t.add_column(col, justify="left" if col == "stage" else "right")
     for st, label in STAGE_LABELS.items():
         o = b_ort["stages"].get(st)
         if o is None:
             continue
         row = [label, _ms(o), f"{b_ort['per_object'][st]['median']:.1f}"]
-        if b_t:
-            tt = b_t["stages"].get(st)
-            row += ["-", "-", "-"] if tt is None else [_ms(tt), f"{b_t['per_object'][st]['median']:.1f}",
-                                                     _x(res["batched"]["torch_over_ort"].get(st))]
+        for other, ratio in ((b_t, "torch_over_ort"), (b_8, "ort_over_int8")):
+            if other:
+                tt = other["stages"].get(st)
+                row += ["-", "-", "-"] if tt is None else [_ms(tt), f"{other['per_object'][st]['median']:.1f}",
+                                                         _x(res["batched"][ratio].get(st))]
         t.add_row(*row, style="bold" if st == "total" else None)
     c.print(t)
     c.print(f"PnP paths - one object: {_paths(s_ort['pnp_paths'])}; batched: {_paths(b_ort['pnp_paths'])}",
@@ -86,22 +97,33 @@ def render(res: dict, command: str | None = None, out=None) -> None:
     pk = res["matmul"]
     g = Table(title=f"ONNX graphs alone, between samples of a numpy float32 {pk['n']}^2 matmul "
                     f"(peak {pk['gflops']:.0f} GFLOP/s median, {pk['gflops_best']:.0f} best)")
-    for col in ("graph", "B", "M", "GFLOP", "ort ms\nmed / p90", "GFLOP/s", "matmul\nGFLOP/s", "% of\npeak",
-                "torch ms\nmedian", "torch /\nort"):
+    i8 = any("int8_ms" in r for r in res["graphs"])
+    for col in (("graph", "B", "M", "GFLOP", "ort ms\nmed / p90", "GFLOP/s", "matmul\nGFLOP/s", "% of\npeak",
+                 "torch ms\nmedian", "torch /\nort") + (("int8 ms\nmedian", "ort /\nint8", "int8 % of\nfp32 peak")
+                                                         if i8 else ())):
         g.add_column(col, justify="left" if col == "graph" else "right")
     for r in res["graphs"]:
-        g.add_row(r["graph"], str(r["B"]), "-" if r["M"] is None else str(r["M"]),
-                  f"{r['flops'] / 1e9:.3f}" if "flops" in r else "-", _ms(r["ort_ms"]),
-                  f"{r['gflops_per_s']:.1f}" if "gflops_per_s" in r else "-", f"{r['peak_gflops']:.0f}",
-                  f"{100 * r['efficiency']:.0f}%" if "efficiency" in r else "-",
-                  f"{r['torch_ms']['median']:.1f}" if "torch_ms" in r else "-", _x(r.get("torch_over_ort")))
+        row = [r["graph"], str(r["B"]), "-" if r["M"] is None else str(r["M"]),
+               f"{r['flops'] / 1e9:.3f}" if "flops" in r else "-", _ms(r["ort_ms"]),
+               f"{r['gflops_per_s']:.1f}" if "gflops_per_s" in r else "-", f"{r['peak_gflops']:.0f}",
+               f"{100 * r['efficiency']:.0f}%" if "efficiency" in r else "-",
+               f"{r['torch_ms']['median']:.1f}" if "torch_ms" in r else "-", _x(r.get("torch_over_ort"))]
+        if i8:
+            row += [f"{r['int8_ms']['median']:.1f}", _x(r.get("ort_over_int8")),
+                    f"{100 * r['int8_efficiency']:.0f}%" if "int8_efficiency" in r else "-"]
+        g.add_row(*row)
     c.print(g)
 
     sw = Table(title="batch size sweep: keypoints (initializer + MoC + encoder + DDIM), onnxruntime")
-    for col in ("B", "ms per batch\nmed / p90", "ms per object", "objects/s"):
+    s8 = res.get("sweep_int8")
+    for col in ("B", "ms per batch\nmed / p90", "ms per object", "objects/s") + (
+            ("int8 ms per\nobject", "int8\nobjects/s") if s8 else ()):
         sw.add_column(col, justify="right")
-    for r in res["sweep"]:
-        sw.add_row(str(r["B"]), _ms(r["batch_ms"]), f"{r['ms_per_object']:.1f}", f"{r['objects_per_s']:.2f}")
+    for i, r in enumerate(res["sweep"]):
+        row = [str(r["B"]), _ms(r["batch_ms"]), f"{r['ms_per_object']:.1f}", f"{r['objects_per_s']:.2f}"]
+        if s8:
+            row += [f"{s8[i]['ms_per_object']:.1f}", f"{s8[i]['objects_per_s']:.2f}"]
+        sw.add_row(*row)
     c.print(sw)
 
     th = Table(title="throughput and memory")
@@ -109,20 +131,28 @@ def render(res: dict, command: str | None = None, out=None) -> None:
     th.add_column("value", justify="right")
     th.add_row("1 object per call (1000 / median total)", f"{s_ort['objects_per_s']:.2f} objects/s")
     th.add_row("one image per batch", f"{b_ort['objects_per_s']:.2f} objects/s")
-    if "split" in res:
-        sp = res["split"]
-        th.add_row(f"whole split ({sp['images']} images, {sp['objects']} objects, image read included)",
-                   f"{sp['objects_per_s']:.2f} objects/s ({sp['wall_s']:.1f} s)")
+    if s_8:
+        th.add_row("int8: 1 object per call / one image per batch",
+                   f"{s_8['objects_per_s']:.2f} / {b_8['objects_per_s']:.2f} objects/s")
+    for key, tag in (("split", ""), ("split_int8", "int8: ")):
+        if key in res:
+            sp = res[key]
+            th.add_row(f"{tag}whole split ({sp['images']} images, {sp['objects']} objects, image read included)",
+                       f"{sp['objects_per_s']:.2f} objects/s ({sp['wall_s']:.1f} s)")
     mem = res["memory"]
     th.add_row("peak RSS of this process, onnxruntime only", f"{mem['bench_ort_peak_rss_mb']:.0f} MB")
     if "bench_with_torch_peak_rss_mb" in mem:
         th.add_row("peak RSS of this process after the torch baseline", f"{mem['bench_with_torch_peak_rss_mb']:.0f} MB")
-    if "sixd_predict" in mem:
-        p = mem["sixd_predict"]
-        th.add_row("peak RSS of `sixd predict` (subprocess)" + ("" if p["ok"] else f" [red](exit {p['exit_code']})[/]"),
-                   f"{p['peak_rss_mb']:.0f} MB ({p['wall_s']:.1f} s)")
+    for key, tag in (("sixd_predict", ""), ("sixd_predict_int8", ", int8 bundle")):
+        if key in mem:
+            p = mem[key]
+            th.add_row(f"peak RSS of `sixd predict` (subprocess){tag}"
+                       + ("" if p["ok"] else f" [red](exit {p['exit_code']})[/]"),
+                       f"{p['peak_rss_mb']:.0f} MB ({p['wall_s']:.1f} s)")
     if "keypoints_max_diff_px" in res["single"]:
         th.add_row("torch vs ort keypoints, max abs diff", f"{res['single']['keypoints_max_diff_px']:.2e} px")
+    if "int8_keypoints_max_diff_px" in res["single"]:
+        th.add_row("int8 vs fp32 keypoints, max abs diff", f"{res['single']['int8_keypoints_max_diff_px']:.2f} px")
     c.print(th)
     for n in res.get("notes", []):
         c.print(f"[yellow]note:[/] {n}", highlight=False, soft_wrap=True)
@@ -169,6 +199,11 @@ def bench(
     no_torch: bool = typer.Option(False, "--no-torch", help="Skip the torch eager baseline."),
     no_predict_rss: bool = typer.Option(False, "--no-predict-rss", help="Skip the `sixd predict` memory run."),
     no_split: bool = typer.Option(False, "--no-split", help="Skip the whole-split throughput."),
+    int8: Optional[Path] = typer.Option(None, "--int8", help="An int8 bundle of the same network (sixd quantize), "
+                                        "run beside the fp32 one."),
+    int8_calib: Optional[Path] = typer.Option(None, "--int8-calib", help="Synthetic BOP data (sixd synth): build "
+                                              "the int8 bundle from --bundle/--config with it (needs torch)."),
+    n_calib: int = typer.Option(32, "--n-calib", help="Calibration ROIs for --int8-calib."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write all figures as JSON."),
 ):
     """Where each millisecond goes: per-stage median/p90, graph GFLOP/s vs matmul peak, torch baseline, memory."""
@@ -181,7 +216,9 @@ def bench(
                            cache=str(cache or DEFAULT_CACHE), repeats=repeats, threads=threads, samples=samples,
                            steps=steps, device=device, split_images=split_images,
                            batch_sizes=parse_batch_sizes(batch_sizes), torch=not no_torch,
-                           predict_rss=not no_predict_rss, split=not no_split)
+                           predict_rss=not no_predict_rss, split=not no_split,
+                           int8=str(int8) if int8 else None, int8_calib=str(int8_calib) if int8_calib else None,
+                           n_calib=n_calib)
         argv0 = sys.argv[0]
         head = ["python", argv0] if argv0.endswith(".py") else ["sixd"]
         command = shlex.join(head + sys.argv[1:])

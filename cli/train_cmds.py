@@ -172,11 +172,13 @@ def quantize(
     out: Path = typer.Option(..., "--out", help="int8 bundle folder to write."),
     data: List[Path] = typer.Option(..., "--data", help="Synthetic BOP data for calibration (from `sixd synth`)."),
     n_calib: int = typer.Option(64, "--n-calib", help="Calibration ROIs."),
+    denoiser: bool = typer.Option(True, "--denoiser/--initializer-only",
+                                  help="Also int8 matmuls in the encoder and step graphs (dynamic)."),
 ):
-    """Static int8 (QDQ) initializer, calibrated on synthetic ROIs; encoder and step stay fp32."""
+    """int8 bundle: static QDQ initializer calibrated on synthetic ROIs; dynamic int8 denoiser matmuls."""
     def go():
         _need_train_extra()
         from sixd_export.quantize import quantize_bundle
-        quantize_bundle(bundle, out, data, n_calib)
+        quantize_bundle(bundle, out, data, n_calib, denoiser)
         console.print(f"int8 bundle written to {out}")
     run_guarded(go)

@@ -18,7 +18,7 @@ import torch
 from sixd_infer.bundle import MANIFEST, BUNDLE_FORMAT, BUNDLE_VERSION
 from sixd_infer.diffusion import schedule_metadata
 from sixd_infer.errors import SixdError
-from sixd_models.networks import specialise
+from sixd_models.networks import export_form, specialise
 from sixd_models.train import checkpoint_objects, load_checkpoint, models_from_checkpoint
 
 PARITY_TOL = 1e-4
@@ -108,7 +108,7 @@ def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None,
     with torch.no_grad():
         _, f_app = init(roi)
         f_enc = den.encoder(f_app, anchor)
-    _export(init, (roi,), out_dir / "initializer.onnx", ["roi"], ["heatmaps", "f_app"],
+    _export(export_form(init), (roi,), out_dir / "initializer.onnx", ["roi"], ["heatmaps", "f_app"],
             {"roi": {0: "B"}, "heatmaps": {0: "B"}, "f_app": {0: "B"}})
     if anchor is None:
         _export(den.encoder, (f_app,), out_dir / "encoder.onnx", ["f_app"], ["f_enc"],

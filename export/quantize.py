@@ -1,8 +1,11 @@
-"""Static int8 (QDQ) variant of a bundle's initializer, calibrated on synthetic ROIs.
+"""int8 variant of a bundle: static QDQ initializer calibrated on synthetic ROIs, and dynamic int8
+matmuls in the encoder and step graphs.
 
 Dynamic int8 slows convolutions down on this kind of CPU; static QDQ with per-channel weights is
-what speeds the CNN up (DESIGN.md). The encoder and step graphs stay fp32 (small matmuls, and the
-keypoint regression is sensitive to their precision).
+what speeds the CNN up (DESIGN.md), once the head's transposed convolutions are exported as
+convolutions (networks.PhaseDeconv). The transformer's matmuls take dynamic int8 (per-tensor
+activation scales computed at run time, so no calibration of d_k or f_enc); attention itself
+(the fused MultiHeadAttention node) stays fp32.
 """
 from __future__ import annotations
 
@@ -44,8 +47,19 @@ def calibration_rois(data_roots, bundle, n: int = 64, seed: int = 0) -> np.ndarr
     return s.sample(n, np.random.default_rng(seed), augment=True)["roi"]
 
 
-def quantize_bundle(bundle_dir: Path, out_dir: Path, data_roots, n_calib: int = 64) -> dict:
-    """Copy a bundle and replace initializer.onnx by a static QDQ int8 version; update the manifest."""
+def quantize_denoiser_graph(src: Path, dst: Path) -> None:
+    """Dynamic int8 (per-tensor uint8 activations, int8 weights) for a graph's MatMul/Gemm nodes."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+    pre = dst.with_suffix(".pre.onnx")
+    quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
+    quantize_dynamic(str(pre), str(dst), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"])
+    pre.unlink()
+
+
+def quantize_bundle(bundle_dir: Path, out_dir: Path, data_roots, n_calib: int = 64, denoiser: bool = True) -> dict:
+    """Copy a bundle, replace initializer.onnx by a static QDQ int8 version and (denoiser) the
+    encoder and step graphs by dynamic-int8 ones; update the manifest's hashes and precision."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
     b = load_bundle(bundle_dir)
@@ -62,9 +76,15 @@ def quantize_bundle(bundle_dir: Path, out_dir: Path, data_roots, n_calib: int = 
                     activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
                     calibrate_method=CalibrationMethod.MinMax)
     pre.unlink()
+    precision = {"initializer": "int8 static QDQ (per-channel weights, uint8 activations, MinMax calibration "
+                                f"on {len(rois)} synthetic ROIs)", "encoder": "fp32", "step": "fp32"}
+    if denoiser:
+        for g in ("encoder", "step"):
+            quantize_denoiser_graph(b.graph(g), out_dir / f"{g}.onnx")
+            precision[g] = "int8 dynamic MatMul (int8 weights, uint8 activations); attention fp32"
     m = json.loads((out_dir / MANIFEST).read_text())
-    m["graphs"]["initializer"]["sha256"] = hashlib.sha256((out_dir / "initializer.onnx").read_bytes()).hexdigest()
-    m["precision"] = {"initializer": "int8 static QDQ (per-channel weights, uint8 activations, MinMax calibration "
-                                     f"on {len(rois)} synthetic ROIs)", "encoder": "fp32", "step": "fp32"}
+    for g in ("initializer", "encoder", "step"):
+        m["graphs"][g]["sha256"] = hashlib.sha256((out_dir / f"{g}.onnx").read_bytes()).hexdigest()
+    m["precision"] = precision
     (out_dir / MANIFEST).write_text(json.dumps(m, indent=1))
     return m

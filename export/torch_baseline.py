@@ -38,7 +38,8 @@ def random_bundle(preset: str, cache_dir: Path | str, models_dir: Path | str, ob
         raise SixdError(f"unknown --config {preset!r}: use one of {sorted(PRESETS)}")
     cfg = get_config(preset)
     cfg_d = to_dict(cfg)
-    tag = hashlib.sha1(json.dumps([cfg_d, obj_id, seed], sort_keys=True).encode()).hexdigest()[:8]
+    # the last item names the export form (PhaseDeconv head, fused attention): a new form rebuilds
+    tag = hashlib.sha1(json.dumps([cfg_d, obj_id, seed, "phase-deconv+mha"], sort_keys=True).encode()).hexdigest()[:8]
     root = Path(cache_dir) / f"random_{preset}_obj{obj_id}_{tag}"
     ck_path, bdir = root / "stage2.pt", root / "bundle"
     if ck_path.is_file() and (bdir / "manifest.json").is_file():
@@ -68,6 +69,21 @@ def random_bundle(preset: str, cache_dir: Path | str, models_dir: Path | str, ob
     tmp.replace(ck_path)
     export_bundle(ck_path, bdir)
     return bdir, ck_path
+
+
+def int8_bundle(bundle_dir: Path | str, calib_data: Path | str, n_calib: int = 32,
+                progress: Progress | None = None) -> Path:
+    """`sixd quantize` of a bundle into a sibling folder, built once per (initializer, calibration set)."""
+    from sixd_export.quantize import quantize_bundle
+    bundle_dir = Path(bundle_dir)
+    m = json.loads((bundle_dir / "manifest.json").read_text())
+    key = [m["graphs"]["initializer"]["sha256"], str(Path(calib_data).resolve()), int(n_calib)]
+    out = bundle_dir.parent / f"{bundle_dir.name}_int8_{hashlib.sha1(json.dumps(key).encode()).hexdigest()[:8]}"
+    if not (out / "manifest.json").is_file():
+        if progress:
+            progress(f"building the int8 variant in {out} (once)")
+        quantize_bundle(bundle_dir, out, [Path(calib_data)], n_calib)
+    return out
 
 
 # ------------------------------------------------------------------------------ torch baseline

@@ -19,6 +19,9 @@ What is measured, all in one process and one run (so ratios hold on a noisy mach
 * ``torch``: in ``single`` and ``batched``, the same pipeline code with the three graphs run by torch
   eager on the same checkpoint (``sixd_export.torch_baseline.TorchSession`` stands in for the
   onnxruntime sessions); the two backends take turns call by call, ratio torch / ort per stage.
+* ``int8``: with ``int8`` (a bundle from ``sixd quantize``) or ``int8_calib`` (synthetic BOP data to
+  build one from the benchmark's bundle), that bundle runs as a third backend everywhere (taking
+  turns with the others; sweep, split and ``sixd predict`` memory too); ratio fp32 / int8 per stage.
 * ``graphs``: each ONNX graph alone at B = 1 and the median image batch, its FLOPs
   (:func:`count_flops`) and achieved GFLOP/s, beside a float32 numpy matmul peak (2048^3, numpy's
   BLAS on all cores) timed just before and after it; efficiency = GFLOP/s / peak of the same minutes.
@@ -52,7 +55,7 @@ import numpy as np
 from .errors import SixdError
 
 STAGES = ("roi", "initializer", "moc", "encoder", "ddim", "pnp", "total")
-GRAPH_OPS = ("Conv", "ConvTranspose", "MatMul", "Gemm")
+GRAPH_OPS = ("Conv", "ConvTranspose", "MatMul", "Gemm", "MultiHeadAttention")
 SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512vl", "avx512_vnni",
               "avx512_bf16", "avx_vnni", "amx_tile", "amx_bf16", "amx_int8", "neon", "asimd", "sve")
 # ../shared/data/lmo beside the checkout (editable install), else relative to the working directory
@@ -118,7 +121,8 @@ def machine_info() -> dict:
 
 # ---------------------------------------------------------------------------------- FLOP count
 def count_flops(model, inputs: dict[str, Sequence[int]]) -> dict:
-    """FLOPs of one evaluation of an ONNX graph, counting Conv, ConvTranspose, MatMul and Gemm.
+    """FLOPs of one evaluation of an ONNX graph, counting Conv, ConvTranspose, MatMul, Gemm and
+    onnxruntime's fused MultiHeadAttention.
 
     model: path or onnx.ModelProto; inputs: {graph input name: concrete shape} (the dynamic axes
     fixed, e.g. batch). Shapes of every node are resolved by ``onnx.shape_inference.infer_shapes``
@@ -131,6 +135,7 @@ def count_flops(model, inputs: dict[str, Sequence[int]]) -> dict:
     * ConvTranspose: 2 * B * Cin * Hin * Win * (Cout / group) * kh * kw   (each input pixel scatters)
     * MatMul:        2 * prod(broadcast batch dims) * M * K * N  (1-D operands promoted as numpy does)
     * Gemm:          2 * M * K * N
+    * MultiHeadAttention, q (B,S,D), k (B,L,D): 4 * B * S * L * D  (q k^T and att v; any head count)
 
     -> {"total": FLOP, "by_op": {op: FLOP}, "nodes": {op: count}, "unresolved": [node names]}.
     Raises SixdError when the onnx package is missing.
@@ -178,7 +183,7 @@ def count_flops(model, inputs: dict[str, Sequence[int]]) -> dict:
             continue
         attrs = {a.name: onnx.helper.get_attribute_value(a) for a in n.attribute}
         a, b, y = known(n.input[0]), known(n.input[1]), known(n.output[0])
-        if a is None or b is None or (y is None and n.op_type != "Gemm"):
+        if a is None or b is None or (y is None and n.op_type not in ("Gemm", "MultiHeadAttention")):
             unresolved.append(n.name or n.op_type)
             continue
         nodes[n.op_type] += 1
@@ -190,6 +195,8 @@ def count_flops(model, inputs: dict[str, Sequence[int]]) -> dict:
             by_op["ConvTranspose"] += 2 * a[0] * a[1] * int(np.prod(a[2:])) * (y[1] // g) * int(np.prod(b[2:]))
         elif n.op_type == "MatMul":
             by_op["MatMul"] += _matmul_flops(a, b)
+        elif n.op_type == "MultiHeadAttention":
+            by_op["MultiHeadAttention"] += 4 * a[0] * a[1] * b[1] * a[2]
         else:  # Gemm: A (M,K) or transposed, B (K,N) or transposed
             M = a[1] if attrs.get("transA", 0) else a[0]
             K = a[0] if attrs.get("transA", 0) else a[1]
@@ -450,8 +457,31 @@ def _graphs(backends: dict, crops, batches, m, repeats, flops_ok: bool, matmul_n
             if "torch" in backends:
                 row["torch_ms"] = stats(ts["torch"])
                 row["torch_over_ort"] = row["torch_ms"]["median"] / row["ort_ms"]["median"]
+            if "int8" in backends:                     # FLOPs of the fp32 graph, against the fp32 peak
+                row["int8_ms"] = stats(ts["int8"])
+                row["ort_over_int8"] = row["ort_ms"]["median"] / row["int8_ms"]["median"]
+                if flops_ok:
+                    row["int8_gflops_per_s"] = fl["total"] / row["int8_ms"]["median"] / 1e6
+                    row["int8_efficiency"] = row["int8_gflops_per_s"] / row["peak_gflops"]
             rows.append(row)
     return rows, [t for bl in blocks for t in bl]
+
+
+def _int8_estimator(opt: BenchOptions, est, torch_side, say):
+    """The int8 backend: opt.int8, or one built from the benchmark's bundle with opt.int8_calib; else None."""
+    from .estimator import PoseEstimator
+    path = opt.int8
+    if path is None and opt.int8_calib:
+        if torch_side is None:
+            raise SixdError("--int8-calib builds an int8 bundle and needs the train extras: pip install 'sixd[train]'")
+        path = str(torch_side.int8_bundle(est.bundle.path, opt.int8_calib, opt.n_calib, progress=say))
+    if path is None:
+        return None
+    e8 = PoseEstimator.from_bundle(path, threads=opt.threads, device=opt.device)
+    if (e8.obj_id, e8.roi_size, len(e8.kp3d)) != (est.obj_id, est.roi_size, len(est.kp3d)):
+        raise SixdError(f"--int8 {path} is not a variant of {est.bundle.path} (object, ROI size or keypoints "
+                        "differ): build it with `sixd quantize BUNDLE --out DIR`")
+    return e8
 
 
 def maxrss_mb(who: int = resource.RUSAGE_SELF) -> float:
@@ -534,6 +564,9 @@ class BenchOptions:
     predict_rss: bool = True
     split: bool = True
     matmul_n: int = 2048
+    int8: str | None = None             # an int8 bundle (sixd quantize) of the same network
+    int8_calib: str | None = None       # synthetic BOP root: build the int8 bundle (needs the train extras)
+    n_calib: int = 32
 
 
 def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_side=None) -> dict:
@@ -571,6 +604,7 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
             raise SixdError(f"{e} (bench: --bundle NAME|DIR, --model-dir DIR, or --config small|paper for an "
                             "untrained bundle)") from None
     est = PoseEstimator.from_bundle(bdir, threads=opt.threads, device=opt.device)
+    est8 = _int8_estimator(opt, est, torch_side, say)
     m = opt.samples or est.default_samples
     steps = opt.steps or est.default_steps
     res["bundle"] = {"path": str(bdir), "obj_id": est.obj_id, "obj_name": est.obj_name, "roi_size": est.roi_size,
@@ -578,6 +612,9 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
                      "model_config": est.bundle.manifest.get("model_config", {}).get("name"),
                      "trained": not est.bundle.manifest.get("recipe", {}).get("untrained", False),
                      "ort_provider": est.sessions["initializer"].get_providers()[0]}
+    ort_backends = {"ort": est, **({"int8": est8} if est8 else {})}
+    if est8:
+        res["bundle"]["int8"] = {"path": str(est8.bundle.path), "precision": est8.bundle.manifest.get("precision", {})}
     frames = load_frames(opt.dataset, opt.detections, est.obj_id, opt.split_images)
     say(f"{len(frames)} images, {sum(len(f.boxes) for f in frames)} detections")
     images = ImageCache()
@@ -591,19 +628,23 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
 
     # phase 1, onnxruntime only (torch not imported): batch sweep, whole split, memory
     say("batch-size sweep")
-    res["sweep"] = _sweep(est, crops, opt.batch_sizes, max(1, opt.repeats // 2), opt.steps, opt.samples)
-    if opt.split:
-        say(f"whole split ({len(frames)} images)")
-        res["split"] = _split(est, frames, opt.steps, opt.samples)
+    for n, e in ort_backends.items():
+        key = "" if n == "ort" else f"_{n}"
+        res["sweep" + key] = _sweep(e, crops, opt.batch_sizes, max(1, opt.repeats // 2), opt.steps, opt.samples)
+        if opt.split:
+            say(f"whole split ({len(frames)} images), {n}")
+            res["split" + key] = _split(e, frames, opt.steps, opt.samples)
     res["memory"] = {"bench_ort_peak_rss_mb": maxrss_mb(),      # before torch is imported (unless a
                      "torch_imported_before": "torch" in sys.modules}   # random bundle was just built)
     if opt.predict_rss:
         say("sixd predict peak RSS (subprocess)")
         f = next((f for f in frames if f.own), frames[0])
-        res["memory"]["sixd_predict"] = predict_peak_rss(bdir, f, f.boxes[f.own[0]] if f.own else f.boxes[0],
-                                                         opt.threads, opt.steps, opt.samples, opt.device)
-    # phase 2: onnxruntime and the torch eager baseline taking turns
-    backends = {"ort": est}
+        for n, e in ort_backends.items():
+            res["memory"]["sixd_predict" + ("" if n == "ort" else f"_{n}")] = predict_peak_rss(
+                e.bundle.path, f, f.boxes[f.own[0]] if f.own else f.boxes[0], opt.threads, opt.steps, opt.samples,
+                opt.device)
+    # phase 2: onnxruntime (fp32, int8) and the torch eager baseline taking turns
+    backends = dict(ort_backends)
     if opt.torch:
         if checkpoint is None:
             res["notes"].append("no torch baseline: pass --checkpoint stage2.pt of this bundle (or use --config)")
@@ -627,6 +668,15 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
         if not diff < 0.5:
             res["notes"].append(f"torch and onnxruntime keypoints differ by up to {diff:.2f} px: "
                                 f"is {checkpoint} the checkpoint this bundle was exported from?")
+    if est8:
+        for mode in ("single", "batched"):
+            o, q = res[mode]["ort"]["stages"], res[mode]["int8"]["stages"]
+            res[mode]["ort_over_int8"] = {s: o[s]["median"] / q[s]["median"] for s in o if s in q and q[s]["median"] > 0}
+            if "torch" in backends:
+                res[mode]["torch_over_int8_total"] = (res[mode]["torch"]["stages"]["total"]["median"]
+                                                      / q["total"]["median"])
+        res["single"]["int8_keypoints_max_diff_px"] = float(max(np.abs(a - b).max()
+                                                                for a, b in zip(kps["ort"], kps["int8"])))
     flops_ok = _version("onnx") is not None
     if not flops_ok:
         res["notes"].append("onnx is not installed: no FLOP counts (pip install onnx)")

@@ -75,22 +75,23 @@ def test_step_graph_flops_match_the_network(tiny_random):
     assert fl["total"] == _step_flops(cfg, B, M)
 
 
-def test_benchmark_end_to_end_tiny(tiny_random, lmo_root, tmp_path):
+def test_benchmark_end_to_end_tiny(tiny_random, lmo_root, tiny_data, tmp_path):
     cache, (bdir, ck) = tiny_random
     opt = bench.BenchOptions(config="tiny", cache=str(cache), dataset=str(lmo_root), repeats=2, split_images=2,
-                             batch_sizes=(1, 2), matmul_n=256)
+                             batch_sizes=(1, 2), matmul_n=256, int8_calib=str(tiny_data), n_calib=8)
     from sixd_export import torch_baseline
     res = bench.run_benchmark(opt, torch_side=torch_baseline)
     assert res["bundle"]["path"] == str(bdir) and res["bundle"]["checkpoint"] == str(ck)
     assert not res["bundle"]["trained"]
     for mode in ("single", "batched"):
-        for backend in ("ort", "torch"):
+        for backend in ("ort", "torch", "int8"):
             st = res[mode][backend]["stages"]
             assert set(bench.STAGES) <= set(st)
             assert all(st[s]["median"] > 0 and st[s]["p90"] >= st[s]["median"] and st[s]["n"] == 2
                        for s in bench.STAGES)
             assert res[mode][backend]["objects_per_s"] > 0
         assert all(v > 0 for v in res[mode]["torch_over_ort"].values())
+        assert set(res[mode]["ort_over_int8"]) == set(bench.STAGES) and res[mode]["torch_over_int8_total"] > 0
     b = res["batched"]["ort"]
     assert b["batch_sizes"]["min"] > 1                                   # LM-O images hold several objects
     assert b["per_object"]["total"]["median"] < b["stages"]["total"]["median"]
@@ -104,6 +105,11 @@ def test_benchmark_end_to_end_tiny(tiny_random, lmo_root, tmp_path):
     mem = res["memory"]
     assert mem["bench_ort_peak_rss_mb"] > 0 and mem["bench_with_torch_peak_rss_mb"] >= mem["bench_ort_peak_rss_mb"]
     assert mem["sixd_predict"]["ok"] and 0 < mem["sixd_predict"]["peak_rss_mb"] < mem["bench_with_torch_peak_rss_mb"]
+    assert mem["sixd_predict_int8"]["ok"] and mem["sixd_predict_int8"]["peak_rss_mb"] > 0
+    # the int8 variant: built from the bundle, quantized graphs, its own sweep and split
+    assert "int8" in res["bundle"]["int8"]["precision"]["step"] and res["bundle"]["int8"]["path"] != str(bdir)
+    assert [r["B"] for r in res["sweep_int8"]] == [1, 2] and res["split_int8"]["objects"] == res["split"]["objects"]
+    assert all(g["int8_ms"]["median"] > 0 and g["ort_over_int8"] > 0 for g in res["graphs"])
     # the torch baseline runs the same checkpoint through the same pipeline: same keypoints
     assert res["single"]["keypoints_max_diff_px"] < 1e-2
     out = tmp_path / "b.json"

@@ -81,3 +81,59 @@ def test_paper_method_without_condition_exports_and_runs(tmp_path, tiny_run):
     img = (np.random.default_rng(0).random((120, 160, 3)) * 255).astype(np.uint8)
     kp, smp = est.keypoints(np.stack([img[:64, :64]]), samples=2)
     assert kp.shape == (1, 8, 2) and smp.shape == (1, 2, 8, 2)
+
+
+@pytest.mark.parametrize("hw", [(5, 7), (8, 8)])
+def test_phase_deconv_equals_transposed_conv_bn_relu(hw):
+    """The export form of the head (four 2x2 convs + pixel shuffle, BN folded) is the same function."""
+    from torch import nn
+
+    from sixd_models.networks import PhaseDeconv
+    torch.manual_seed(0)
+    ct, bn = nn.ConvTranspose2d(6, 4, 4, 2, 1, bias=False), nn.BatchNorm2d(4).eval()
+    bn.running_mean.normal_()
+    bn.running_var.uniform_(0.5, 2.0)
+    bn.weight.data.normal_()
+    bn.bias.data.normal_()
+    x = torch.randn(2, 6, *hw)
+    with torch.no_grad():
+        ref = torch.relu(bn(ct(x)))
+        out = PhaseDeconv(ct, bn, relu=True)(x)
+        plain = PhaseDeconv(ct)(x)
+    assert out.shape == (2, 4, 2 * hw[0], 2 * hw[1])
+    assert torch.allclose(out, ref, atol=1e-5)
+    assert torch.allclose(plain, ct(x), atol=1e-5)
+    with pytest.raises(ValueError, match="k=4, s=2, p=1"):
+        PhaseDeconv(nn.ConvTranspose2d(6, 4, 3, 2, 1, bias=False))
+
+
+def test_exported_graphs_use_convolutions_and_fused_attention(tiny_bundle):
+    import onnx
+    ops = {g: {n.op_type for n in onnx.load(str(tiny_bundle / f"{g}.onnx")).graph.node}
+           for g in ("initializer", "encoder", "step")}
+    assert "ConvTranspose" not in ops["initializer"] and "DepthToSpace" in ops["initializer"]
+    assert "MultiHeadAttention" in ops["encoder"] and "MultiHeadAttention" in ops["step"]
+    assert "Softmax" not in ops["step"]
+
+
+def test_full_int8_bundle_quantizes_the_denoiser_and_keeps_its_keypoints(tiny_bundle, tiny_data, tmp_path):
+    """Dynamic int8 matmuls in encoder and step: int8 ops in the graphs, a step output close to fp32."""
+    import onnx
+    import onnxruntime as ort
+    from sixd_export.onnx_export import example_inputs
+    from sixd_export.quantize import quantize_bundle
+    from sixd_models.config import PRESETS
+    m = quantize_bundle(tiny_bundle, tmp_path / "q", [tiny_data], n_calib=8)
+    assert all("int8" in m["precision"][g] for g in ("initializer", "encoder", "step"))
+    ops = {n.op_type for n in onnx.load(str(tmp_path / "q" / "step.onnx")).graph.node}
+    assert ops & {"MatMulInteger", "DynamicQuantizeMatMul", "MatMulIntegerToFloat", "DynamicQuantizeLinear"}
+    x = example_inputs(PRESETS["tiny"], 3, 2, seed=5)
+    f_enc = np.random.default_rng(0).normal(size=(3, 16 + 8, 32)).astype(np.float32)
+    feed = {"d_k": x["d_k"], "k": x["k"], "f_enc": f_enc}
+    y32 = ort.InferenceSession(str(tiny_bundle / "step.onnx"), providers=["CPUExecutionProvider"]).run(None, feed)[0]
+    y8 = ort.InferenceSession(str(tmp_path / "q" / "step.onnx"), providers=["CPUExecutionProvider"]).run(None, feed)[0]
+    corr = y32 - x["d_k"]                                  # the denoiser's correction, what int8 may perturb
+    assert np.abs(corr).max() > 1e-4                       # a trained step: not the identity
+    assert np.abs(y8 - y32).max() < 0.1 * np.abs(corr).max() + 1e-3
+    m8 = quantize_bundle(tiny_bundle, tmp_path / "q2", [tiny_data], n_calib=8, denoiser=False)
+    assert m8["precision"]["step"] == "fp32"
