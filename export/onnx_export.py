@@ -1,6 +1,7 @@
 """Export a trained checkpoint to a model bundle: three ONNX graphs + manifest, with a parity check.
 
-Graphs (no random ops; the runtime feeds noise in):
+Graphs (no random ops; the runtime feeds noise in; the head's transposed convolutions are written
+as sub-pixel convolutions and attention as onnxruntime's fused MultiHeadAttention, for speed):
   initializer: roi (B,3,R,R) float32 RGB [0,1] -> heatmaps (B,N,h,h), f_app (B,C,s,s)
   encoder:     f_app (B,C,s,s) [, anchor (B,N,2) heatmap argmax] -> f_enc (B,T,d)
   step:        d_k (B,M,N,2), k (B,) float32, f_enc (B,T,d) -> d0_hat (B,M,N,2)
@@ -18,8 +19,10 @@ import torch
 from sixd_infer.bundle import MANIFEST, BUNDLE_FORMAT, BUNDLE_VERSION
 from sixd_infer.diffusion import schedule_metadata
 from sixd_infer.errors import SixdError
-from sixd_models.networks import export_form, specialise
+from sixd_models.networks import specialise
 from sixd_models.train import checkpoint_objects, load_checkpoint, models_from_checkpoint
+
+from .graph_rewrite import rewrite_initializer
 
 PARITY_TOL = 1e-4
 
@@ -108,8 +111,9 @@ def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None,
     with torch.no_grad():
         _, f_app = init(roi)
         f_enc = den.encoder(f_app, anchor)
-    _export(export_form(init), (roi,), out_dir / "initializer.onnx", ["roi"], ["heatmaps", "f_app"],
+    _export(init, (roi,), out_dir / "initializer.onnx", ["roi"], ["heatmaps", "f_app"],
             {"roi": {0: "B"}, "heatmaps": {0: "B"}, "f_app": {0: "B"}})
+    rewrite_initializer(out_dir / "initializer.onnx")
     if anchor is None:
         _export(den.encoder, (f_app,), out_dir / "encoder.onnx", ["f_app"], ["f_enc"],
                 {"f_app": {0: "B"}, "f_enc": {0: "B"}})

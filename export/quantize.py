@@ -2,8 +2,8 @@
 matmuls in the encoder and step graphs.
 
 Dynamic int8 slows convolutions down on this kind of CPU; static QDQ with per-channel weights is
-what speeds the CNN up (DESIGN.md), once the head's transposed convolutions are exported as
-convolutions (networks.PhaseDeconv). The transformer's matmuls take dynamic int8 (per-tensor
+what speeds the CNN up (DESIGN.md), once the head's transposed convolutions are written as
+convolutions (graph_rewrite.phase_deconv; applied here too to bundles exported before it). The transformer's matmuls take dynamic int8 (per-tensor
 activation scales computed at run time, so no calibration of d_k or f_enc); attention itself
 (the fused MultiHeadAttention node) stays fp32.
 """
@@ -18,6 +18,8 @@ import numpy as np
 
 from sixd_infer.bundle import MANIFEST, load_bundle
 from sixd_infer.errors import SixdError
+
+from .graph_rewrite import rewrite_initializer
 
 
 class RoiReader:
@@ -71,7 +73,8 @@ def quantize_bundle(bundle_dir: Path, out_dir: Path, data_roots, n_calib: int = 
     shutil.copytree(b.path, out_dir)
     rois = calibration_rois(data_roots, b, n_calib)
     pre = out_dir / "initializer.pre.onnx"
-    quant_pre_process(str(b.graph("initializer")), str(pre), skip_symbolic_shape=True)
+    rewrite_initializer(out_dir / "initializer.onnx")          # bundles exported before the rewrite
+    quant_pre_process(str(out_dir / "initializer.onnx"), str(pre), skip_symbolic_shape=True)
     quantize_static(str(pre), str(out_dir / "initializer.onnx"), RoiReader(rois), quant_format=QuantFormat.QDQ,
                     activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
                     calibrate_method=CalibrationMethod.MinMax)

@@ -62,65 +62,6 @@ class Backbone(nn.Module):
         return self.layers(self.stem(x))
 
 
-class PhaseDeconv(nn.Module):
-    """ConvTranspose2d(C, O, 4, stride 2, padding 1, no bias) [+ BatchNorm2d + ReLU] as four 2x2
-    convolutions, one per output phase (a, b) in {0,1}^2, interleaved by pixel shuffle (sub-pixel
-    convolution, Shi et al., CVPR 2016): (B,C,H,W) -> (B,O,2H,2W), the same FLOPs as the
-    transposed conv; an eval-mode BatchNorm is folded into the weights and bias.
-
-    Export form only: onnxruntime runs (and int8-quantizes) Conv much better than ConvTranspose.
-    Output row 2i+a draws on input rows (i-1, i) with kernel rows (3, 1) for a = 0, and on rows
-    (i, i+1) with kernel rows (2, 0) for a = 1; columns likewise.
-    """
-
-    TAPS = {0: [3, 1], 1: [2, 0]}
-
-    def __init__(self, deconv: nn.ConvTranspose2d, bn: nn.BatchNorm2d | None = None, relu: bool = False):
-        super().__init__()
-        ok = (deconv.kernel_size == (4, 4) and deconv.stride == (2, 2) and deconv.padding == (1, 1)
-              and deconv.bias is None and deconv.groups == 1 and deconv.dilation == (1, 1)
-              and deconv.output_padding == (0, 0))
-        if not ok:
-            raise ValueError("PhaseDeconv expects ConvTranspose2d(k=4, s=2, p=1, bias=False)")
-        w = deconv.weight.detach()                                  # (C, O, 4, 4)
-        o = w.shape[1]
-        scale, shift = torch.ones(o), torch.zeros(o)
-        if bn is not None:
-            scale = bn.weight.detach() / torch.sqrt(bn.running_var + bn.eps)
-            shift = bn.bias.detach() - bn.running_mean * scale
-        self.out_channels, self.relu = o, relu
-        self.weight = nn.Parameter(torch.cat([w[:, :, self.TAPS[a]][:, :, :, self.TAPS[b]].permute(1, 0, 2, 3)
-                                              * scale.view(o, 1, 1, 1) for a in (0, 1) for b in (0, 1)]))
-        self.bias = nn.Parameter(shift.clone())                     # weight (4O, C, 2, 2), phase-major
-
-    def forward(self, x):
-        h, w = x.shape[-2:]
-        xp = F.pad(x, (1, 1, 1, 1))
-        ws = self.weight.split(self.out_channels)
-        phases = [F.conv2d(xp[:, :, a:a + h + 1, b:b + w + 1], ws[2 * a + b], self.bias) for a in (0, 1) for b in (0, 1)]
-        if self.relu:
-            phases = [F.relu(p) for p in phases]
-        return F.pixel_shuffle(torch.stack(phases, 2).flatten(1, 2), 2)
-
-
-def export_form(init: "Initializer") -> "Initializer":
-    """A copy of the initializer whose head runs ConvTranspose2d + BatchNorm2d + ReLU as PhaseDeconv."""
-    import copy
-    out = copy.deepcopy(init).eval()
-    mods, head = list(out.head), []
-    while mods:
-        m = mods.pop(0)
-        if isinstance(m, nn.ConvTranspose2d):
-            bn = mods.pop(0) if mods and isinstance(mods[0], nn.BatchNorm2d) else None
-            relu = bool(mods) and isinstance(mods[0], nn.ReLU)
-            if relu:
-                mods.pop(0)
-            m = PhaseDeconv(m, bn, relu)
-        head.append(m)
-    out.head = nn.Sequential(*head)
-    return out
-
-
 class Initializer(nn.Module):
     """ROI (B,3,R,R) RGB in [0,1] -> heatmaps (B,O*N,R/4,R/4), f_app (B,C,R/16,R/16).
 

@@ -1,5 +1,6 @@
 """Torch vs onnxruntime parity of the three graphs at two batch sizes; bundle manifest contents."""
 import json
+import warnings
 
 import numpy as np
 import pytest
@@ -84,27 +85,39 @@ def test_paper_method_without_condition_exports_and_runs(tmp_path, tiny_run):
 
 
 @pytest.mark.parametrize("hw", [(5, 7), (8, 8)])
-def test_phase_deconv_equals_transposed_conv_bn_relu(hw):
-    """The export form of the head (four 2x2 convs + pixel shuffle, BN folded) is the same function."""
+def test_phase_deconv_rewrite_is_the_same_function(hw, tmp_path):
+    """ConvTranspose(4,2,1) [+BN] [+ReLU] -> one 2x2 Conv + DepthToSpace: same outputs, other deconvs untouched."""
+    import onnx
+    import onnxruntime as ort
     from torch import nn
 
-    from sixd_models.networks import PhaseDeconv
+    from sixd_export.graph_rewrite import phase_deconv
     torch.manual_seed(0)
-    ct, bn = nn.ConvTranspose2d(6, 4, 4, 2, 1, bias=False), nn.BatchNorm2d(4).eval()
+    bn = nn.BatchNorm2d(4)
     bn.running_mean.normal_()
     bn.running_var.uniform_(0.5, 2.0)
     bn.weight.data.normal_()
     bn.bias.data.normal_()
+    net = nn.Sequential(nn.ConvTranspose2d(6, 4, 4, 2, 1, bias=False), bn, nn.ReLU(),
+                        nn.ConvTranspose2d(4, 3, 4, 2, 1, bias=False),            # no BN, no ReLU
+                        nn.ConvTranspose2d(3, 2, 3, 2, 1, bias=False)).eval()     # k=3: not rewritten
     x = torch.randn(2, 6, *hw)
-    with torch.no_grad():
-        ref = torch.relu(bn(ct(x)))
-        out = PhaseDeconv(ct, bn, relu=True)(x)
-        plain = PhaseDeconv(ct)(x)
-    assert out.shape == (2, 4, 2 * hw[0], 2 * hw[1])
-    assert torch.allclose(out, ref, atol=1e-5)
-    assert torch.allclose(plain, ct(x), atol=1e-5)
-    with pytest.raises(ValueError, match="k=4, s=2, p=1"):
-        PhaseDeconv(nn.ConvTranspose2d(6, 4, 3, 2, 1, bias=False))
+    path = tmp_path / "h.onnx"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(net, (x,), str(path), dynamo=False, input_names=["x"], output_names=["y"],
+                          dynamic_axes={"x": {0: "B"}}, opset_version=17)
+    m = onnx.load(str(path))
+    assert phase_deconv(m) == 2
+    onnx.checker.check_model(m)
+    ops = [n.op_type for n in m.graph.node]
+    assert ops.count("ConvTranspose") == 1 and "BatchNormalization" not in ops and ops.count("DepthToSpace") == 2
+    sess = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"])
+    for b in (1, 3):
+        xb = torch.randn(b, 6, *hw)
+        with torch.no_grad():
+            ref = net(xb).numpy()
+        assert np.abs(sess.run(None, {"x": xb.numpy()})[0] - ref).max() < 1e-5
 
 
 def test_exported_graphs_use_convolutions_and_fused_attention(tiny_bundle):
@@ -112,6 +125,7 @@ def test_exported_graphs_use_convolutions_and_fused_attention(tiny_bundle):
     ops = {g: {n.op_type for n in onnx.load(str(tiny_bundle / f"{g}.onnx")).graph.node}
            for g in ("initializer", "encoder", "step")}
     assert "ConvTranspose" not in ops["initializer"] and "DepthToSpace" in ops["initializer"]
+    assert "BatchNormalization" not in ops["initializer"]                 # folded or fused, none left
     assert "MultiHeadAttention" in ops["encoder"] and "MultiHeadAttention" in ops["step"]
     assert "Softmax" not in ops["step"]
 
