@@ -199,8 +199,8 @@ def bench(
     no_torch: bool = typer.Option(False, "--no-torch", help="Skip the torch eager baseline."),
     no_predict_rss: bool = typer.Option(False, "--no-predict-rss", help="Skip the `sixd predict` memory run."),
     no_split: bool = typer.Option(False, "--no-split", help="Skip the whole-split throughput."),
-    int8: Optional[Path] = typer.Option(None, "--int8", help="An int8 bundle of the same network (sixd quantize), "
-                                        "run beside the fp32 one."),
+    int8: Optional[str] = typer.Option(None, "--int8", help="An int8 bundle of the same network (folder, or object "
+                                       "name for a shipped/--model-dir one), run beside the fp32 one."),
     int8_calib: Optional[Path] = typer.Option(None, "--int8-calib", help="Synthetic BOP data (sixd synth): build "
                                               "the int8 bundle from --bundle/--config with it (needs torch)."),
     n_calib: int = typer.Option(32, "--n-calib", help="Calibration ROIs for --int8-calib."),

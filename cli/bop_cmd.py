@@ -30,6 +30,7 @@ def bop(
     samples: Optional[int] = typer.Option(None, "--samples"),
     device: str = typer.Option("cpu", "--device"),
     threads: int = typer.Option(2, "--threads"),
+    int8: bool = typer.Option(False, "--int8", help="Use the objects' int8 bundles (sixd quantize variants)."),
 ):
     """Estimate every target of a BOP split from detections; rows are flushed image by image."""
     from sixd_infer.batch import run_bop
@@ -45,7 +46,8 @@ def bop(
                 pg.update(task, completed=i, total=total, rate=f"{i / el:.2f} img/s")
             s = run_bop(dataset, detections, out, targets_path=targets, objects=objects, model_dir=model_dir,
                         limit=limit, resume=resume, vis_dir=vis, diffusion=diffusion, steps=steps,
-                        samples=samples, seed=seed, threads=threads, device=device, progress=cb)
+                        samples=samples, seed=seed, threads=threads, device=device,
+                        precision="int8" if int8 else "fp32", progress=cb)
         for m in s.messages:
             err_console.print(f"[yellow]note:[/] {m}", highlight=False)
         t = Table(title=f"sixd bop -> {out}")

@@ -49,7 +49,7 @@ def read_image(path: Path) -> np.ndarray:
 
 
 def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, seed, diffusion, steps,
-             samples, device, threads):
+             samples, device, threads, int8):
     from sixd_infer.bundle import find_bundle
     from sixd_infer.estimator import PoseEstimator
     from sixd_infer.objects import resolve_obj
@@ -63,8 +63,8 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
     bb = parse_floats(bbox, 4, "--bbox")
     img = read_image(image)
     K = intrinsics(K_text, camera, image)
-    est = PoseEstimator.from_bundle(find_bundle(model if model else str(oid), model_dir), threads=threads,
-                                    device=device)
+    est = PoseEstimator.from_bundle(find_bundle(model if model else str(oid), model_dir, "int8" if int8 else "fp32"),
+                                    threads=threads, device=device)
     if oid is not None and est.obj_id != oid:
         raise SixdError(f"bundle {est.bundle.path} is for object {est.obj_id}, not {oid}")
     pose = est.predict(img, K, bb, diffusion=diffusion, steps=steps, samples=samples, seed=seed)
@@ -121,10 +121,11 @@ def predict(
     samples: Optional[int] = typer.Option(None, "--samples", help="Sample sets M (default: bundle's)."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
     threads: int = typer.Option(2, "--threads", help="onnxruntime threads."),
+    int8: bool = typer.Option(False, "--int8", help="Use the object's int8 bundle (faster; accuracy in `sixd models`)."),
 ):
     """6D pose of one known object in a photo, given its box and the camera intrinsics."""
     run_guarded(_predict, image, obj, bbox, K, camera, model, model_dir, out, overlay, seed, diffusion, steps,
-                samples, device, threads)
+                samples, device, threads, int8)
 
 
 def accuracy_summary(manifest: dict) -> str:
@@ -141,11 +142,11 @@ def models_cmd(model_dir: Optional[Path] = typer.Option(None, "--model-dir", hel
 
     def go():
         t = Table(title="model bundles")
-        for c in ("object", "id", "config", "default mode", "ADD(-S) % real / synthetic", "path"):
+        for c in ("object", "id", "config", "precision", "default mode", "ADD(-S) % real / synthetic", "path"):
             t.add_column(c)
-        for b in list_bundles(model_dir):
+        for b in sorted(list_bundles(model_dir), key=lambda b: (b.obj_id, b.precision)):
             m = b.manifest
-            t.add_row(b.obj_name, str(b.obj_id), m.get("model_config", {}).get("name", "?"), m.get("default_mode", "?"),
-                      accuracy_summary(m), str(b.path))
+            t.add_row(b.obj_name, str(b.obj_id), m.get("model_config", {}).get("name", "?"), b.precision,
+                      m.get("default_mode", "?"), accuracy_summary(m), str(b.path))
         console.print(t)
     run_guarded(go)

@@ -34,11 +34,11 @@ class BatchSummary:
                 for o, st in self.timings_ms.items()}
 
 
-def select_objects(objects: str | None, model_dir) -> list[int]:
-    """Object ids from a comma list of names/ids, or every object that has a bundle."""
+def select_objects(objects: str | None, model_dir, precision: str = "fp32") -> list[int]:
+    """Object ids from a comma list of names/ids, or every object that has a bundle of that precision."""
     if objects:
         return [resolve_obj(o) for o in objects.split(",") if o.strip()]
-    ids = [b.obj_id for b in list_bundles(model_dir)]
+    ids = [b.obj_id for b in list_bundles(model_dir, precision)]
     if not ids:
         raise SixdError("no model bundles found: pass --objects and --model-dir")
     return ids
@@ -47,16 +47,17 @@ def select_objects(objects: str | None, model_dir) -> list[int]:
 def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, objects: str | None = None,
             model_dir=None, limit: int | None = None, resume: bool = False, vis_dir=None, diffusion: bool | None = None,
             steps: int | None = None, samples: int | None = None, seed: int = 0, threads: int = 2,
-            device: str = "cpu", progress: Callable[[int, int, BatchSummary], None] | None = None) -> BatchSummary:
+            device: str = "cpu", precision: str = "fp32",
+            progress: Callable[[int, int, BatchSummary], None] | None = None) -> BatchSummary:
     """Run every target of a BOP split; returns a summary. Rows are flushed image by image."""
     from .estimator import PoseEstimator, check_options
     from .overlay import draw_pose
 
     check_options(steps, samples)          # once here: inside the loop a SixdError means a bad detection box
     ds = BopDataset(dataset_root)
-    ids = select_objects(objects, model_dir)
-    estimators = {o: PoseEstimator.from_bundle(find_bundle(str(o), model_dir), threads=threads, device=device)
-                  for o in ids}
+    ids = select_objects(objects, model_dir, precision)
+    estimators = {o: PoseEstimator.from_bundle(find_bundle(str(o), model_dir, precision), threads=threads,
+                                               device=device) for o in ids}
     all_targets = ds.targets(targets_path)
     targets = [t for t in all_targets if t.obj_id in estimators]
     summary = BatchSummary()

@@ -477,7 +477,7 @@ def _int8_estimator(opt: BenchOptions, est, torch_side, say):
         path = str(torch_side.int8_bundle(est.bundle.path, opt.int8_calib, opt.n_calib, progress=say))
     if path is None:
         return None
-    e8 = PoseEstimator.from_bundle(path, threads=opt.threads, device=opt.device)
+    e8 = PoseEstimator.from_bundle(path, opt.model_dir, threads=opt.threads, device=opt.device, precision="int8")
     if (e8.obj_id, e8.roi_size, len(e8.kp3d)) != (est.obj_id, est.roi_size, len(est.kp3d)):
         raise SixdError(f"--int8 {path} is not a variant of {est.bundle.path} (object, ROI size or keypoints "
                         "differ): build it with `sixd quantize BUNDLE --out DIR`")
@@ -564,7 +564,7 @@ class BenchOptions:
     predict_rss: bool = True
     split: bool = True
     matmul_n: int = 2048
-    int8: str | None = None             # an int8 bundle (sixd quantize) of the same network
+    int8: str | None = None             # an int8 bundle (sixd quantize) of the same network: folder or name
     int8_calib: str | None = None       # synthetic BOP root: build the int8 bundle (needs the train extras)
     n_calib: int = 32
 

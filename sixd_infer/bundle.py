@@ -21,6 +21,7 @@ MANIFEST = "manifest.json"
 BUNDLE_FORMAT = "sixd-bundle"
 BUNDLE_VERSION = 1
 GRAPHS = ("initializer", "encoder", "step")
+PRECISIONS = ("fp32", "int8")
 SHIPPED_DIR = Path(__file__).resolve().parent / "bundles"
 
 
@@ -36,6 +37,12 @@ class Bundle:
     @property
     def obj_name(self) -> str:
         return self.manifest.get("obj_name") or obj_name(self.obj_id)
+
+    @property
+    def precision(self) -> str:
+        """"int8" when the manifest's "precision" names an int8 graph (a `sixd quantize` bundle), else "fp32"."""
+        p = self.manifest.get("precision") or {}
+        return "int8" if any(str(v).startswith("int8") for v in p.values()) else "fp32"
 
     @property
     def keypoints_3d(self) -> np.ndarray:
@@ -65,8 +72,9 @@ def _read_manifest(path: Path) -> dict:
     return m
 
 
-def list_bundles(model_dir: Path | str | None = None) -> list[Bundle]:
-    """Every readable bundle in the lookup dirs (the first one per object wins)."""
+def list_bundles(model_dir: Path | str | None = None, precision: str | None = None) -> list[Bundle]:
+    """Every readable bundle in the lookup dirs, the first one per (object, precision) winning;
+    precision "fp32" | "int8" keeps only those."""
     out, seen = [], set()
     for d in model_dirs(model_dir):
         if not d.is_dir():
@@ -77,30 +85,40 @@ def list_bundles(model_dir: Path | str | None = None) -> list[Bundle]:
                     b = Bundle(p, _read_manifest(p))
                 except SixdError:
                     continue
-                if b.obj_id not in seen:
-                    seen.add(b.obj_id)
+                if (b.obj_id, b.precision) not in seen and precision in (None, b.precision):
+                    seen.add((b.obj_id, b.precision))
                     out.append(b)
     return out
 
 
-def find_bundle(name_or_path: str | Path, model_dir: Path | str | None = None) -> Path:
-    """A bundle folder from a path, or from an object name / id (`duck`, `9`, `obj_000009`)."""
+def check_precision(precision: str) -> str:
+    if precision not in PRECISIONS:
+        raise SixdError(f"unknown precision {precision!r}: use one of {', '.join(PRECISIONS)}")
+    return precision
+
+
+def find_bundle(name_or_path: str | Path, model_dir: Path | str | None = None, precision: str = "fp32") -> Path:
+    """A bundle folder from a path, or from an object name / id (`duck`, `9`, `obj_000009`) and a
+    precision ("fp32", or "int8" for a `sixd quantize` variant); a path is taken as it is."""
     p = Path(name_or_path)
     if p.is_dir():
         return p
     if str(name_or_path).endswith(("/", MANIFEST)) or os.sep in str(name_or_path):
         raise SixdError(f"model bundle {name_or_path} not found: give a bundle folder or an object name")
     oid = resolve_obj(name_or_path)
-    for b in list_bundles(model_dir):
+    for b in list_bundles(model_dir, check_precision(precision)):
         if b.obj_id == oid:
             return b.path
-    raise SixdError(f"no model bundle for object {obj_name(oid)} ({oid}) in {[str(d) for d in model_dirs(model_dir)]}: "
-                    "pass a bundle folder (--model / --model-dir) or set SIXD_MODEL_DIR")
+    hint = "build one with `sixd quantize BUNDLE --out DIR --data SYNTH` and pass --model-dir" if precision == "int8" \
+        else "pass a bundle folder (--model / --model-dir) or set SIXD_MODEL_DIR"
+    raise SixdError(f"no {precision} model bundle for object {obj_name(oid)} ({oid}) in "
+                    f"{[str(d) for d in model_dirs(model_dir)]}: {hint}")
 
 
-def load_bundle(name_or_path: str | Path, model_dir: Path | str | None = None, verify: bool = True) -> Bundle:
+def load_bundle(name_or_path: str | Path, model_dir: Path | str | None = None, verify: bool = True,
+                precision: str = "fp32") -> Bundle:
     """Read and check a bundle: manifest keys, the three ONNX files present and matching their sha256."""
-    path = find_bundle(name_or_path, model_dir)
+    path = find_bundle(name_or_path, model_dir, precision)
     m = _read_manifest(path)
     for key in ("obj_id", "keypoints_3d", "diameter", "roi_size", "heatmap_size", "diffusion", "graphs", "moc"):
         if key not in m:

@@ -114,8 +114,9 @@ class PoseEstimator:
 
     @classmethod
     def from_bundle(cls, path_or_name: str | Path, model_dir: str | Path | None = None, threads: int = 2,
-                    device: str = "cpu") -> "PoseEstimator":
-        return cls(load_bundle(path_or_name, model_dir), threads=threads, device=device)
+                    device: str = "cpu", precision: str = "fp32") -> "PoseEstimator":
+        """By bundle folder, or by object name/id and precision ("fp32" | "int8") in the lookup dirs."""
+        return cls(load_bundle(path_or_name, model_dir, precision=precision), threads=threads, device=device)
 
     def _check_graphs(self) -> None:
         ins = {i.name: i.shape for i in self.sessions["initializer"].get_inputs()}

@@ -80,3 +80,19 @@ def test_unreadable_image(tiny_bundle, example):
     bad.write_bytes(b"not a png")
     r = run("predict", bad, "--obj", "duck", "--model", tiny_bundle, "--camera", camera, "--bbox", bb)
     assert r.exit_code == 1 and "cannot read image" in r.output
+
+
+def test_predict_int8_picks_the_int8_bundle(tiny_bundle, tiny_data, example, monkeypatch):
+    import shutil
+
+    from sixd_export.quantize import quantize_bundle
+    monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
+    img, camera, _, bb, tmp = example
+    d = tmp / "models_int8"
+    shutil.copytree(tiny_bundle, d / "duck")
+    args = ("predict", img, "--obj", "duck", "--model-dir", d, "--camera", camera, "--bbox", bb, "--int8")
+    r = run(*args, "--out", tmp / "i8.json")
+    assert r.exit_code == 1 and "no int8 model bundle" in r.output and "Traceback" not in r.output
+    quantize_bundle(d / "duck", d / "duck-int8", [tiny_data], n_calib=8)
+    run(*args, "--out", tmp / "i8.json")
+    assert json.loads((tmp / "i8.json").read_text())["model"] == str(d / "duck-int8")

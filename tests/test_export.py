@@ -151,3 +151,31 @@ def test_full_int8_bundle_quantizes_the_denoiser_and_keeps_its_keypoints(tiny_bu
     assert np.abs(y8 - y32).max() < 0.1 * np.abs(corr).max() + 1e-3
     m8 = quantize_bundle(tiny_bundle, tmp_path / "q2", [tiny_data], n_calib=8, denoiser=False)
     assert m8["precision"]["step"] == "fp32"
+
+
+def test_int8_bundles_are_found_by_name_beside_fp32(tiny_bundle, tiny_data, tmp_path, monkeypatch):
+    """A model dir holding a bundle and its int8 variant: each found by object name and precision."""
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from sixd_cli.main import app
+    from sixd_export.quantize import quantize_bundle
+    from sixd_infer.bundle import find_bundle, list_bundles
+    from sixd_infer.errors import SixdError
+    monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
+    d = tmp_path / "models"
+    shutil.copytree(tiny_bundle, d / "duck")
+    with pytest.raises(SixdError, match="no int8 model bundle for object duck.*sixd quantize"):
+        find_bundle("duck", d, "int8")
+    quantize_bundle(d / "duck", d / "duck-int8", [tiny_data], n_calib=8)
+    assert find_bundle("duck", d) == d / "duck"
+    assert find_bundle("duck", d, "int8") == d / "duck-int8"
+    assert find_bundle(d / "duck-int8", None, "fp32") == d / "duck-int8"        # a folder is taken as given
+    mine = [(b.path, b.precision) for b in list_bundles(d) if b.path.parent == d]
+    assert mine == [(d / "duck", "fp32"), (d / "duck-int8", "int8")]
+    assert [b.path for b in list_bundles(d, "int8") if b.path.parent == d] == [d / "duck-int8"]
+    with pytest.raises(SixdError, match="unknown precision"):
+        find_bundle("duck", d, "fp16")
+    r = CliRunner().invoke(app, ["models", "--model-dir", str(d)], env={"COLUMNS": "250"})
+    assert r.exit_code == 0 and "int8" in r.output
