@@ -3,8 +3,9 @@
 Graphs (no random ops; the runtime feeds noise in; the head's transposed convolutions are written
 as sub-pixel convolutions and attention as onnxruntime's fused MultiHeadAttention, for speed):
   initializer: roi (B,3,R,R) float32 RGB [0,1] -> heatmaps (B,N,h,h), f_app (B,C,s,s)
-  encoder:     f_app (B,C,s,s) [, anchor (B,N,2) heatmap argmax] -> f_enc (B,T,d)
-  step:        d_k (B,M,N,2), k (B,) float32, f_enc (B,T,d) -> d0_hat (B,M,N,2)
+  encoder:     f_app (B,C,s,s) [, anchor (B,N,2) heatmap argmax] -> f_enc (B,T,d),
+               cross_kv (B,L,T,2d) (the L decoder layers' cross-attention keys/values, once per ROI)
+  step:        d_k (B,M,N,2), k (B,) float32, [f_enc (B,T,d) when anchored,] cross_kv -> d0_hat (B,M,N,2)
 """
 from __future__ import annotations
 
@@ -42,6 +43,30 @@ def _export(module, args, path: Path, inputs, outputs, dynamic) -> None:
                           dynamic_axes=dynamic, opset_version=17, do_constant_folding=True)
 
 
+class EncoderGraph(torch.nn.Module):
+    """The encoder graph: f_enc and the step's cross-attention keys/values, computed once per ROI."""
+
+    def __init__(self, den):
+        super().__init__()
+        self.encoder, self.step = den.encoder, den.step
+
+    def forward(self, f_app, anchor=None):
+        f_enc = self.encoder(f_app, anchor)
+        return f_enc, self.step.cross_kv(f_enc)
+
+
+class StepGraph(torch.nn.Module):
+    """The step graph: d_k, k, [f_enc,] cross_kv -> d0_hat (f_enc only for the anchor tokens)."""
+
+    def __init__(self, den, anchored: bool):
+        super().__init__()
+        self.step, self.anchored = den.step, anchored
+
+    def forward(self, d_k, k, *rest):
+        f_enc, kv = rest if self.anchored else (None, rest[0])
+        return self.step(d_k, k, f_enc, cross_kv=kv)
+
+
 def example_inputs(cfg, batch: int, m: int, seed: int = 0) -> dict[str, np.ndarray]:
     """Random inputs of the three graphs at a batch size (B ROIs, M sample sets)."""
     g = np.random.default_rng(seed)
@@ -52,7 +77,8 @@ def example_inputs(cfg, batch: int, m: int, seed: int = 0) -> dict[str, np.ndarr
 
 
 def parity(init, den, out_dir: Path, cfg, batches=(1, 3), m: int | None = None) -> dict:
-    """Max abs difference torch vs onnxruntime on heatmaps, f_app, f_enc and one step, per batch size."""
+    """Max abs difference torch vs onnxruntime on heatmaps, f_app, f_enc [, cross_kv] and one step, per
+    batch size; the step graph gets the torch f_enc / cross_kv, torch runs the step without the cache."""
     import onnxruntime as ort
     so = ort.SessionOptions()
     so.intra_op_num_threads = 2
@@ -67,16 +93,19 @@ def parity(init, den, out_dir: Path, cfg, batches=(1, 3), m: int | None = None) 
             hm, f_app = init(torch.from_numpy(x["roi"]))
             f_enc = den.encoder(f_app, anchor)
             d0 = den.step(torch.from_numpy(x["d_k"]), torch.from_numpy(x["k"]), f_enc)
+            kv = den.step.cross_kv(f_enc)
         o_hm, o_f = sess["initializer"].run(None, {"roi": x["roi"]})
         enc_feed = {"f_app": f_app.numpy()}
         if anchor is not None:
             enc_feed["anchor"] = x["anchor"]
-        (o_enc,) = sess["encoder"].run(None, enc_feed)
-        (o_d0,) = sess["step"].run(None, {"d_k": x["d_k"], "k": x["k"], "f_enc": f_enc.numpy()})
+        o_enc, *o_kv = sess["encoder"].run(None, enc_feed)
+        feed = {"d_k": x["d_k"], "k": x["k"], "f_enc": f_enc.numpy(), "cross_kv": kv.numpy()}
+        (o_d0,) = sess["step"].run(None, {i.name: feed[i.name] for i in sess["step"].get_inputs()})
         report[str(b)] = {"heatmaps": float(np.abs(o_hm - hm.numpy()).max()),
                           "f_app": float(np.abs(o_f - f_app.numpy()).max()),
                           "f_enc": float(np.abs(o_enc - f_enc.numpy()).max()),
-                          "step": float(np.abs(o_d0 - d0.numpy()).max())}
+                          "step": float(np.abs(o_d0 - d0.numpy()).max()),
+                          **({"cross_kv": float(np.abs(o_kv[0] - kv.numpy()).max())} if o_kv else {})}
     return report
 
 
@@ -111,18 +140,18 @@ def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None,
     with torch.no_grad():
         _, f_app = init(roi)
         f_enc = den.encoder(f_app, anchor)
+        kv = den.step.cross_kv(f_enc)
     _export(init, (roi,), out_dir / "initializer.onnx", ["roi"], ["heatmaps", "f_app"],
             {"roi": {0: "B"}, "heatmaps": {0: "B"}, "f_app": {0: "B"}})
     rewrite_initializer(out_dir / "initializer.onnx")
-    if anchor is None:
-        _export(den.encoder, (f_app,), out_dir / "encoder.onnx", ["f_app"], ["f_enc"],
-                {"f_app": {0: "B"}, "f_enc": {0: "B"}})
-    else:
-        _export(den.encoder, (f_app, anchor), out_dir / "encoder.onnx", ["f_app", "anchor"], ["f_enc"],
-                {"f_app": {0: "B"}, "anchor": {0: "B"}, "f_enc": {0: "B"}})
-    _export(den.step, (torch.from_numpy(x["d_k"]), torch.from_numpy(x["k"]), f_enc), out_dir / "step.onnx",
-            ["d_k", "k", "f_enc"], ["d0_hat"],
-            {"d_k": {0: "B", 1: "M"}, "k": {0: "B"}, "f_enc": {0: "B"}, "d0_hat": {0: "B", 1: "M"}})
+    enc_in = ["f_app"] + ([] if anchor is None else ["anchor"])
+    _export(EncoderGraph(den), (f_app,) + (() if anchor is None else (anchor,)), out_dir / "encoder.onnx",
+            enc_in, ["f_enc", "cross_kv"], {n: {0: "B"} for n in enc_in + ["f_enc", "cross_kv"]})
+    step_in = ["d_k", "k"] + ([] if anchor is None else ["f_enc"]) + ["cross_kv"]
+    _export(StepGraph(den, anchor is not None),
+            (torch.from_numpy(x["d_k"]), torch.from_numpy(x["k"])) + (() if anchor is None else (f_enc,)) + (kv,),
+            out_dir / "step.onnx", step_in, ["d0_hat"],
+            {**{n: {0: "B"} for n in step_in}, "d_k": {0: "B", 1: "M"}, "d0_hat": {0: "B", 1: "M"}})
     rep = parity(init, den, out_dir, cfg)
     worst = max(v for r in rep.values() for v in r.values())
     if not worst <= PARITY_TOL:

@@ -106,10 +106,14 @@ class TorchSession:
     graph: "initializer" | "encoder" | "step", modules from the checkpoint (eval, inference_mode).
     """
 
-    def __init__(self, graph: str, init, den, torch, device: str = "cpu"):
+    def __init__(self, graph: str, init, den, torch, device: str = "cpu", encoder_outputs=("f_enc",)):
         self.graph, self.torch, self.device = graph, torch, device
-        self.fn = {"initializer": lambda f: init(f["roi"]), "encoder": lambda f: (den.encoder(f["f_app"], f.get("anchor")),),
-                   "step": lambda f: (den.step(f["d_k"], f["k"], f["f_enc"]),)}[graph]
+
+        def encoder(f):                  # the ONNX encoder's outputs: f_enc [, cross_kv once per ROI]
+            f_enc = den.encoder(f["f_app"], f.get("anchor"))
+            return (f_enc, den.step.cross_kv(f_enc)) if "cross_kv" in encoder_outputs else (f_enc,)
+        self.fn = {"initializer": lambda f: init(f["roi"]), "encoder": encoder,
+                   "step": lambda f: (den.step(f["d_k"], f["k"], f.get("f_enc"), cross_kv=f.get("cross_kv")),)}[graph]
 
     def run(self, _outputs, feeds: dict) -> list[np.ndarray]:
         t = self.torch
@@ -141,6 +145,7 @@ def torch_estimator(est, checkpoint: Path | str, threads: int = 2, device: str =
     dev = "cuda" if device == "cuda" and torch.cuda.is_available() else "cpu"
     init, den = init.to(dev), den.to(dev)
     te = copy.copy(est)
-    te.sessions = {g: TorchSession(g, init, den, torch, dev) for g in ("initializer", "encoder", "step")}
+    te.sessions = {g: TorchSession(g, init, den, torch, dev, est.encoder_outputs)
+                   for g in ("initializer", "encoder", "step")}
     te.torch_device = dev
     return te

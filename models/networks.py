@@ -134,9 +134,10 @@ class Attention(nn.Module):
         self.kv = nn.Linear(d, 2 * d)
         self.o = nn.Linear(d, d)
 
-    def forward(self, x, mem):
+    def forward(self, x, mem, kv=None):
+        """x (B,S,d) queries, mem (B,L,d) keys/values; kv: self.kv(mem) (B,L,2d) when already computed."""
         d = x.shape[-1]
-        q, kv = self.q(x), self.kv(mem)
+        q, kv = self.q(x), self.kv(mem) if kv is None else kv
         k, v = kv[..., :d], kv[..., d:]
         if torch.onnx.is_in_onnx_export():
             return self.o(FusedAttention.apply(q, k, v, self.h))
@@ -166,12 +167,13 @@ class DecoderLayer(nn.Module):
         self.n3 = nn.LayerNorm(d)
         self.ff = nn.Sequential(nn.Linear(d, ff), nn.GELU(), nn.Linear(ff, d))
 
-    def forward(self, x, f_enc):
-        # x: (B, M, L, d) tokens of M sample sets; f_enc: (B, T, d), shared by the M sets.
+    def forward(self, x, f_enc, kv=None):
+        # x: (B, M, L, d) tokens of M sample sets; f_enc: (B, T, d), shared by the M sets;
+        # kv: self.cross.kv(f_enc) (B, T, 2d) when computed once per ROI (then f_enc may be None).
         b, m, l, d = x.shape
         y = self.n1(x).reshape(b * m, l, d)
         x = x + self.self_att(y, y).reshape(b, m, l, d)
-        x = x + self.cross(self.n2(x).reshape(b, m * l, d), f_enc).reshape(b, m, l, d)
+        x = x + self.cross(self.n2(x).reshape(b, m * l, d), f_enc, kv).reshape(b, m, l, d)
         return x + self.ff(self.n3(x))
 
 
@@ -230,15 +232,22 @@ class Step(nn.Module):
         nn.init.zeros_(self.out.weight)        # starts as the identity d0_hat = d_k
         nn.init.zeros_(self.out.bias)
 
-    def forward(self, d_k, k, f_enc, obj=None):
+    def cross_kv(self, f_enc):
+        """The decoder's cross-attention keys and values, which depend on the ROI only:
+        f_enc (B,T,d) -> (B, dec_layers, T, 2d)."""
+        return torch.stack([layer.cross.kv(f_enc) for layer in self.layers], dim=1)
+
+    def forward(self, d_k, k, f_enc, obj=None, cross_kv=None):
+        """cross_kv: self.cross_kv(f_enc), computed once per ROI; f_enc may then be None unless the
+        step is conditioned on anchor tokens."""
         b, m, n, _ = d_k.shape
         kp = self.inp(d_k) + object_rows(self.kp_embed, obj).unsqueeze(1)  # (B,M,N,d)
         if self.n_anchor:                                                # keypoint i sees its anchor token
             kp = kp + f_enc[:, f_enc.shape[1] - self.n_anchor:].unsqueeze(1)
         tk = self.t_mlp(sinusoid(k, self.d)).view(b, 1, 1, self.d).expand(b, m, 1, self.d)
         x = torch.cat([tk, kp], dim=2)                                   # (B,M,N+1,d)
-        for layer in self.layers:
-            x = layer(x, f_enc)
+        for i, layer in enumerate(self.layers):
+            x = layer(x, f_enc, None if cross_kv is None else cross_kv[:, i])
         # x0 parameterisation with a residual: d0_hat = d_k + correction (exact at k -> 0).
         return d_k + self.out(self.norm(x[:, :, 1:]))
 

@@ -400,11 +400,11 @@ def _graph_feeds(est, crops: np.ndarray, m: int) -> dict:
     roi = to_network_input(crops)
     hm, f_app = est.sessions["initializer"].run(None, {"roi": roi})
     enc_feed = est.encoder_feed(hm, f_app)
-    (f_enc,) = est.sessions["encoder"].run(None, enc_feed)
+    enc = est.encode(hm, f_app)
     moc = fit_moc(hm, n_kernels=est.n_kernels, n_iter=est.moc_iters)
     d_k, _ = sample_moc(moc, m, np.random.default_rng(0), clip=est.clip)
     k = np.full((len(crops),), est.abar.size // 2, dtype=np.float32)
-    return {"initializer": {"roi": roi}, "encoder": enc_feed, "step": {"d_k": d_k, "k": k, "f_enc": f_enc}}
+    return {"initializer": {"roi": roi}, "encoder": enc_feed, "step": {"d_k": d_k, "k": k, **enc}}
 
 
 def _block(fn, repeats: int, warm_s: float = 0.05) -> list[float]:

@@ -130,8 +130,18 @@ class PoseEstimator:
             raise SixdError(f"bundle {self.bundle.path}: encoder.onnx inputs {sorted(enc_in)} do not match the "
                             f"manifest's condition {self.condition!r}; re-export the bundle")
         step_in = {i.name: i.shape for i in self.sessions["step"].get_inputs()}
-        if set(step_in) != {"d_k", "k", "f_enc"} or step_in["d_k"][2] != n:
+        # the step takes d_k, k and encoder outputs by name: f_enc, and cross_kv in bundles that
+        # compute the cross-attention keys/values once per ROI (older bundles: f_enc alone)
+        self.encoder_outputs = [o.name for o in self.sessions["encoder"].get_outputs()]
+        self.step_from_encoder = [s for s in step_in if s not in ("d_k", "k")]
+        if ({"d_k", "k"} - set(step_in) or not set(self.step_from_encoder) <= set(self.encoder_outputs)
+                or self.encoder_outputs[0] != "f_enc" or step_in["d_k"][2] != n):
             raise SixdError(f"bundle {self.bundle.path}: step.onnx does not match the manifest; re-export the bundle")
+
+    def encode(self, heatmaps: np.ndarray, f_app: np.ndarray) -> dict:
+        """The encoder graph's outputs that the step graph takes, by name (f_enc and/or cross_kv)."""
+        out = dict(zip(self.encoder_outputs, self.sessions["encoder"].run(None, self.encoder_feed(heatmaps, f_app))))
+        return {name: out[name] for name in self.step_from_encoder}
 
     def encoder_feed(self, heatmaps: np.ndarray, f_app: np.ndarray) -> dict:
         """Inputs of the encoder graph: f_app, plus the heatmap argmax (B,N,2) when the bundle is conditioned."""
@@ -159,11 +169,11 @@ class PoseEstimator:
         d_K, mu = sample_moc(moc, samples or self.default_samples, np.random.default_rng(seed), clip=self.clip)
         t2 = time.perf_counter()
         tm["moc"] = (t2 - t1) * 1e3
-        (f_enc,) = self.sessions["encoder"].run(None, self.encoder_feed(hm, f_app))
+        enc = self.encode(hm, f_app)
         t3 = time.perf_counter()
         tm["encoder"] = (t3 - t2) * 1e3
         step = self.sessions["step"]
-        d0 = ddim_sample(lambda d, k: step.run(None, {"d_k": d, "k": k, "f_enc": f_enc})[0],
+        d0 = ddim_sample(lambda d, k: step.run(None, {"d_k": d, "k": k, **enc})[0],
                          d_K, mu, self.abar, steps or self.default_steps, self.clip)
         tm["ddim"] = (time.perf_counter() - t3) * 1e3
         return d0.mean(axis=1), d0

@@ -50,7 +50,7 @@ def _step_flops(cfg, B, M) -> int:
     L = N + 1                                                           # keypoint tokens + step token
     tok = B * M * L
     self_att = 2 * tok * d * d * 4 + 2 * 2 * tok * L * d                 # q, kv (2d), o; QK^T and AV
-    cross = 2 * tok * d * d * 2 + 2 * B * T * d * 2 * d + 2 * 2 * tok * T * d
+    cross = 2 * tok * d * d * 2 + 2 * 2 * tok * T * d                 # q, o; QK^T, AV (K/V come in cross_kv)
     ff = 2 * tok * d * f * 2
     io = 2 * B * M * N * 2 * d + 2 * 2 * B * d * d + 2 * B * M * N * d * 2   # Linear(2,d), t_mlp, Linear(d,2)
     return cfg.dec_layers * (self_att + cross + ff) + io
@@ -69,10 +69,19 @@ def test_step_graph_flops_match_the_network(tiny_random):
     cfg = PRESETS["tiny"]
     _, (bdir, _) = tiny_random
     B, M = 2, 3
-    fl = bench.count_flops(bdir / "step.onnx", {"d_k": [B, M, cfg.n_keypoints, 2], "k": [B],
-                                                 "f_enc": [B, cfg.feat_size ** 2, cfg.d_model]})
+    T = cfg.feat_size ** 2
+    fl = bench.count_flops(bdir / "step.onnx", {"d_k": [B, M, cfg.n_keypoints, 2], "k": [B], "f_enc": [B, T, cfg.d_model],
+                                                 "cross_kv": [B, cfg.dec_layers, T, 2 * cfg.d_model]})
     assert fl["unresolved"] == []
     assert fl["total"] == _step_flops(cfg, B, M)
+    # the encoder graph computes the cross-attention keys/values once per ROI
+    enc = bench.count_flops(bdir / "encoder.onnx", {"f_app": [B, cfg.widths[-1], cfg.feat_size, cfg.feat_size],
+                                                    "anchor": [B, cfg.n_keypoints, 2]})
+    d, f, Te = cfg.d_model, cfg.ff_dim, T + cfg.n_keypoints                # image + anchor tokens
+    layer = 2 * B * Te * d * d * 4 + 2 * 2 * B * Te * Te * d + 2 * B * Te * d * f * 2
+    io = 2 * B * cfg.widths[-1] * d * T + 2 * B * cfg.n_keypoints * 2 * d   # 1x1 proj conv, anchor Linear(2,d)
+    kv = cfg.dec_layers * 2 * B * Te * d * 2 * d
+    assert enc["unresolved"] == [] and enc["total"] == cfg.enc_layers * layer + io + kv
 
 
 def test_benchmark_end_to_end_tiny(tiny_random, lmo_root, tiny_data, tmp_path):

@@ -15,7 +15,7 @@ def test_parity_two_batch_sizes(tiny_run, tiny_bundle):
     rep = parity(init, den, tiny_bundle, cfg, batches=(1, 4), m=2)
     assert set(rep) == {"1", "4"}
     for r in rep.values():
-        assert set(r) == {"heatmaps", "f_app", "f_enc", "step"}
+        assert set(r) == {"heatmaps", "f_app", "f_enc", "cross_kv", "step"}
         assert max(r.values()) <= PARITY_TOL
 
 
@@ -141,9 +141,13 @@ def test_full_int8_bundle_quantizes_the_denoiser_and_keeps_its_keypoints(tiny_bu
     assert all("int8" in m["precision"][g] for g in ("initializer", "encoder", "step"))
     ops = {n.op_type for n in onnx.load(str(tmp_path / "q" / "step.onnx")).graph.node}
     assert ops & {"MatMulInteger", "DynamicQuantizeMatMul", "MatMulIntegerToFloat", "DynamicQuantizeLinear"}
-    x = example_inputs(PRESETS["tiny"], 3, 2, seed=5)
-    f_enc = np.random.default_rng(0).normal(size=(3, 16 + 8, 32)).astype(np.float32)
-    feed = {"d_k": x["d_k"], "k": x["k"], "f_enc": f_enc}
+    from sixd_infer import PoseEstimator
+    cfg = PRESETS["tiny"]
+    x = example_inputs(cfg, 3, 2, seed=5)
+    f_app = np.random.default_rng(0).random((3, cfg.widths[-1], cfg.feat_size, cfg.feat_size), np.float32)
+    e32 = PoseEstimator.from_bundle(tiny_bundle)
+    enc = dict(zip(e32.encoder_outputs, e32.sessions["encoder"].run(None, {"f_app": f_app, "anchor": x["anchor"]})))
+    feed = {"d_k": x["d_k"], "k": x["k"], "f_enc": enc["f_enc"], "cross_kv": enc["cross_kv"]}
     y32 = ort.InferenceSession(str(tiny_bundle / "step.onnx"), providers=["CPUExecutionProvider"]).run(None, feed)[0]
     y8 = ort.InferenceSession(str(tmp_path / "q" / "step.onnx"), providers=["CPUExecutionProvider"]).run(None, feed)[0]
     corr = y32 - x["d_k"]                                  # the denoiser's correction, what int8 may perturb
@@ -179,3 +183,36 @@ def test_int8_bundles_are_found_by_name_beside_fp32(tiny_bundle, tiny_data, tmp_
         find_bundle("duck", d, "fp16")
     r = CliRunner().invoke(app, ["models", "--model-dir", str(d)], env={"COLUMNS": "250"})
     assert r.exit_code == 0 and "int8" in r.output
+
+
+def test_bundle_without_cross_kv_cache_still_runs_the_same(tiny_run, tiny_bundle, tmp_path, lmo_root):
+    """Bundles exported before the cross-attention K/V cache (encoder -> f_enc only, step takes
+    f_enc) run in the current runtime and give the keypoints of the cached graphs."""
+    import hashlib
+    import shutil
+
+    from sixd_export.onnx_export import _export, example_inputs
+    from sixd_infer import PoseEstimator
+    from sixd_models.train import load_checkpoint, models_from_checkpoint
+    cfg, init, den = models_from_checkpoint(load_checkpoint(tiny_run / "stage2.pt"))
+    old = tmp_path / "old"
+    shutil.copytree(tiny_bundle, old)
+    x = example_inputs(cfg, 2, 2)
+    f_app = init(torch.from_numpy(x["roi"]))[1].detach()
+    anchor = torch.from_numpy(x["anchor"])
+    with torch.no_grad():
+        f_enc = den.encoder(f_app, anchor)
+    _export(den.encoder, (f_app, anchor), old / "encoder.onnx", ["f_app", "anchor"], ["f_enc"],
+            {"f_app": {0: "B"}, "anchor": {0: "B"}, "f_enc": {0: "B"}})
+    _export(den.step, (torch.from_numpy(x["d_k"]), torch.from_numpy(x["k"]), f_enc), old / "step.onnx",
+            ["d_k", "k", "f_enc"], ["d0_hat"], {"d_k": {0: "B", 1: "M"}, "k": {0: "B"}, "f_enc": {0: "B"}})
+    m = json.loads((old / "manifest.json").read_text())
+    for g in ("encoder", "step"):
+        m["graphs"][g]["sha256"] = hashlib.sha256((old / f"{g}.onnx").read_bytes()).hexdigest()
+    (old / "manifest.json").write_text(json.dumps(m))
+    e_old, e_new = PoseEstimator.from_bundle(old), PoseEstimator.from_bundle(tiny_bundle)
+    assert e_old.step_from_encoder == ["f_enc"] and e_new.step_from_encoder == ["f_enc", "cross_kv"]
+    rois = np.random.default_rng(0).integers(0, 255, (2, cfg.roi_size, cfg.roi_size, 3), dtype=np.uint8)
+    k_old, s_old = e_old.keypoints(rois, diffusion=True, seed=3)
+    k_new, s_new = e_new.keypoints(rois, diffusion=True, seed=3)
+    assert np.abs(s_old - s_new).max() < 1e-4 and np.abs(s_new - s_new[:, :1]).max() > 0

@@ -148,8 +148,8 @@ def test_multi_object_export_specialises_exactly(multi_run, tmp_path):
             f_enc = den.encoder(f_app, torch.from_numpy(x["anchor"]), obj)
             d0 = den.step(torch.from_numpy(x["d_k"]), torch.from_numpy(x["k"]), f_enc, obj)
         o_hm, _ = sess["initializer"].run(None, {"roi": x["roi"]})
-        (o_enc,) = sess["encoder"].run(None, {"f_app": f_app.numpy(), "anchor": x["anchor"]})
-        (o_d0,) = sess["step"].run(None, {"d_k": x["d_k"], "k": x["k"], "f_enc": o_enc})
+        o_enc, o_kv = sess["encoder"].run(None, {"f_app": f_app.numpy(), "anchor": x["anchor"]})
+        (o_d0,) = sess["step"].run(None, {"d_k": x["d_k"], "k": x["k"], "f_enc": o_enc, "cross_kv": o_kv})
         assert np.abs(o_hm - hm.numpy()).max() < 1e-4
         assert np.abs(o_enc - f_enc.numpy()).max() < 1e-4
         assert np.abs(o_d0 - d0.numpy()).max() < 1e-4
