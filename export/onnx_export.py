@@ -179,6 +179,7 @@ def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None,
         "graphs": {n: {"file": f"{n}.onnx", "sha256": _sha256(out_dir / f"{n}.onnx")}
                    for n in ("initializer", "encoder", "step")},
         "parity_max_abs_diff": rep,
+        "precision": {g: "fp32" for g in ("initializer", "encoder", "step")},
         "model_config": {**ck["model_cfg"], "n_objects": 1},
         "network_objects": ids,
         "recipe": {"train_cfg": ck["train_cfg"], "stage1_train_cfg": ck.get("stage1_train_cfg"),
