@@ -47,6 +47,9 @@ def phase_deconv(model) -> int:
     from onnx import helper, numpy_helper
     g = model.graph
     inits = {i.name: i for i in g.initializer}
+    for n in g.node:                   # the torch exporter shares equal constants through Identity nodes
+        if n.op_type == "Identity" and n.input[0] in inits:
+            inits[n.output[0]] = inits[n.input[0]]
     consumers: dict[str, list] = {}
     for n in g.node:
         for x in n.input:
@@ -100,6 +103,12 @@ def phase_deconv(model) -> int:
         nodes += [helper.make_node("Concat", blocks, [p + "_cat"], axis=1),
                   helper.make_node("DepthToSpace", [p + "_cat"], [out], blocksize=2, mode="DCR")]
     if count:
+        while True:                    # drop Identity nodes left without a consumer (the folded BNs' inputs)
+            needed = {x for nd in nodes for x in nd.input} | outputs
+            kept = [nd for nd in nodes if nd.op_type != "Identity" or nd.output[0] in needed]
+            if len(kept) == len(nodes):
+                break
+            nodes = kept
         produced = {x for nd in nodes for x in nd.output}
         vi = [v for v in g.value_info if v.name in produced]
         del g.value_info[:]

@@ -216,3 +216,26 @@ def test_bundle_without_cross_kv_cache_still_runs_the_same(tiny_run, tiny_bundle
     k_old, s_old = e_old.keypoints(rois, diffusion=True, seed=3)
     k_new, s_new = e_new.keypoints(rois, diffusion=True, seed=3)
     assert np.abs(s_old - s_new).max() < 1e-4 and np.abs(s_new - s_new[:, :1]).max() > 0
+
+
+def test_phase_deconv_folds_batchnorm_behind_identity_nodes(tmp_path):
+    """Untrained BNs share equal constants, which the torch exporter routes through Identity nodes."""
+    import onnx
+    import onnxruntime as ort
+    from torch import nn
+
+    from sixd_export.graph_rewrite import phase_deconv
+    net = nn.Sequential(nn.ConvTranspose2d(4, 4, 4, 2, 1, bias=False), nn.BatchNorm2d(4), nn.ReLU(),
+                        nn.ConvTranspose2d(4, 4, 4, 2, 1, bias=False), nn.BatchNorm2d(4), nn.ReLU()).eval()
+    x = torch.randn(1, 4, 6, 6)
+    path = tmp_path / "h.onnx"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(net, (x,), str(path), dynamo=False, input_names=["x"], output_names=["y"], opset_version=17)
+    m = onnx.load(str(path))
+    assert phase_deconv(m) == 2
+    ops = [n.op_type for n in m.graph.node]
+    assert "BatchNormalization" not in ops and "Identity" not in ops
+    y = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, {"x": x.numpy()})[0]
+    with torch.no_grad():
+        assert np.abs(y - net(x).numpy()).max() < 1e-5
