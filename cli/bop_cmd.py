@@ -47,7 +47,7 @@ def bop(
             s = run_bop(dataset, detections, out, targets_path=targets, objects=objects, model_dir=model_dir,
                         limit=limit, resume=resume, vis_dir=vis, diffusion=diffusion, steps=steps,
                         samples=samples, seed=seed, threads=threads, device=device,
-                        precision="int8" if int8 else "fp32", progress=cb)
+                        precision="int8" if int8 else None, progress=cb)
         for m in s.messages:
             err_console.print(f"[yellow]note:[/] {m}", highlight=False)
         t = Table(title=f"sixd bop -> {out}")

@@ -63,7 +63,7 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
     bb = parse_floats(bbox, 4, "--bbox")
     img = read_image(image)
     K = intrinsics(K_text, camera, image)
-    est = PoseEstimator.from_bundle(find_bundle(model if model else str(oid), model_dir, "int8" if int8 else "fp32"),
+    est = PoseEstimator.from_bundle(find_bundle(model if model else str(oid), model_dir, "int8" if int8 else None),
                                     threads=threads, device=device)
     if oid is not None and est.obj_id != oid:
         raise SixdError(f"bundle {est.bundle.path} is for object {est.obj_id}, not {oid}")

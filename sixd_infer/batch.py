@@ -34,7 +34,7 @@ class BatchSummary:
                 for o, st in self.timings_ms.items()}
 
 
-def select_objects(objects: str | None, model_dir, precision: str = "fp32") -> list[int]:
+def select_objects(objects: str | None, model_dir, precision: str | None = None) -> list[int]:
     """Object ids from a comma list of names/ids, or every object that has a bundle of that precision."""
     if objects:
         return [resolve_obj(o) for o in objects.split(",") if o.strip()]
@@ -47,7 +47,7 @@ def select_objects(objects: str | None, model_dir, precision: str = "fp32") -> l
 def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, objects: str | None = None,
             model_dir=None, limit: int | None = None, resume: bool = False, vis_dir=None, diffusion: bool | None = None,
             steps: int | None = None, samples: int | None = None, seed: int = 0, threads: int = 2,
-            device: str = "cpu", precision: str = "fp32",
+            device: str = "cpu", precision: str | None = None,
             progress: Callable[[int, int, BatchSummary], None] | None = None) -> BatchSummary:
     """Run every target of a BOP split; returns a summary. Rows are flushed image by image."""
     from .estimator import PoseEstimator, check_options

@@ -72,22 +72,28 @@ def _read_manifest(path: Path) -> dict:
     return m
 
 
+def _dir_bundles(d: Path) -> list[Bundle]:
+    """The readable bundles directly under one folder, by name."""
+    out = []
+    if d.is_dir():
+        for p in sorted(d.iterdir()):
+            if (p / MANIFEST).is_file():
+                try:
+                    out.append(Bundle(p, _read_manifest(p)))
+                except SixdError:
+                    continue
+    return out
+
+
 def list_bundles(model_dir: Path | str | None = None, precision: str | None = None) -> list[Bundle]:
     """Every readable bundle in the lookup dirs, the first one per (object, precision) winning;
     precision "fp32" | "int8" keeps only those."""
     out, seen = [], set()
     for d in model_dirs(model_dir):
-        if not d.is_dir():
-            continue
-        for p in sorted(d.iterdir()):
-            if (p / MANIFEST).is_file():
-                try:
-                    b = Bundle(p, _read_manifest(p))
-                except SixdError:
-                    continue
-                if (b.obj_id, b.precision) not in seen and precision in (None, b.precision):
-                    seen.add((b.obj_id, b.precision))
-                    out.append(b)
+        for b in _dir_bundles(d):
+            if (b.obj_id, b.precision) not in seen and precision in (None, b.precision):
+                seen.add((b.obj_id, b.precision))
+                out.append(b)
     return out
 
 
@@ -97,26 +103,31 @@ def check_precision(precision: str) -> str:
     return precision
 
 
-def find_bundle(name_or_path: str | Path, model_dir: Path | str | None = None, precision: str = "fp32") -> Path:
-    """A bundle folder from a path, or from an object name / id (`duck`, `9`, `obj_000009`) and a
-    precision ("fp32", or "int8" for a `sixd quantize` variant); a path is taken as it is."""
+def find_bundle(name_or_path: str | Path, model_dir: Path | str | None = None, precision: str | None = None) -> Path:
+    """A bundle folder from a path (taken as it is), or from an object name / id (`duck`, `9`,
+    `obj_000009`): the first lookup dir that has a bundle of the object [of that precision, "fp32"
+    or "int8"] wins, and its fp32 bundle when it holds both and no precision is asked for."""
     p = Path(name_or_path)
     if p.is_dir():
         return p
     if str(name_or_path).endswith(("/", MANIFEST)) or os.sep in str(name_or_path):
         raise SixdError(f"model bundle {name_or_path} not found: give a bundle folder or an object name")
     oid = resolve_obj(name_or_path)
-    for b in list_bundles(model_dir, check_precision(precision)):
-        if b.obj_id == oid:
-            return b.path
+    if precision is not None:
+        check_precision(precision)
+    for d in model_dirs(model_dir):
+        here = [b for b in _dir_bundles(d) if b.obj_id == oid and precision in (None, b.precision)]
+        if here:
+            return min(here, key=lambda b: b.precision != "fp32").path
+    precision = precision or "fp32"
     hint = "build one with `sixd quantize BUNDLE --out DIR --data SYNTH` and pass --model-dir" if precision == "int8" \
         else "pass a bundle folder (--model / --model-dir) or set SIXD_MODEL_DIR"
-    raise SixdError(f"no {precision} model bundle for object {obj_name(oid)} ({oid}) in "
+    raise SixdError(f"no {'int8 ' if precision == 'int8' else ''}model bundle for object {obj_name(oid)} ({oid}) in "
                     f"{[str(d) for d in model_dirs(model_dir)]}: {hint}")
 
 
 def load_bundle(name_or_path: str | Path, model_dir: Path | str | None = None, verify: bool = True,
-                precision: str = "fp32") -> Bundle:
+                precision: str | None = None) -> Bundle:
     """Read and check a bundle: manifest keys, the three ONNX files present and matching their sha256."""
     path = find_bundle(name_or_path, model_dir, precision)
     m = _read_manifest(path)

@@ -114,8 +114,8 @@ class PoseEstimator:
 
     @classmethod
     def from_bundle(cls, path_or_name: str | Path, model_dir: str | Path | None = None, threads: int = 2,
-                    device: str = "cpu", precision: str = "fp32") -> "PoseEstimator":
-        """By bundle folder, or by object name/id and precision ("fp32" | "int8") in the lookup dirs."""
+                    device: str = "cpu", precision: str | None = None) -> "PoseEstimator":
+        """By bundle folder, or by object name/id [and precision "fp32" | "int8"] (bundle.find_bundle)."""
         return cls(load_bundle(path_or_name, model_dir, precision=precision), threads=threads, device=device)
 
     def _check_graphs(self) -> None:

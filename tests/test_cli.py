@@ -86,8 +86,10 @@ def test_predict_int8_picks_the_int8_bundle(tiny_bundle, tiny_data, example, mon
     import shutil
 
     from sixd_export.quantize import quantize_bundle
+    from sixd_infer import bundle
     monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
     img, camera, _, bb, tmp = example
+    monkeypatch.setattr(bundle, "SHIPPED_DIR", tmp / "no_shipped_bundles")
     d = tmp / "models_int8"
     shutil.copytree(tiny_bundle, d / "duck")
     args = ("predict", img, "--obj", "duck", "--model-dir", d, "--camera", camera, "--bbox", bb, "--int8")

@@ -166,8 +166,10 @@ def test_int8_bundles_are_found_by_name_beside_fp32(tiny_bundle, tiny_data, tmp_
     from sixd_cli.main import app
     from sixd_export.quantize import quantize_bundle
     from sixd_infer.bundle import find_bundle, list_bundles
+    from sixd_infer import bundle
     from sixd_infer.errors import SixdError
     monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
+    monkeypatch.setattr(bundle, "SHIPPED_DIR", tmp_path / "no_shipped_bundles")
     d = tmp_path / "models"
     shutil.copytree(tiny_bundle, d / "duck")
     with pytest.raises(SixdError, match="no int8 model bundle for object duck.*sixd quantize"):
@@ -176,9 +178,13 @@ def test_int8_bundles_are_found_by_name_beside_fp32(tiny_bundle, tiny_data, tmp_
     assert find_bundle("duck", d) == d / "duck"
     assert find_bundle("duck", d, "int8") == d / "duck-int8"
     assert find_bundle(d / "duck-int8", None, "fp32") == d / "duck-int8"        # a folder is taken as given
-    mine = [(b.path, b.precision) for b in list_bundles(d) if b.path.parent == d]
-    assert mine == [(d / "duck", "fp32"), (d / "duck-int8", "int8")]
-    assert [b.path for b in list_bundles(d, "int8") if b.path.parent == d] == [d / "duck-int8"]
+    only8 = tmp_path / "only_int8"                        # a dir of int8 bundles wins over the shipped fp32 ones
+    shutil.copytree(d / "duck-int8", only8 / "duck-int8")
+    assert find_bundle("duck", only8) == only8 / "duck-int8"
+    with pytest.raises(SixdError, match="no model bundle for object duck"):
+        find_bundle("duck", only8, "fp32")
+    assert [(b.path, b.precision) for b in list_bundles(d)] == [(d / "duck", "fp32"), (d / "duck-int8", "int8")]
+    assert [b.path for b in list_bundles(d, "int8")] == [d / "duck-int8"]
     with pytest.raises(SixdError, match="unknown precision"):
         find_bundle("duck", d, "fp16")
     r = CliRunner().invoke(app, ["models", "--model-dir", str(d)], env={"COLUMNS": "250"})
