@@ -35,19 +35,37 @@ def test_every_lmo_object_has_a_shipped_bundle(name, monkeypatch):
     assert {"synthetic", "real_lmo"} <= set(acc), "manifest must record the measured accuracy"
 
 
+@pytest.mark.parametrize("name", LMO_NAMES)
+def test_every_lmo_object_has_a_shipped_int8_variant(name, monkeypatch):
+    """NAME-int8 beside NAME: found by --int8, int8 graphs, its own measured accuracy beside fp32's."""
+    from sixd_infer.bundle import find_bundle, load_bundle
+    monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
+    b8 = load_bundle(find_bundle(name, precision="int8"))
+    b32 = load_bundle(find_bundle(name))
+    assert b8.path == BUNDLES / f"{name}-int8" and b32.path == BUNDLES / name
+    assert b8.precision == "int8" and b32.precision == "fp32" and b8.obj_id == b32.obj_id
+    assert b8.manifest["default_mode"] == b32.manifest["default_mode"]
+    assert np.allclose(b8.keypoints_3d, b32.keypoints_3d)
+    for ds in ("synthetic", "real_lmo"):
+        assert "--int8" in b8.manifest["accuracy"][ds]["command"]
+        assert b8.manifest["accuracy_fp32"][ds] == {m: b32.manifest["accuracy"][ds][m] for m in ("heatmap", "diffusion")}
+
+
 def test_shipped_weights_fit_the_budget():
     total = sum(p.stat().st_size for p in BUNDLES.rglob("*") if p.is_file())
     assert total <= 150e6, f"{total / 1e6:.1f} MB"
 
 
-def test_readme_example_is_correct(lmo_root):
+@pytest.mark.parametrize("precision", ["fp32", "int8"])
+def test_readme_example_is_correct(lmo_root, precision):
     from sixd_infer import PoseEstimator
     from sixd_infer.bop import load_camera, load_model_points, load_models_info
     from sixd_infer.metrics import add_or_adds
     image, obj, camera, bbox = readme_example()
     gt = json.loads((image.parent / "gt.json").read_text())
     assert bbox == [float(v) for v in gt["bbox"]]
-    est = PoseEstimator.from_bundle(obj)
+    est = PoseEstimator.from_bundle(obj, precision=precision)
+    assert est.bundle.precision == precision
     assert est.obj_id == gt["obj_id"]
     img = cv2.cvtColor(cv2.imread(str(image)), cv2.COLOR_BGR2RGB)
     pose = est.predict(img, load_camera(camera), gt["bbox"])
