@@ -245,3 +245,32 @@ def test_phase_deconv_folds_batchnorm_behind_identity_nodes(tmp_path):
     y = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, {"x": x.numpy()})[0]
     with torch.no_grad():
         assert np.abs(y - net(x).numpy()).max() < 1e-5
+
+
+def test_quantize_rewrites_the_transposed_convs_of_an_older_bundle(tiny_run, tiny_bundle, tiny_data, tmp_path):
+    """A bundle exported before the sub-pixel rewrite (ConvTranspose + BN in its initializer) gets the
+    rewrite from `sixd quantize`, so its whole head is quantized; the heatmaps stay close to fp32."""
+    import hashlib
+    import shutil
+
+    import onnx
+    import onnxruntime as ort
+    from sixd_export.onnx_export import _export, example_inputs
+    from sixd_export.quantize import quantize_bundle
+    from sixd_models.train import load_checkpoint, models_from_checkpoint
+    cfg, init, _ = models_from_checkpoint(load_checkpoint(tiny_run / "stage2.pt"))
+    old = tmp_path / "old"
+    shutil.copytree(tiny_bundle, old)
+    x = example_inputs(cfg, 2, 2)
+    _export(init, (torch.from_numpy(x["roi"]),), old / "initializer.onnx", ["roi"], ["heatmaps", "f_app"],
+            {"roi": {0: "B"}, "heatmaps": {0: "B"}, "f_app": {0: "B"}})
+    assert "ConvTranspose" in {n.op_type for n in onnx.load(str(old / "initializer.onnx")).graph.node}
+    m = json.loads((old / "manifest.json").read_text())
+    m["graphs"]["initializer"]["sha256"] = hashlib.sha256((old / "initializer.onnx").read_bytes()).hexdigest()
+    (old / "manifest.json").write_text(json.dumps(m))
+    quantize_bundle(old, tmp_path / "q", [tiny_data], n_calib=8)
+    ops = [n.op_type for n in onnx.load(str(tmp_path / "q" / "initializer.onnx")).graph.node]
+    assert "ConvTranspose" not in ops and "BatchNormalization" not in ops and "DepthToSpace" in ops
+    run = lambda p: ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]).run(None, {"roi": x["roi"]})[0]
+    h32, h8 = run(old / "initializer.onnx"), run(tmp_path / "q" / "initializer.onnx")
+    assert np.abs(h8 - h32).max() < 0.25 * np.abs(h32).max()
