@@ -17,7 +17,7 @@ from .errors import SixdError
 from .moc import fit_moc, heatmap_argmax, sample_moc
 from .pnp import solve_pnp
 from .roi import Roi, roi_from_bbox, to_network_input
-from .sessions import make_session
+from .sessions import AdaptiveSession, make_session
 
 
 @dataclass
@@ -108,7 +108,11 @@ class PoseEstimator:
         self.condition = m.get("condition", "none")
         if self.condition not in ("none", "heatmap_argmax"):
             raise SixdError(f"bundle {bundle.path}: denoiser condition {self.condition!r} is not supported")
-        self.sessions = {g: make_session(bundle.graph(g), threads=threads, device=device)
+        # the transformer graphs pick 1 or `threads` threads per input shape (AdaptiveSession); the
+        # CNN always gains from every thread
+        adaptive = threads > 1 and device == "cpu"
+        self.sessions = {g: AdaptiveSession(bundle.graph(g), threads) if adaptive and g != "initializer"
+                         else make_session(bundle.graph(g), threads=threads, device=device)
                          for g in ("initializer", "encoder", "step")}
         self._check_graphs()
 

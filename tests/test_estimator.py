@@ -122,3 +122,22 @@ def test_runtime_sources_never_import_the_torch_side():
             else:
                 continue
             assert not any(n.split(".")[0] in banned for n in names), f"{path.name}:{node.lineno} imports {names}"
+
+
+def test_adaptive_session_picks_a_thread_count_per_shape_without_changing_results(tiny_bundle):
+    import onnxruntime as ort
+
+    from sixd_infer.sessions import AdaptiveSession, make_session
+    path = tiny_bundle / "encoder.onnx"
+    ad, ref = AdaptiveSession(path, threads=2, trials=2), make_session(path, threads=1)
+    assert [i.name for i in ad.get_inputs()] == [i.name for i in ref.get_inputs()]
+    rng = np.random.default_rng(0)
+    feeds = {B: {"f_app": rng.random((B, 32, 4, 4), dtype=np.float32),
+                 "anchor": rng.uniform(-1, 1, (B, 8, 2)).astype(np.float32)} for B in (1, 3)}
+    for _ in range(6):                                 # (1 warm-up + 2 trials) x 2 sessions, then the choice
+        for B, f in feeds.items():
+            for a, b in zip(ad.run(None, f), ref.run(None, f)):
+                assert np.array_equal(a, b)            # bit-identical whichever session ran
+    assert ad.choice.keys() == {tuple((k, v.shape) for k, v in sorted(f.items())) for f in feeds.values()}
+    assert set(ad.choice.values()) <= {0, 1} and not ad.times
+    assert isinstance(ad.sessions[1], ort.InferenceSession) and ad.get_providers() == ["CPUExecutionProvider"]
