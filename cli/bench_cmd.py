@@ -98,12 +98,13 @@ def render(res: dict, command: str | None = None, out=None) -> None:
     g = Table(title=f"ONNX graphs alone, between samples of a numpy float32 {pk['n']}^2 matmul "
                     f"(peak {pk['gflops']:.0f} GFLOP/s median, {pk['gflops_best']:.0f} best)")
     i8 = any("int8_ms" in r for r in res["graphs"])
-    for col in (("graph", "B", "M", "GFLOP", "ort ms\nmed / p90", "GFLOP/s", "matmul\nGFLOP/s", "% of\npeak",
+    for col in (("graph", "B", "M", "threads", "GFLOP", "ort ms\nmed / p90", "GFLOP/s", "matmul\nGFLOP/s", "% of\npeak",
                  "torch ms\nmedian", "torch /\nort") + (("int8 ms\nmedian", "ort /\nint8", "int8 % of\nfp32 peak")
                                                          if i8 else ())):
         g.add_column(col, justify="left" if col == "graph" else "right")
     for r in res["graphs"]:
         row = [r["graph"], str(r["B"]), "-" if r["M"] is None else str(r["M"]),
+               "/".join(str(v) for v in r.get("threads", {}).values()) or "-",
                f"{r['flops'] / 1e9:.3f}" if "flops" in r else "-", _ms(r["ort_ms"]),
                f"{r['gflops_per_s']:.1f}" if "gflops_per_s" in r else "-", f"{r['peak_gflops']:.0f}",
                f"{100 * r['efficiency']:.0f}%" if "efficiency" in r else "-",

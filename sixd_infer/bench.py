@@ -442,10 +442,12 @@ def _graphs(backends: dict, crops, batches, m, repeats, flops_ok: bool, matmul_n
         feeds = _graph_feeds(est, crops[np.arange(B) % len(crops)], m)
         for g in ("initializer", "encoder", "step"):
             shapes = {k: list(v.shape) for k, v in feeds[g].items()}
+            threads = {n: b.sessions[g].settle(feeds[g]) for n, b in backends.items()     # timed after the
+                       if hasattr(b.sessions[g], "settle")}                                 # thread pick
             ts = {n: _block(lambda: backends[n].sessions[g].run(None, feeds[g]), repeats) for n in backends}
             blocks.append(mm_block())
             mm = blocks[-2] + blocks[-1]
-            row = {"graph": g, "B": int(B), "M": int(m) if g == "step" else None, "shapes": shapes,
+            row = {"graph": g, "B": int(B), "M": int(m) if g == "step" else None, "shapes": shapes, "threads": threads,
                    "ort_ms": stats(ts["ort"]), "peak_gflops": mm_flop / np.median(mm) / 1e6}
             if flops_ok:
                 fl = count_flops(est.bundle.graph(g), shapes)

@@ -41,7 +41,9 @@ def make_session(path: Path, threads: int = 2, device: str = "cpu") -> ort.Infer
 class AdaptiveSession:
     """One graph as two CPU sessions, 1 and `threads` intra-op threads, run on whichever is faster
     for each input shape: the first `trials` calls per session of a new shape take turns (the first
-    call of each, a warm-up, is not counted), the rest go to the one with the lower median time.
+    call of each, a warm-up, is not counted), the rest go to the single thread only when its median
+    time was at least `margin` lower (a wrong pick of the single thread costs far more than the
+    other way round).
 
     Small graphs at batch 1 lose more to handing work between threads than a second core gives
     (the shipped step: 1.6 ms on 1 thread, 1.9 ms on 2), larger batches gain. Both sessions give
@@ -49,14 +51,19 @@ class AdaptiveSession:
     choice never changes a result. Same run / get_inputs / get_outputs / get_providers as a session.
     """
 
-    def __init__(self, path: Path, threads: int = 2, trials: int = 3):
+    def __init__(self, path: Path, threads: int = 2, trials: int = 3, margin: float = 0.05):
         self.sessions = (make_session(path, threads=1), make_session(path, threads=threads))
-        self.trials = trials
+        self.n_threads = (1, threads)
+        self.trials, self.margin = trials, margin
         self.times: dict[tuple, tuple[list, list]] = {}
         self.choice: dict[tuple, int] = {}
 
+    @staticmethod
+    def _key(feeds: dict) -> tuple:
+        return tuple((k, v.shape) for k, v in sorted(feeds.items()))
+
     def run(self, output_names, feeds: dict):
-        key = tuple((k, v.shape) for k, v in sorted(feeds.items()))
+        key = self._key(feeds)
         if key in self.choice:
             return self.sessions[self.choice[key]].run(output_names, feeds)
         t = self.times.setdefault(key, ([], []))
@@ -65,9 +72,16 @@ class AdaptiveSession:
         out = self.sessions[i].run(output_names, feeds)
         t[i].append(time.perf_counter() - t0)
         if min(len(t[0]), len(t[1])) > self.trials:                          # warm-up call dropped
-            self.choice[key] = int(np.median(t[1][1:]) < np.median(t[0][1:]))
+            one_wins = np.median(t[0][1:]) < (1.0 - self.margin) * np.median(t[1][1:])
+            self.choice[key] = 0 if one_wins else 1
             del self.times[key]
         return out
+
+    def settle(self, feeds: dict) -> int:
+        """Run these feeds until their shape has its pick; -> the thread count picked."""
+        while self._key(feeds) not in self.choice:
+            self.run(None, feeds)
+        return self.n_threads[self.choice[self._key(feeds)]]
 
     def get_inputs(self):
         return self.sessions[1].get_inputs()

@@ -119,6 +119,10 @@ def test_benchmark_end_to_end_tiny(tiny_random, lmo_root, tiny_data, tmp_path):
     assert "int8" in res["bundle"]["int8"]["precision"]["step"] and res["bundle"]["int8"]["path"] != str(bdir)
     assert [r["B"] for r in res["sweep_int8"]] == [1, 2] and res["split_int8"]["objects"] == res["split"]["objects"]
     assert all(g["int8_ms"]["median"] > 0 and g["ort_over_int8"] > 0 for g in res["graphs"])
+    # the transformer graphs are timed after their thread pick (sessions.AdaptiveSession); the CNN has none
+    for g in res["graphs"]:
+        assert set(g["threads"]) == (set() if g["graph"] == "initializer" else {"ort", "int8"})
+        assert all(v in (1, 2) for v in g["threads"].values())
     # the torch baseline runs the same checkpoint through the same pipeline: same keypoints
     assert res["single"]["keypoints_max_diff_px"] < 1e-2
     out = tmp_path / "b.json"

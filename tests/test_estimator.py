@@ -140,4 +140,7 @@ def test_adaptive_session_picks_a_thread_count_per_shape_without_changing_result
                 assert np.array_equal(a, b)            # bit-identical whichever session ran
     assert ad.choice.keys() == {tuple((k, v.shape) for k, v in sorted(f.items())) for f in feeds.values()}
     assert set(ad.choice.values()) <= {0, 1} and not ad.times
+    assert ad.settle(feeds[1]) in (1, 2)
+    fresh = AdaptiveSession(path, threads=2, trials=1)
+    assert fresh.settle(feeds[3]) in (1, 2) and len(fresh.choice) == 1
     assert isinstance(ad.sessions[1], ort.InferenceSession) and ad.get_providers() == ["CPUExecutionProvider"]
