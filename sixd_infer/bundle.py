@@ -98,6 +98,7 @@ def list_bundles(model_dir: Path | str | None = None, precision: str | None = No
 
 
 def check_precision(precision: str) -> str:
+    """precision itself when it is one of PRECISIONS, else a SixdError naming them."""
     if precision not in PRECISIONS:
         raise SixdError(f"unknown precision {precision!r}: use one of {', '.join(PRECISIONS)}")
     return precision
@@ -119,10 +120,10 @@ def find_bundle(name_or_path: str | Path, model_dir: Path | str | None = None, p
         here = [b for b in _dir_bundles(d) if b.obj_id == oid and precision in (None, b.precision)]
         if here:
             return min(here, key=lambda b: b.precision != "fp32").path
-    precision = precision or "fp32"
-    hint = "build one with `sixd quantize BUNDLE --out DIR --data SYNTH` and pass --model-dir" if precision == "int8" \
+    int8 = precision == "int8"
+    hint = "build one with `sixd quantize BUNDLE --out DIR --data SYNTH` and pass --model-dir" if int8 \
         else "pass a bundle folder (--model / --model-dir) or set SIXD_MODEL_DIR"
-    raise SixdError(f"no {'int8 ' if precision == 'int8' else ''}model bundle for object {obj_name(oid)} ({oid}) in "
+    raise SixdError(f"no {'int8 ' if int8 else ''}model bundle for object {obj_name(oid)} ({oid}) in "
                     f"{[str(d) for d in model_dirs(model_dir)]}: {hint}")
 
 
