@@ -480,6 +480,8 @@ def _int8_estimator(opt: BenchOptions, est, torch_side, say):
     if path is None:
         return None
     e8 = PoseEstimator.from_bundle(path, opt.model_dir, threads=opt.threads, device=opt.device, precision="int8")
+    if e8.bundle.precision != "int8":
+        raise SixdError(f"--int8 {path} is an fp32 bundle: give the folder `sixd quantize` wrote")
     if (e8.obj_id, e8.roi_size, len(e8.kp3d)) != (est.obj_id, est.roi_size, len(est.kp3d)):
         raise SixdError(f"--int8 {path} is not a variant of {est.bundle.path} (object, ROI size or keypoints "
                         "differ): build it with `sixd quantize BUNDLE --out DIR`")

@@ -139,3 +139,12 @@ def test_cli_rejects_bad_options():
     assert r.exit_code == 1 and "--repeats" in r.output
     r = CliRunner().invoke(app, ["bench", "--batch-sizes", "1,x"])
     assert r.exit_code == 1 and "--batch-sizes" in r.output
+
+
+def test_int8_option_refuses_an_fp32_bundle(tiny_random, lmo_root):
+    from sixd_export import torch_baseline
+    from sixd_infer.errors import SixdError
+    cache, (bdir, _) = tiny_random
+    opt = bench.BenchOptions(config="tiny", cache=str(cache), dataset=str(lmo_root), int8=str(bdir))
+    with pytest.raises(SixdError, match="is an fp32 bundle"):
+        bench.run_benchmark(opt, torch_side=torch_baseline)
