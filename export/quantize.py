@@ -65,6 +65,8 @@ def quantize_bundle(bundle_dir: Path, out_dir: Path, data_roots, n_calib: int = 
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
     b = load_bundle(bundle_dir)
+    if b.precision == "int8":
+        raise SixdError(f"{b.path} is already an int8 bundle: quantize its fp32 bundle")
     out_dir = Path(out_dir)
     if out_dir.resolve() == Path(bundle_dir).resolve():
         raise SixdError("--out must differ from the source bundle")

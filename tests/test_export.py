@@ -155,6 +155,9 @@ def test_full_int8_bundle_quantizes_the_denoiser_and_keeps_its_keypoints(tiny_bu
     assert np.abs(y8 - y32).max() < 0.1 * np.abs(corr).max() + 1e-3
     m8 = quantize_bundle(tiny_bundle, tmp_path / "q2", [tiny_data], n_calib=8, denoiser=False)
     assert m8["precision"]["step"] == "fp32"
+    from sixd_infer.errors import SixdError
+    with pytest.raises(SixdError, match="already an int8 bundle"):
+        quantize_bundle(tmp_path / "q", tmp_path / "q3", [tiny_data], n_calib=8)
 
 
 def test_int8_bundles_are_found_by_name_beside_fp32(tiny_bundle, tiny_data, tmp_path, monkeypatch):
