@@ -50,7 +50,6 @@ def read_image(path: Path) -> np.ndarray:
 
 def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, seed, diffusion, steps,
              samples, device, threads, int8):
-    from sixd_infer.bundle import find_bundle
     from sixd_infer.estimator import PoseEstimator
     from sixd_infer.objects import resolve_obj
     from sixd_infer.overlay import draw_pose
@@ -63,8 +62,8 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
     bb = parse_floats(bbox, 4, "--bbox")
     img = read_image(image)
     K = intrinsics(K_text, camera, image)
-    est = PoseEstimator.from_bundle(find_bundle(model if model else str(oid), model_dir, "int8" if int8 else None),
-                                    threads=threads, device=device)
+    est = PoseEstimator.from_bundle(model or str(oid), model_dir, threads=threads, device=device,
+                                    precision="int8" if int8 else None)
     if oid is not None and est.obj_id != oid:
         raise SixdError(f"bundle {est.bundle.path} is for object {est.obj_id}, not {oid}")
     pose = est.predict(img, K, bb, diffusion=diffusion, steps=steps, samples=samples, seed=seed)

@@ -3,9 +3,9 @@ matmuls in the encoder and step graphs.
 
 Dynamic int8 slows convolutions down on this kind of CPU; static QDQ with per-channel weights is
 what speeds the CNN up (DESIGN.md), once the head's transposed convolutions are written as
-convolutions (graph_rewrite.phase_deconv; applied here too to bundles exported before it). The transformer's matmuls take dynamic int8 (per-tensor
-activation scales computed at run time, so no calibration of d_k or f_enc); attention itself
-(the fused MultiHeadAttention node) stays fp32.
+convolutions (graph_rewrite.phase_deconv; applied here too to bundles exported before it). The
+transformer's matmuls take dynamic int8 (per-tensor activation scales computed at run time, so no
+calibration of d_k or f_enc); attention itself (the fused MultiHeadAttention node) stays fp32.
 """
 from __future__ import annotations
 

@@ -38,8 +38,8 @@ def random_bundle(preset: str, cache_dir: Path | str, models_dir: Path | str, ob
         raise SixdError(f"unknown --config {preset!r}: use one of {sorted(PRESETS)}")
     cfg = get_config(preset)
     cfg_d = to_dict(cfg)
-    # the last item names the export form (PhaseDeconv head, fused attention): a new form rebuilds
-    tag = hashlib.sha1(json.dumps([cfg_d, obj_id, seed, "phase-deconv+mha"], sort_keys=True).encode()).hexdigest()[:8]
+    # the last item names the export form (sub-pixel head, fused attention, cross_kv): a new form rebuilds
+    tag = hashlib.sha1(json.dumps([cfg_d, obj_id, seed, "subpixel+mha+cross_kv"], sort_keys=True).encode()).hexdigest()[:8]
     root = Path(cache_dir) / f"random_{preset}_obj{obj_id}_{tag}"
     ck_path, bdir = root / "stage2.pt", root / "bundle"
     if ck_path.is_file() and (bdir / "manifest.json").is_file():

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from .bop import BopDataset, Estimate, ResultsWriter, check_detections, load_detections, top_detections
-from .bundle import find_bundle, list_bundles
+from .bundle import list_bundles
 from .errors import SixdError
 from .objects import obj_name, resolve_obj
 
@@ -56,8 +56,8 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
     check_options(steps, samples)          # once here: inside the loop a SixdError means a bad detection box
     ds = BopDataset(dataset_root)
     ids = select_objects(objects, model_dir, precision)
-    estimators = {o: PoseEstimator.from_bundle(find_bundle(str(o), model_dir, precision), threads=threads,
-                                               device=device) for o in ids}
+    estimators = {o: PoseEstimator.from_bundle(str(o), model_dir, threads=threads, device=device, precision=precision)
+                  for o in ids}
     all_targets = ds.targets(targets_path)
     targets = [t for t in all_targets if t.obj_id in estimators]
     summary = BatchSummary()

@@ -580,14 +580,13 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
     which builds random-weight bundles for ``opt.config`` and the torch eager baseline.
     """
     from .bundle import load_bundle
-    from .estimator import PoseEstimator
+    from .estimator import PoseEstimator, check_options
     say = progress or (lambda s: None)
     if opt.repeats < 1:
         raise SixdError("--repeats must be >= 1")
     if opt.threads < 1:
         raise SixdError("--threads must be >= 1")
-    if opt.steps is not None and opt.steps < 1 or opt.samples is not None and opt.samples < 1:
-        raise SixdError("--steps and --samples must be >= 1")
+    check_options(opt.steps, opt.samples)
     if any(int(b) < 1 for b in opt.batch_sizes):
         raise SixdError("--batch-sizes must be positive integers")
     res: dict = {"options": asdict(opt), "machine": machine_info(), "notes": []}

@@ -20,7 +20,6 @@ import cv2
 import numpy as np
 
 from .bop import BopDataset, load_detections, top_detections
-from .bundle import find_bundle
 from .errors import SixdError
 from .metrics import add_or_adds, build_tree
 from .pnp import project, solve_pnp
@@ -95,7 +94,7 @@ def diagnose(dataset_root, detections_path, objects: list[int], *, model_dir=Non
     from .estimator import PoseEstimator
     ds = BopDataset(dataset_root)
     dets = load_detections(detections_path)
-    est = {o: PoseEstimator.from_bundle(find_bundle(str(o), model_dir), threads=threads) for o in objects}
+    est = {o: PoseEstimator.from_bundle(str(o), model_dir, threads=threads) for o in objects}
     targets = [t for t in ds.targets() if t.obj_id in est and ds.has_image(t.scene_id, t.im_id)
                and ds.has_gt(t.scene_id, t.im_id)]
     images = sorted({(t.scene_id, t.im_id) for t in targets})
