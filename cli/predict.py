@@ -12,7 +12,7 @@ from rich.table import Table
 
 from sixd_infer.errors import SixdError
 
-from .main import app, console, run_guarded
+from .main import app, console, err_console, run_guarded
 
 
 def parse_floats(text: str, n: int, option: str) -> list[float]:
@@ -62,11 +62,12 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
     bb = parse_floats(bbox, 4, "--bbox")
     img = read_image(image)
     K = intrinsics(K_text, camera, image)
-    est = PoseEstimator.from_bundle(model or str(oid), model_dir, threads=threads, device=device,
+    est = PoseEstimator.from_bundle(Path(model) if model else oid, model_dir, threads=threads, device=device,
                                     precision="int8" if int8 else None)
-    if oid is not None and est.obj_id != oid:
-        raise SixdError(f"bundle {est.bundle.path} is for object {est.obj_id}, not {oid}")
-    pose = est.predict(img, K, bb, diffusion=diffusion, steps=steps, samples=samples, seed=seed)
+    if oid is not None and oid not in est.objects:
+        raise SixdError(f"bundle {est.bundle.path} serves objects {sorted(est.objects)}, not {oid}")
+    pose = est.predict(img, K, bb, obj=oid, diffusion=diffusion, steps=steps, samples=samples, seed=seed)
+    spec = est.objects[pose.obj_id]
     show(pose)
     d = pose.to_dict()
     d["image"] = str(image)
@@ -76,8 +77,8 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
         out.write_text(json.dumps(d, indent=1))
         console.print(f"pose written to {out}")
     if overlay:
-        vis = draw_pose(cv2.cvtColor(img, cv2.COLOR_RGB2BGR), pose.R, pose.t, K, est.bundle.manifest["bbox_3d"],
-                        0.5 * est.diameter, keypoints_2d=pose.keypoints_2d, label=f"{pose.obj_name} {pose.score:.2f}")
+        vis = draw_pose(cv2.cvtColor(img, cv2.COLOR_RGB2BGR), pose.R, pose.t, K, spec.bbox_3d,
+                        0.5 * spec.diameter, keypoints_2d=pose.keypoints_2d, label=f"{pose.obj_name} {pose.score:.2f}")
         x, y, w, h = (int(round(v)) for v in bb)
         cv2.rectangle(vis, (x, y), (x + w - 1, y + h - 1), (200, 200, 200), 1)
         overlay.parent.mkdir(parents=True, exist_ok=True)
@@ -127,25 +128,54 @@ def predict(
                 samples, device, threads, int8)
 
 
-def accuracy_summary(manifest: dict) -> str:
-    """ADD(-S) at 0.1 d of the bundle's default mode on the real and the synthetic split, from its manifest."""
-    acc, mode = manifest.get("accuracy") or {}, manifest.get("default_mode", "diffusion")
-    vals = [acc.get(k, {}).get(mode, {}).get("add_s_01d") for k in ("real_lmo", "synthetic")]
+def accuracy_summary(manifest, obj_name: str) -> str:
+    """ADD(-S) at 0.1 d of the bundle's default mode for one object on the real and the synthetic
+    split, from its manifest's accuracy record."""
+    acc = manifest.accuracy.get(obj_name) or {}
+    vals = [acc.get(k, {}).get(manifest.default_mode, {}).get("add_s_01d") for k in ("real_lmo", "synthetic")]
     return " / ".join("-" if v is None else f"{v:.1f}" for v in vals) if any(v is not None for v in vals) else "-"
 
 
 @app.command("models")
 def models_cmd(model_dir: Optional[Path] = typer.Option(None, "--model-dir", help="Extra folder of bundles.")):
-    """List the model bundles found by name (shipped, $SIXD_MODEL_DIR, --model-dir)."""
-    from sixd_infer.bundle import list_bundles
+    """List the objects that have a model bundle (shipped, $SIXD_MODEL_DIR, --model-dir), one row per object."""
+    from rich.markup import escape
+
+    from sixd_infer.bundle import list_bundles, model_dirs, dir_index, read_manifest
 
     def go():
         t = Table(title="model bundles")
-        for c in ("object", "id", "config", "precision", "default mode", "ADD(-S) % real / synthetic", "path"):
+        for c in ("object", "id", "config", "precision", "default mode", "translation", "ADD(-S) % real / synthetic",
+                  "path"):
             t.add_column(c)
-        for b in sorted(list_bundles(model_dir), key=lambda b: (b.obj_id, b.precision)):
-            m = b.manifest
-            t.add_row(b.obj_name, str(b.obj_id), m.get("model_config", {}).get("name", "?"), b.precision,
-                      m.get("default_mode", "?"), accuracy_summary(m), str(b.path))
+        rows = []
+        for e in list_bundles(model_dir):
+            m = read_manifest(e.path)
+            for o in m.objects:
+                rows.append((o.obj_id, e.precision, o.obj_name, m, e.path))
+        seen = set()
+        for oid, prec, name, m, path in sorted(rows, key=lambda r: (r[0], r[1])):
+            if (oid, prec) in seen:
+                continue
+            seen.add((oid, prec))
+            t.add_row(escape(name), str(oid), escape(str(m.model_config.get("name", "?"))), prec, m.default_mode,
+                      m.translation, accuracy_summary(m, name), escape(str(path)))
         console.print(t)
+        for d in model_dirs(model_dir):
+            for note in dir_index(d)[1]:
+                err_console.print(f"note: skipped {escape(note)}", highlight=False)
+    run_guarded(go)
+
+
+@app.command("upgrade")
+def upgrade_cmd(bundles: list[Path] = typer.Argument(..., help="Bundle folders with a version-1 manifest.")):
+    """Rewrite version-1 bundle manifests as version 2, in place (graphs kept; defaults written out)."""
+    from rich.markup import escape
+
+    from sixd_infer.bundle import upgrade_bundle
+
+    def go():
+        for b in bundles:
+            upgrade_bundle(b)
+            console.print(f"{escape(str(b))}: manifest version 2")
     run_guarded(go)

@@ -137,32 +137,23 @@ def _hardware() -> str:
 @app.command("export")
 def export_cmd(
     checkpoint: Path = typer.Argument(..., help="stage2.pt from `sixd train`."),
-    out: Path = typer.Option(..., "--out", help="Bundle folder to write (multi-object: a folder per object inside)."),
-    obj: List[str] = typer.Option([], "--obj", help="Object(s) of a multi-object checkpoint (default: all)."),
+    out: Path = typer.Option(..., "--out", help="Bundle folder to write (one bundle for every object of the network)."),
     accuracy: Optional[Path] = typer.Option(None, "--accuracy",
-                                            help="JSON of measured accuracy for the manifest (multi-object: keyed by name)."),
+                                            help="JSON of measured accuracy for the manifest, keyed by object name."),
     default_mode: str = typer.Option("diffusion", "--default-mode",
                                      help="diffusion or heatmap: what predict runs when not told."),
+    translation: Optional[str] = typer.Option(None, "--translation",
+                                              help="pnp or size_head (default: size_head when the network has one)."),
 ):
-    """Export three ONNX graphs + manifest per object; fails if onnxruntime does not reproduce torch (1e-4)."""
+    """Export three ONNX graphs + manifest; fails if onnxruntime does not reproduce torch (1e-4)."""
     def go():
         _need_train_extra()
         from sixd_export.onnx_export import export_bundle
-        from sixd_infer.objects import obj_name, resolve_obj
-        from sixd_models.train import checkpoint_objects, load_checkpoint
-        if not checkpoint.is_file():
-            raise SixdError(f"checkpoint {checkpoint} not found: train with `sixd train` first")
         acc = json.loads(accuracy.read_text()) if accuracy else None
-        ids = [o for o, _, _ in checkpoint_objects(load_checkpoint(checkpoint))]
-        if len(ids) == 1 and not obj:
-            jobs = [(None, out, acc)]
-        else:
-            want = [resolve_obj(o) for o in obj] or ids
-            jobs = [(o, out / obj_name(o), (acc or {}).get(obj_name(o))) for o in want]
-        for o, dst, a in jobs:
-            m = export_bundle(checkpoint, dst, accuracy=a, default_mode=default_mode, obj=o)
-            worst = max(v for r in m["parity_max_abs_diff"].values() for v in r.values())
-            console.print(f"bundle for {m['obj_name']} written to {dst} (parity max abs diff {worst:.1e})")
+        m = export_bundle(checkpoint, out, accuracy=acc, default_mode=default_mode, translation=translation)
+        worst = max(v for r in m.parity.values() for v in r.values())
+        names = ", ".join(o.obj_name for o in m.objects)
+        console.print(f"bundle for {names} written to {out} (parity max abs diff {worst:.1e})")
     run_guarded(go)
 
 

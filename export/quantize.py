@@ -9,44 +9,50 @@ calibration of d_k or f_enc); attention itself (the fused MultiHeadAttention nod
 """
 from __future__ import annotations
 
-import hashlib
-import json
 import shutil
 from pathlib import Path
 
 import numpy as np
 
-from sixd_infer.bundle import MANIFEST, load_bundle
+from sixd_infer.bundle import GRAPHS, MANIFEST, clear_index, load_bundle
 from sixd_infer.errors import SixdError
 
 from .graph_rewrite import rewrite_initializer
 
 
 class RoiReader:
-    """onnxruntime CalibrationDataReader over ROIs (B,3,R,R) float32 in [0,1]."""
+    """onnxruntime CalibrationDataReader over ROIs (B,3,R,R) float32 in [0,1] [and their object
+    indices obj (B,) int64, for graphs that take them]."""
 
-    def __init__(self, rois: np.ndarray, batch: int = 8):
-        self.batches = [rois[i:i + batch] for i in range(0, len(rois), batch)]
+    def __init__(self, rois: np.ndarray, obj: np.ndarray | None = None, batch: int = 8):
+        self.batches = [{"roi": rois[i:i + batch], **({} if obj is None else {"obj": obj[i:i + batch]})}
+                        for i in range(0, len(rois), batch)]
         self.i = 0
 
     def get_next(self):
         if self.i >= len(self.batches):
             return None
         self.i += 1
-        return {"roi": self.batches[self.i - 1]}
+        return self.batches[self.i - 1]
 
     def rewind(self):
         self.i = 0
 
 
-def calibration_rois(data_roots, bundle, n: int = 64, seed: int = 0) -> np.ndarray:
-    """n ROIs of the bundle's object cropped around GT visible boxes of synthetic BOP scenes."""
+def calibration_rois(data_roots, bundle, n: int = 64, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """n ROIs (B,3,R,R) of the bundle's objects (drawn uniformly) cropped around GT visible boxes
+    of synthetic BOP scenes, and their object indices (B,) int64."""
+    from dataclasses import replace
+
     from sixd_models.config import TrainConfig, config_from_dict
     from sixd_models.datasets import RoiSampler, load_instances
-    cfg = config_from_dict(bundle.manifest["model_config"])
-    s = RoiSampler(load_instances(data_roots, bundle.obj_id, 0.3), bundle.keypoints_3d, cfg, TrainConfig(),
-                   cache_images=False)
-    return s.sample(n, np.random.default_rng(seed), augment=True)["roi"]
+    m = bundle.manifest
+    cfg = replace(config_from_dict(m.model_config), n_objects=len(m.objects))
+    syms = {o.obj_id: o.symmetries_discrete for o in m.objects}
+    s = RoiSampler(load_instances(data_roots, m.obj_ids, 0.3, syms), np.stack([o.keypoints_3d for o in m.objects]),
+                   cfg, TrainConfig(), cache_images=False, diameters=[o.diameter for o in m.objects])
+    b = s.sample(n, np.random.default_rng(seed), augment=True)
+    return b["roi"], b["obj"]
 
 
 def quantize_denoiser_graph(src: Path, dst: Path) -> None:
@@ -59,7 +65,7 @@ def quantize_denoiser_graph(src: Path, dst: Path) -> None:
     pre.unlink()
 
 
-def quantize_bundle(bundle_dir: Path, out_dir: Path, data_roots, n_calib: int = 64, denoiser: bool = True) -> dict:
+def quantize_bundle(bundle_dir: Path, out_dir: Path, data_roots, n_calib: int = 64, denoiser: bool = True):
     """Copy a bundle, replace initializer.onnx by a static QDQ int8 version and (denoiser) the
     encoder and step graphs by dynamic-int8 ones; update the manifest's hashes and precision."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
@@ -73,11 +79,14 @@ def quantize_bundle(bundle_dir: Path, out_dir: Path, data_roots, n_calib: int = 
     if out_dir.exists():
         shutil.rmtree(out_dir)
     shutil.copytree(b.path, out_dir)
-    rois = calibration_rois(data_roots, b, n_calib)
+    rois, obj = calibration_rois(data_roots, b, n_calib)
+    import onnxruntime as ort
+    takes_obj = "obj" in {i.name for i in ort.InferenceSession(str(b.graph("initializer")),
+                                                               providers=["CPUExecutionProvider"]).get_inputs()}
     pre = out_dir / "initializer.pre.onnx"
     rewrite_initializer(out_dir / "initializer.onnx")          # bundles exported before the rewrite
     quant_pre_process(str(out_dir / "initializer.onnx"), str(pre), skip_symbolic_shape=True)
-    quantize_static(str(pre), str(out_dir / "initializer.onnx"), RoiReader(rois), quant_format=QuantFormat.QDQ,
+    quantize_static(str(pre), str(out_dir / "initializer.onnx"), RoiReader(rois, obj if takes_obj else None), quant_format=QuantFormat.QDQ,
                     activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
                     calibrate_method=CalibrationMethod.MinMax)
     pre.unlink()
@@ -87,9 +96,13 @@ def quantize_bundle(bundle_dir: Path, out_dir: Path, data_roots, n_calib: int = 
         for g in ("encoder", "step"):
             quantize_denoiser_graph(b.graph(g), out_dir / f"{g}.onnx")
             precision[g] = "int8 dynamic MatMul (int8 weights, uint8 activations); attention fp32"
-    m = json.loads((out_dir / MANIFEST).read_text())
-    for g in ("initializer", "encoder", "step"):
-        m["graphs"][g]["sha256"] = hashlib.sha256((out_dir / f"{g}.onnx").read_bytes()).hexdigest()
-    m["precision"] = precision
-    (out_dir / MANIFEST).write_text(json.dumps(m, indent=1))
+    from .onnx_export import sha256
+    m = b.manifest
+    m.graphs = {g: {"file": f"{g}.onnx", "sha256": sha256(out_dir / f"{g}.onnx")} for g in GRAPHS}
+    m.precision = precision
+    m.recipe = {**m.recipe, "quantize": {"from": str(b.path), "n_calib": len(rois), "denoiser": denoiser,
+                                         "data": [str(d) for d in data_roots]}}
+    m.accuracy = {}                                   # an int8 bundle's accuracy is measured anew
+    (out_dir / MANIFEST).write_text(m.to_json())
+    clear_index()
     return m

@@ -109,11 +109,16 @@ class TorchSession:
     def __init__(self, graph: str, init, den, torch, device: str = "cpu", encoder_outputs=("f_enc",)):
         self.graph, self.torch, self.device = graph, torch, device
 
+        def initializer(f):              # the ONNX initializer's outputs: heatmaps, f_app [, log_size]
+            hm, f_app = init(f["roi"], f.get("obj"))
+            return (hm, f_app) if init.size_head is None else (hm, f_app, init.log_size(f_app, f.get("obj")))
+
         def encoder(f):                  # the ONNX encoder's outputs: f_enc [, cross_kv once per ROI]
-            f_enc = den.encoder(f["f_app"], f.get("anchor"))
+            f_enc = den.encoder(f["f_app"], f.get("anchor"), f.get("obj"))
             return (f_enc, den.step.cross_kv(f_enc)) if "cross_kv" in encoder_outputs else (f_enc,)
-        self.fn = {"initializer": lambda f: init(f["roi"]), "encoder": encoder,
-                   "step": lambda f: (den.step(f["d_k"], f["k"], f.get("f_enc"), cross_kv=f.get("cross_kv")),)}[graph]
+        self.fn = {"initializer": initializer, "encoder": encoder,
+                   "step": lambda f: (den.step(f["d_k"], f["k"], f.get("f_enc"), f.get("obj"),
+                                               cross_kv=f.get("cross_kv")),)}[graph]
 
     def run(self, _outputs, feeds: dict) -> list[np.ndarray]:
         t = self.torch
@@ -128,7 +133,6 @@ def torch_estimator(est, checkpoint: Path | str, threads: int = 2, device: str =
     device "cuda" runs them on the GPU when torch has one (else the CPU)."""
     torch_threads_passive()
     import torch
-    from sixd_models.networks import specialise
     from sixd_models.train import checkpoint_objects, load_checkpoint, models_from_checkpoint
     torch.set_num_threads(int(threads))
     ck = load_checkpoint(Path(checkpoint))
@@ -136,9 +140,8 @@ def torch_estimator(est, checkpoint: Path | str, threads: int = 2, device: str =
         raise SixdError(f"{checkpoint} is a stage-1 checkpoint; the torch baseline needs stage2.pt")
     cfg, init, den = models_from_checkpoint(ck)
     ids = [o for o, _, _ in checkpoint_objects(ck)]
-    if est.bundle.obj_id not in ids:
-        raise SixdError(f"checkpoint {checkpoint} has no object {est.bundle.obj_id}; it serves {ids}")
-    cfg, init, den = specialise(cfg, init, den, ids.index(est.bundle.obj_id))
+    if ids != est.bundle.obj_ids:
+        raise SixdError(f"checkpoint {checkpoint} serves objects {ids}, bundle {est.bundle.path} {est.bundle.obj_ids}")
     if cfg.n_keypoints != len(est.kp3d) or cfg.roi_size != est.roi_size:
         raise SixdError(f"checkpoint {checkpoint} does not match bundle {est.bundle.path} "
                         f"(N {cfg.n_keypoints} vs {len(est.kp3d)}, R {cfg.roi_size} vs {est.roi_size})")

@@ -42,6 +42,12 @@ class ModelConfig:
     # Objects served by one network (GDR-Net style): a shared backbone and denoiser, per-object
     # heatmap channels and keypoint embeddings. Export specialises it to one object per bundle.
     n_objects: int = 1
+    # "resnet" (from scratch, blocks/widths) or "efficientnet_lite0|1|2" (ImageNet-pretrained, to
+    # stride 16; backbone_blocks keeps the first n MBConv blocks, None all of them).
+    backbone: str = "resnet"
+    backbone_blocks: int | None = None
+    # A scale-invariant depth head beside the heatmaps (see networks.Initializer.log_size).
+    size_head: bool = False
 
     @property
     def heatmap_size(self) -> int:
@@ -69,6 +75,9 @@ class TrainConfig:
     dzi_shift: float = 0.25             # centre shift, fraction of the box size
     seed: int = 0
     threads: int = 2
+    bf16: bool = True                   # torch.autocast bfloat16 + channels_last (AMX: 1.6-2.1x fp32)
+    freeze_blocks: int = 3              # pretrained backbones: stem + the first n blocks stay frozen
+    size_weight: float = 10.0           # weight of the depth head's L1 loss on log size
 
 
 PRESETS: dict[str, ModelConfig] = {
@@ -78,6 +87,12 @@ PRESETS: dict[str, ModelConfig] = {
         enc_layers=3, dec_layers=3, ff_dim=512, condition="none",
     ),
     "small": ModelConfig(),
+    # ImageNet-pretrained EfficientNet-Lite0 to stride 16 (its first 11 blocks, 112 channels),
+    # 64 keypoints, ROI 128, a depth head: the CPU models shipped since pretrained features.
+    "lite": ModelConfig(
+        name="lite", roi_size=128, n_keypoints=64, backbone="efficientnet_lite0", backbone_blocks=11,
+        deconv_channels=64, size_head=True,
+    ),
     "tiny": ModelConfig(
         name="tiny", roi_size=64, n_keypoints=8, widths=(8, 16, 16, 32), deconv_channels=16,
         d_model=32, n_heads=2, enc_layers=1, dec_layers=1, ff_dim=64, n_kernels=3, moc_iters=5,

@@ -93,6 +93,69 @@ def color_jitter(roi: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.clip(x, 0, 255).astype(np.uint8)
 
 
+def _motion_blur(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    n = int(rng.integers(3, 8))
+    k = np.zeros((n, n), np.float32)
+    k[n // 2] = 1.0 / n
+    M = cv2.getRotationMatrix2D(((n - 1) / 2, (n - 1) / 2), float(rng.uniform(0, 180)), 1.0)
+    k = cv2.warpAffine(k, M, (n, n))
+    return cv2.filter2D(x, -1, k / max(k.sum(), 1e-6))
+
+
+def _dropout(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Coarse dropout: 1-3 rectangles of 10-35 % of the side, random colour or noise."""
+    R = x.shape[0]
+    x = x.copy()
+    for _ in range(int(rng.integers(1, 4))):
+        w, h = (rng.uniform(0.1, 0.35, 2) * R).astype(int) + 1
+        x0, y0 = int(rng.integers(0, R - w + 1)), int(rng.integers(0, R - h + 1))
+        x[y0:y0 + h, x0:x0 + w] = (rng.integers(0, 256, (h, w, 3)) if rng.random() < 0.5
+                                   else rng.integers(0, 256, 3)).astype(np.uint8)
+    return x
+
+
+def photometric_augment(roi: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Photometric augmentation of a (R,R,3) uint8 RGB ROI, as the BOP winners (CosyPose, GDRNPP)
+    apply it with p = 0.8: colour jitter, gamma, blur (Gaussian / motion / down-up sampling),
+    sharpening, sensor noise, JPEG artefacts, grayscale, invert and coarse dropout."""
+    if rng.random() > 0.8:
+        return roi
+    x = color_jitter(roi, rng)
+    if rng.random() < 0.3:
+        lut = (255.0 * (np.arange(256) / 255.0) ** rng.uniform(0.6, 1.6)).astype(np.uint8)
+        x = cv2.LUT(x, lut)
+    r = rng.random()
+    if r < 0.25:
+        x = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(0.4, 1.6)))
+    elif r < 0.4:
+        x = _motion_blur(x, rng)
+    elif r < 0.55:
+        R = x.shape[0]
+        s = int(R * rng.uniform(0.35, 0.8))
+        x = cv2.resize(cv2.resize(x, (s, s), interpolation=cv2.INTER_AREA), (R, R), interpolation=cv2.INTER_LINEAR)
+    elif r < 0.7:
+        blur = cv2.GaussianBlur(x, (0, 0), 1.0)
+        x = cv2.addWeighted(x, 1.0 + rng.uniform(0.3, 1.0), blur, -rng.uniform(0.3, 1.0), 0)
+    if rng.random() < 0.35:
+        x = np.clip(x + rng.normal(0, rng.uniform(2, 12), x.shape), 0, 255).astype(np.uint8)
+    if rng.random() < 0.3:
+        ok, enc = cv2.imencode(".jpg", x, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(25, 90))])
+        x = cv2.imdecode(enc, cv2.IMREAD_UNCHANGED) if ok else x
+    if rng.random() < 0.1:
+        x = np.repeat(cv2.cvtColor(x, cv2.COLOR_RGB2GRAY)[:, :, None], 3, axis=2)
+    if rng.random() < 0.05:
+        x = 255 - x
+    if rng.random() < 0.3:
+        x = _dropout(x, rng)
+    return np.ascontiguousarray(x)
+
+
+def log_size(K: np.ndarray, t: np.ndarray, diameter: float, roi_side: float) -> float:
+    """Scale-invariant depth target (CDPN's SITE): log(f D / (z S)), f = sqrt(fx fy) px, D mm,
+    z = t[2] mm, S the ROI side in image px."""
+    return float(np.log(np.sqrt(K[0, 0] * K[1, 1]) * diameter / (t[2] * roi_side)))
+
+
 class RoiSampler:
     """Random training batches: ROI (B,3,R,R) in [0,1], heatmaps (B,N,h,h), keypoints (B,N,2)
     normalised, obj (B,) int64 object index. Objects are drawn uniformly, then an instance of it.
@@ -100,8 +163,12 @@ class RoiSampler:
     keypoints_3d: (O,N,3) mm, one set per object (or (N,3) for one object)."""
 
     def __init__(self, instances: list[Instance], keypoints_3d: np.ndarray, cfg: ModelConfig,
-                 tcfg: TrainConfig, cache_images: bool = True):
+                 tcfg: TrainConfig, cache_images: bool = True, diameters=None):
         self.inst, self.cfg, self.tcfg = instances, cfg, tcfg
+        # (O,) model diameters mm, for the depth target; default: the keypoints' extent
+        kp = np.asarray(keypoints_3d, np.float64).reshape(-1, cfg.n_keypoints, 3)
+        self.diameters = (np.asarray(diameters, np.float64) if diameters is not None else
+                          np.array([np.linalg.norm(k.max(0) - k.min(0)) for k in kp]))
         self.kp3d = np.asarray(keypoints_3d, np.float64).reshape(-1, cfg.n_keypoints, 3)
         objs = np.array([i.obj for i in instances])
         self.by_obj = [np.flatnonzero(objs == o) for o in range(len(self.kp3d))]
@@ -123,6 +190,7 @@ class RoiSampler:
         cfg, R = self.cfg, self.cfg.roi_size
         rois = np.empty((batch, R, R, 3), np.uint8)
         kps = np.empty((batch, cfg.n_keypoints, 2), np.float32)
+        sizes = np.empty(batch, np.float32)
         pools = [p for p in self.by_obj if len(p)]
         picks = [pools[o][rng.integers(len(pools[o]))] for o in rng.integers(0, len(pools), batch)]
         for b, i in enumerate(picks):
@@ -132,9 +200,10 @@ class RoiSampler:
             else:
                 roi = roi_from_bbox(it.bbox, R, cfg.pad_ratio)
             crop = roi.crop(self.image(it.image))
-            rois[b] = color_jitter(crop, rng) if augment else crop
+            rois[b] = photometric_augment(crop, rng) if augment else crop
             kps[b] = roi.image_to_norm(project(self.kp3d[it.obj], it.R, it.t, it.K))
+            sizes[b] = log_size(it.K, it.t, self.diameters[it.obj], roi.side)
         heat = np.stack([gaussian_heatmaps(k, cfg.heatmap_size, cfg.heatmap_sigma) for k in kps])
         x = rois.astype(np.float32).transpose(0, 3, 1, 2) / 255.0
         obj = np.array([self.inst[i].obj for i in picks], np.int64)
-        return {"roi": np.ascontiguousarray(x), "heatmaps": heat, "keypoints": kps, "obj": obj}
+        return {"roi": np.ascontiguousarray(x), "heatmaps": heat, "keypoints": kps, "obj": obj, "log_size": sizes}

@@ -66,23 +66,63 @@ class Initializer(nn.Module):
     """ROI (B,3,R,R) RGB in [0,1] -> heatmaps (B,O*N,R/4,R/4), f_app (B,C,R/16,R/16).
 
     With O = cfg.n_objects > 1, channels [o*N, (o+1)*N) are object o's keypoint heatmaps.
+    cfg.backbone: "resnet" (trained from scratch, cfg.blocks / cfg.widths) or an EfficientNet-Lite
+    variant ("efficientnet_lite0", ImageNet weights loaded by `load_pretrained`).
+    With cfg.size_head, `log_size(f_app)` (B,O) regresses each object's scale-invariant depth
+    (CDPN's SITE, Li et al. ICCV 2019): log(f * D / (z * S)), the model diameter D mm at the
+    object's depth z mm in px (focal f px) as a fraction of the ROI side S px.
     """
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.backbone = Backbone(cfg.blocks, cfg.widths)
+        if cfg.backbone == "resnet":
+            self.backbone = Backbone(cfg.blocks, cfg.widths)
+            mean, std = MEAN, STD
+        else:
+            from .efficientnet import INPUT_MEAN, INPUT_STD, EfficientNetLite
+            self.backbone = EfficientNetLite(cfg.backbone, cfg.backbone_blocks)
+            mean, std = (INPUT_MEAN,) * 3, (INPUT_STD,) * 3
         c, dc = self.backbone.out_channels, cfg.deconv_channels
+        self.n_keypoints = cfg.n_keypoints
         self.head = nn.Sequential(
             nn.ConvTranspose2d(c, dc, 4, 2, 1, bias=False), nn.BatchNorm2d(dc), nn.ReLU(inplace=True),
             nn.ConvTranspose2d(dc, dc, 4, 2, 1, bias=False), nn.BatchNorm2d(dc), nn.ReLU(inplace=True),
             nn.Conv2d(dc, cfg.n_objects * cfg.n_keypoints, 1),
         )
-        self.register_buffer("mean", torch.tensor(MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(STD).view(1, 3, 1, 1), persistent=False)
+        self.size_head = None
+        if cfg.size_head:
+            self.size_head = nn.Sequential(
+                nn.Conv2d(c, 128, 3, 1, 1, bias=False), nn.BatchNorm2d(128), nn.ReLU(inplace=True),
+                nn.Conv2d(128, 128, 3, 2, 1, bias=False), nn.BatchNorm2d(128), nn.ReLU(inplace=True),
+                nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(128, cfg.n_objects))
+        self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
 
-    def forward(self, roi):
+    def forward(self, roi, obj=None):
+        """obj None: every object's heatmaps (B,O*N,h,h); obj (B,) long: each ROI's own object's
+        (B,N,h,h), computing only those channels (the last 1x1 conv's rows gathered per ROI)."""
         f_app = self.backbone((roi - self.mean) / self.std)
-        return self.head(f_app), f_app
+        if obj is None:
+            return self.head(f_app), f_app
+        y = self.head[:-1](f_app)
+        conv = self.head[-1]
+        b, c, h, w = y.shape
+        wt = conv.weight.view(-1, self.n_keypoints, c)[obj]                      # (B,N,C)
+        hm = torch.bmm(wt, y.flatten(2)) + conv.bias.view(-1, self.n_keypoints)[obj].unsqueeze(-1)
+        return hm.view(b, self.n_keypoints, h, w), f_app
+
+    def log_size(self, f_app, obj=None):
+        """(B,C,s,s) -> (B,O) log(f D / (z S)) per object, or (B,) each ROI's own object's (obj (B,))."""
+        ls = self.size_head(f_app)
+        return ls if obj is None else ls.gather(1, obj.view(-1, 1)).squeeze(1)
+
+    def load_pretrained(self) -> bool:
+        """ImageNet weights into an EfficientNet-Lite backbone; False for the from-scratch ResNet."""
+        if self.backbone.__class__.__name__ != "EfficientNetLite":
+            return False
+        from .efficientnet import load_pretrained
+        load_pretrained(self.backbone)
+        return True
 
 
 def sinusoid(pos: torch.Tensor, dim: int) -> torch.Tensor:
@@ -279,6 +319,8 @@ def select_heatmaps(heatmaps: torch.Tensor, obj: torch.Tensor, n: int) -> torch.
 _OBJECT_SLICES = {
     "head.6.weight": lambda t, o, n: t[o * n:(o + 1) * n],
     "head.6.bias": lambda t, o, n: t[o * n:(o + 1) * n],
+    "size_head.8.weight": lambda t, o, n: t[o:o + 1],
+    "size_head.8.bias": lambda t, o, n: t[o:o + 1],
     "encoder.anchor_embed": lambda t, o, n: t[o:o + 1],
     "step.kp_embed": lambda t, o, n: t[o:o + 1],
 }

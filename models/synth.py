@@ -150,13 +150,15 @@ class BackgroundSampler:
         if im is None:
             raise SixdError(f"cannot read background image {path}")
         h, w = im.shape[:2]
-        s = rng.uniform(0.5, 1.0)  # random crop with the output aspect ratio
+        s = rng.uniform(0.15, 1.0)  # random crop with the output aspect ratio: textures at many scales
         cw = max(1, int(min(w, h * self.W / self.H) * s))
         ch = max(1, int(cw * self.H / self.W))
         x0, y0 = int(rng.integers(0, w - cw + 1)), int(rng.integers(0, h - ch + 1))
         im = cv2.resize(im[y0:y0 + ch, x0:x0 + cw], (self.W, self.H), interpolation=cv2.INTER_AREA)
         if rng.random() < 0.5:
             im = im[:, ::-1]
+        if rng.random() < 0.5:
+            im = im[::-1]
         return np.ascontiguousarray(im[:, :, ::-1])
 
     def __call__(self, rng) -> np.ndarray:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Callable
@@ -90,6 +91,45 @@ def checkpoint_objects(ck: dict) -> list[tuple[int, np.ndarray, dict]]:
     return [(int(o), kp[i], m) for i, (o, m) in enumerate(zip(ck["obj_ids"], ck["metas"]))]
 
 
+def _autocast(tcfg: TrainConfig):
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=tcfg.bf16)
+
+
+def _freeze_early(init, n_blocks: int) -> list:
+    """Freeze a pretrained backbone's stem and first n_blocks blocks (weights and BN statistics);
+    -> the frozen modules, to be kept in eval mode."""
+    bb = init.backbone
+    if bb.__class__.__name__ != "EfficientNetLite" or n_blocks < 0:
+        return []
+    frozen = [bb._conv_stem, bb._bn0] + list(bb._blocks[:n_blocks])
+    for m in frozen:
+        for p in m.parameters():
+            p.requires_grad_(False)
+    return frozen
+
+
+def _train_mode(init, frozen: list) -> None:
+    init.train()
+    for m in frozen:
+        m.eval()
+
+
+def size_loss(pred, target):
+    """L1 on the log size (scale-invariant depth): |log(z_true / z_pred)|."""
+    return (pred.float() - target).abs().mean()
+
+
+def prefetch(sampler: RoiSampler, batch: int, rng: np.random.Generator):
+    """Endless training batches, the next one drawn in a background thread while the step runs
+    (the same sequence as drawing them in turn)."""
+    with ThreadPoolExecutor(1) as ex:
+        fut = ex.submit(sampler.sample, batch, rng)
+        while True:
+            b = fut.result()
+            fut = ex.submit(sampler.sample, batch, rng)
+            yield b
+
+
 def _warm_start(init, path: Path) -> None:
     """Copy every same-named, same-shaped initializer tensor from another run's checkpoint."""
     src = load_checkpoint(Path(path))["initializer"]
@@ -114,33 +154,50 @@ def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: Mo
     cfg = replace(cfg, n_objects=len(ids))
     ck_path = run_dir / "stage1.pt"
     init, _ = build(cfg)
-    opt = torch.optim.AdamW(init.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    recipe = dict(recipe or {})
     it0, wall0 = 0, 0.0
-    if ck_path.exists():
-        ck = load_checkpoint(ck_path)
+    ck = load_checkpoint(ck_path) if ck_path.exists() else None
+    if ck is None and init_from is not None:
+        _warm_start(init, init_from)
+    elif ck is None and init.load_pretrained():
+        recipe["pretrained"] = f"{cfg.backbone} ImageNet ({cfg.backbone.replace('_', '-')}-pytorch-model)"
+    frozen = _freeze_early(init, tcfg.freeze_blocks) if cfg.backbone != "resnet" else []
+    if frozen:
+        recipe["frozen"] = f"stem + blocks 0-{tcfg.freeze_blocks - 1}"
+    if tcfg.bf16:
+        init = init.to(memory_format=torch.channels_last)
+    opt = torch.optim.AdamW([p for p in init.parameters() if p.requires_grad], lr=tcfg.lr,
+                            weight_decay=tcfg.weight_decay)
+    if ck is not None:
         init.load_state_dict(ck["initializer"])
         opt.load_state_dict(ck["opt"])
         it0, wall0 = ck["iteration"], ck.get("wall_s", 0.0)
-    elif init_from is not None:
-        _warm_start(init, init_from)
+        recipe = ck.get("recipe", recipe)
     syms = {o: m.get("symmetries_discrete", []) for o, m in zip(ids, metas)}
-    sampler = RoiSampler(load_instances(data_roots, ids, tcfg.min_visib_fract, syms), keypoints_3d, cfg, tcfg)
+    sampler = RoiSampler(load_instances(data_roots, ids, tcfg.min_visib_fract, syms), keypoints_3d, cfg, tcfg,
+                         diameters=[m["diameter"] for m in metas])
     rng = np.random.default_rng([tcfg.seed, 1, it0])
-    init.train()
+    _train_mode(init, frozen)
     t0, total = time.time(), tcfg.stage1_iters
+    batches = prefetch(sampler, tcfg.batch_size, rng)
     for it in range(it0, total):
         for g in opt.param_groups:
             g["lr"] = _lr(tcfg.lr, it, total)
-        b = sampler.sample(tcfg.batch_size, rng)
-        hm, _ = init(torch.from_numpy(b["roi"]))
-        hm = select_heatmaps(hm, torch.from_numpy(b["obj"]), cfg.n_keypoints)
-        loss = heatmap_loss(hm, torch.from_numpy(b["heatmaps"]))
+        b = next(batches)
+        obj = torch.from_numpy(b["obj"])
+        x = torch.from_numpy(b["roi"])
+        with _autocast(tcfg):
+            hm, f_app = init(x.contiguous(memory_format=torch.channels_last) if tcfg.bf16 else x, obj)
+            loss = heatmap_loss(hm.float(), torch.from_numpy(b["heatmaps"]))
+            if cfg.size_head:
+                ls = init.log_size(f_app, obj)
+                loss = loss + tcfg.size_weight * size_loss(ls, torch.from_numpy(b["log_size"]))
         _optimise(opt, loss)
         _report(run_dir, 1, it + 1, total, loss.item(), opt, wall0 + time.time() - t0, tcfg, progress)
         if (it + 1) % tcfg.checkpoint_every == 0 or it + 1 == total:
             save_checkpoint(ck_path, initializer=init.state_dict(), opt=opt.state_dict(), iteration=it + 1,
                             model_cfg=asdict(cfg), train_cfg=asdict(tcfg), obj_ids=ids,
-                            keypoints_3d=keypoints_3d, metas=metas, recipe=recipe or {},
+                            keypoints_3d=keypoints_3d, metas=metas, recipe=recipe,
                             init_from=str(init_from) if init_from else None, wall_s=wall0 + time.time() - t0,
                             n_instances=[len(p) for p in sampler.by_obj])
     return ck_path
@@ -151,9 +208,10 @@ def diffusion_batch(init, sampler: RoiSampler, cfg: ModelConfig, tcfg: TrainConf
     """One stage-2 batch: frozen initializer -> MoC -> forward process. Arrays as torch tensors."""
     b = sampler.sample(tcfg.batch_size, rng)
     obj = torch.from_numpy(b["obj"])
-    with torch.no_grad():
-        hm, f_app = init(torch.from_numpy(b["roi"]))
-        hm = select_heatmaps(hm, obj, cfg.n_keypoints)
+    with torch.no_grad(), _autocast(tcfg):
+        hm, f_app = init(torch.from_numpy(b["roi"]), obj)
+        hm = hm.float()
+    f_app = f_app.float()
     hm = hm.numpy()
     moc = fit_moc(hm, n_kernels=cfg.n_kernels, n_iter=cfg.moc_iters)
     anchor = torch.from_numpy(heatmap_argmax(hm).astype(np.float32)) if cfg.condition != "none" else None
@@ -186,7 +244,7 @@ def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | No
     objects = checkpoint_objects(s1)
     syms = {o: m.get("symmetries_discrete", []) for o, _, m in objects}
     sampler = RoiSampler(load_instances(data_roots, [o for o, _, _ in objects], tcfg.min_visib_fract, syms),
-                         np.stack([kp for _, kp, _ in objects]), cfg, tcfg)
+                         np.stack([kp for _, kp, _ in objects]), cfg, tcfg, diameters=[m["diameter"] for _, _, m in objects])
     abar = cosine_alpha_bar(cfg.diffusion_steps)
     rng = np.random.default_rng([tcfg.seed, 2, it0])
     den.train()
@@ -195,8 +253,9 @@ def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | No
         for g in opt.param_groups:
             g["lr"] = _lr(tcfg.lr * 0.5, it, total)
         bt = diffusion_batch(init, sampler, cfg, tcfg, abar, rng)
-        pred = den(bt["d_k"], bt["k"], bt["f_app"], bt["anchor"], bt["obj"])
-        loss = F.mse_loss(pred, bt["d0"])
+        with _autocast(tcfg):
+            pred = den(bt["d_k"], bt["k"], bt["f_app"], bt["anchor"], bt["obj"])
+        loss = F.mse_loss(pred.float(), bt["d0"])
         _optimise(opt, loss, clip_params=den.parameters())
         _report(run_dir, 2, it + 1, total, loss.item(), opt, wall0 + time.time() - t0, tcfg, progress)
         if (it + 1) % tcfg.checkpoint_every == 0 or it + 1 == total:

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from .bop import BopDataset, Estimate, ResultsWriter, check_detections, load_detections, top_detections
-from .bundle import list_bundles
+from .bundle import find_bundle, list_bundles, load_bundle
 from .errors import SixdError
 from .objects import obj_name, resolve_obj
 
@@ -38,10 +38,20 @@ def select_objects(objects: str | None, model_dir, precision: str | None = None)
     """Object ids from a comma list of names/ids, or every object that has a bundle of that precision."""
     if objects:
         return [resolve_obj(o) for o in objects.split(",") if o.strip()]
-    ids = [b.obj_id for b in list_bundles(model_dir, precision)]
+    ids = sorted({o for b in list_bundles(model_dir, precision) for o in b.obj_ids})
     if not ids:
         raise SixdError("no model bundles found: pass --objects and --model-dir")
     return ids
+
+
+def object_estimators(ids, model_dir=None, precision: str | None = None, threads: int = 2,
+                      device: str = "cpu") -> dict:
+    """{obj_id: PoseEstimator}, one estimator (one set of sessions) per bundle, shared by the
+    objects it serves."""
+    from .estimator import PoseEstimator
+    paths = {o: find_bundle(o, precision, model_dir) for o in ids}
+    built = {p: PoseEstimator(load_bundle(p), threads=threads, device=device) for p in dict.fromkeys(paths.values())}
+    return {o: built[p] for o, p in paths.items()}
 
 
 def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, objects: str | None = None,
@@ -50,14 +60,13 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
             device: str = "cpu", precision: str | None = None,
             progress: Callable[[int, int, BatchSummary], None] | None = None) -> BatchSummary:
     """Run every target of a BOP split; returns a summary. Rows are flushed image by image."""
-    from .estimator import PoseEstimator, check_options
+    from .estimator import check_inputs, check_options
     from .overlay import draw_pose
 
     check_options(steps, samples)          # once here: inside the loop a SixdError means a bad detection box
     ds = BopDataset(dataset_root)
     ids = select_objects(objects, model_dir, precision)
-    estimators = {o: PoseEstimator.from_bundle(str(o), model_dir, threads=threads, device=device, precision=precision)
-                  for o in ids}
+    estimators = object_estimators(ids, model_dir, precision, threads, device)
     all_targets = ds.targets(targets_path)
     targets = [t for t in all_targets if t.obj_id in estimators]
     summary = BatchSummary()
@@ -92,6 +101,7 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
             rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
             K = ds.K(scene, im)
             rows, vis, det_time = [], (bgr.copy() if vis_dir else None), 0.0
+            jobs: dict[int, list] = defaultdict(list)          # id(estimator) -> [(obj_id, detection)]
             for tg in by_image[(scene, im)]:
                 summary.n_targets += 1
                 top = top_detections(dets, scene, im, tg.obj_id, tg.inst_count)
@@ -99,28 +109,34 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
                     summary.n_no_detection += 1
                     continue
                 est = estimators[tg.obj_id]
-                bb3 = est.bundle.manifest["bbox_3d"]
                 if vis is not None:
+                    spec = est.objects[tg.obj_id]
                     for g in ds.gt(scene, im, tg.obj_id):
-                        vis = draw_pose(vis, g.R, g.t, K, bb3, 0.5 * est.diameter, color=(255, 128, 0))
+                        vis = draw_pose(vis, g.R, g.t, K, spec.bbox_3d, 0.5 * spec.diameter, color=(255, 128, 0))
                 for d in top:
                     det_time = max(det_time, d.time or 0.0)
                     try:
-                        pose = est.predict(rgb, K, d.bbox, diffusion=diffusion, steps=steps, samples=samples,
-                                           seed=seed)
+                        check_inputs(rgb, K, d.bbox)
                     except SixdError:
                         summary.n_failed += 1
                         continue
-                    for s, v in pose.timings_ms.items():
-                        summary.timings_ms[tg.obj_id][s].append(v)
+                    jobs[id(est)].append((tg.obj_id, d))
+            for key, job in jobs.items():
+                est = estimators[job[0][0]]
+                # every detection of the image that this bundle serves, of any object, in one batch
+                poses, tm = est.predict_batch(rgb, K, [d.bbox for _, d in job], [o for o, _ in job],
+                                              diffusion=diffusion, steps=steps, samples=samples, seed=seed)
+                for (oid, d), pose in zip(job, poses):
+                    for s_, v in tm.items():
+                        summary.timings_ms[oid][s_].append(v / len(job))
                     if not pose.success:
                         summary.n_failed += 1
                         continue
-                    rows.append(Estimate(scene, im, tg.obj_id, float(d.score * max(pose.score, 1e-6)), pose.R,
-                                         pose.t))
+                    rows.append(Estimate(scene, im, oid, float(d.score * max(pose.score, 1e-6)), pose.R, pose.t))
                     if vis is not None:
-                        vis = draw_pose(vis, pose.R, pose.t, K, bb3, 0.5 * est.diameter, color=(0, 255, 0),
-                                        label=obj_name(tg.obj_id))
+                        spec = est.objects[oid]
+                        vis = draw_pose(vis, pose.R, pose.t, K, spec.bbox_3d, 0.5 * spec.diameter, color=(0, 255, 0),
+                                        label=obj_name(oid))
             elapsed = time.perf_counter() - t_img + det_time
             writer.write_image(scene, im, rows, time=elapsed)
             summary.n_estimates += len(rows)

@@ -398,13 +398,15 @@ def _graph_feeds(est, crops: np.ndarray, m: int) -> dict:
     from .moc import fit_moc, sample_moc
     from .roi import to_network_input
     roi = to_network_input(crops)
-    hm, f_app = est.sessions["initializer"].run(None, {"roi": roi})
-    enc_feed = est.encoder_feed(hm, f_app)
-    enc = est.encode(hm, f_app)
+    obj = np.full(len(crops), est.index[est.obj_id], np.int64)
+    init_feed = est.with_obj("initializer", {"roi": roi}, obj)
+    hm, f_app = est.sessions["initializer"].run(None, init_feed)[:2]
+    enc_feed = est.encoder_feed(hm, f_app, obj)
+    enc = est.encode(hm, f_app, obj)
     moc = fit_moc(hm, n_kernels=est.n_kernels, n_iter=est.moc_iters)
     d_k, _ = sample_moc(moc, m, np.random.default_rng(0), clip=est.clip)
     k = np.full((len(crops),), est.abar.size // 2, dtype=np.float32)
-    return {"initializer": {"roi": roi}, "encoder": enc_feed, "step": {"d_k": d_k, "k": k, **enc}}
+    return {"initializer": init_feed, "encoder": enc_feed, "step": est.with_obj("step", {"d_k": d_k, "k": k, **enc}, obj)}
 
 
 def _block(fn, repeats: int, warm_s: float = 0.05) -> list[float]:
@@ -579,7 +581,7 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
     torch_side: the module ``sixd_export.torch_baseline`` (or None where torch is not installed),
     which builds random-weight bundles for ``opt.config`` and the torch eager baseline.
     """
-    from .bundle import load_bundle
+    from .bundle import bundle_path, load_bundle
     from .estimator import PoseEstimator, check_options
     say = progress or (lambda s: None)
     if opt.repeats < 1:
@@ -602,7 +604,7 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
                             "mostly takes its fallback path; its time is an upper bound")
     else:
         try:
-            bdir = load_bundle(opt.bundle, opt.model_dir).path
+            bdir = load_bundle(bundle_path(opt.bundle, None, opt.model_dir)).path
         except SixdError as e:
             raise SixdError(f"{e} (bench: --bundle NAME|DIR, --model-dir DIR, or --config small|paper for an "
                             "untrained bundle)") from None
@@ -612,12 +614,12 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
     steps = opt.steps or est.default_steps
     res["bundle"] = {"path": str(bdir), "obj_id": est.obj_id, "obj_name": est.obj_name, "roi_size": est.roi_size,
                      "n_keypoints": len(est.kp3d), "samples": m, "steps": steps, "checkpoint": checkpoint,
-                     "model_config": est.bundle.manifest.get("model_config", {}).get("name"),
-                     "trained": not est.bundle.manifest.get("recipe", {}).get("untrained", False),
+                     "model_config": est.bundle.manifest.model_config.get("name"),
+                     "trained": not est.bundle.manifest.recipe.get("untrained", False),
                      "ort_provider": est.sessions["initializer"].get_providers()[0]}
     ort_backends = {"ort": est, **({"int8": est8} if est8 else {})}
     if est8:
-        res["bundle"]["int8"] = {"path": str(est8.bundle.path), "precision": est8.bundle.manifest.get("precision", {})}
+        res["bundle"]["int8"] = {"path": str(est8.bundle.path), "precision": est8.bundle.manifest.precision}
     frames = load_frames(opt.dataset, opt.detections, est.obj_id, opt.split_images)
     say(f"{len(frames)} images, {sum(len(f.boxes) for f in frames)} detections")
     images = ImageCache()

@@ -1,99 +1,365 @@
 """Model bundles: a folder with initializer.onnx, encoder.onnx, step.onnx and manifest.json.
 
-The manifest holds everything the runtime needs: object id/name, 3D keypoints (mm), diameter,
-symmetries, ROI and heatmap sizes, the diffusion schedule and parameterisation, the MoC settings,
-the training recipe and the measured accuracy.
+The manifest (`Manifest`, version 2) holds everything the runtime needs: the objects the network
+serves (BOP id, name, 3D keypoints in mm, diameter, symmetries, 3D box), ROI and heatmap sizes,
+the diffusion schedule and parameterisation, the MoC settings, how the translation is found, the
+training recipe and the measured accuracy. It is written by `sixd export` / `sixd quantize`
+through `Manifest.to_json` and read through `Manifest.from_json`, which validates every field
+once; a bundle is untrusted input, so every file it names must be a plain name inside its folder.
+
+One bundle may serve several objects: its graphs then take `obj` (B,) int64, each ROI's index
+into `Manifest.objects`. Bundles of manifest version 1 are converted once, explicitly, by
+`sixd upgrade BUNDLE` (`upgrade_v1`).
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import os
-from dataclasses import dataclass
+import re
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .errors import SixdError
-from .objects import obj_name, resolve_obj
+from .objects import obj_name
 
 MANIFEST = "manifest.json"
 BUNDLE_FORMAT = "sixd-bundle"
-BUNDLE_VERSION = 1
+BUNDLE_VERSION = 2
 GRAPHS = ("initializer", "encoder", "step")
 PRECISIONS = ("fp32", "int8")
+MODES = ("diffusion", "heatmap")
+TRANSLATIONS = ("pnp", "size_head")
+CONDITIONS = ("none", "heatmap_argmax")
 SHIPPED_DIR = Path(__file__).resolve().parent / "bundles"
+_FILE_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,120}$")
+# Bounds on sizes read from a manifest (they size arrays and loops at run time).
+LIMITS = {"roi_size": 1024, "n_keypoints": 1024, "n_samples": 64, "ddim_steps": 1000, "K": 10000,
+          "n_kernels": 64, "n_iter": 200, "objects": 1000}
+_MAX_MANIFEST_BYTES = 64 << 20
+
+
+def _bad(where: str, field_: str, what: str) -> SixdError:
+    return SixdError(f"bundle {where}: manifest field {field_!r} {what}; re-export it with `sixd export`")
+
+
+def _num(d: dict, key: str, where: str, lo: float, hi: float, integer: bool = False, prefix: str = ""):
+    v = d.get(key)
+    ok_type = isinstance(v, int) if integer else isinstance(v, (int, float))
+    if isinstance(v, bool) or not ok_type or not np.isfinite(v) or not (lo <= v <= hi):
+        raise _bad(where, prefix + key, f"must be {'an integer' if integer else 'a number'} in [{lo}, {hi}], "
+                                        f"got {str(v)[:40]!r}")
+    return int(v) if integer else float(v)
+
+
+def _dict(d, key: str, where: str) -> dict:
+    v = d.get(key)
+    if not isinstance(v, dict):
+        raise _bad(where, key, f"must be an object, got {type(v).__name__}")
+    return v
+
+
+def _choice(d: dict, key: str, where: str, choices) -> str:
+    v = d.get(key)
+    if v not in choices:
+        raise _bad(where, key, f"must be one of {', '.join(choices)}, got {str(v)[:40]!r}")
+    return v
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    """One object a bundle serves: BOP id, name, keypoints_3d (N,3) mm, diameter mm, BOP symmetries,
+    3D box {min_x, min_y, min_z, size_x, size_y, size_z} mm."""
+
+    obj_id: int
+    obj_name: str
+    keypoints_3d: np.ndarray
+    diameter: float
+    symmetries_discrete: list = field(default_factory=list)
+    symmetries_continuous: list = field(default_factory=list)
+    bbox_3d: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["keypoints_3d"] = np.asarray(self.keypoints_3d).round(5).tolist()
+        return d
+
+    @classmethod
+    def from_dict(cls, d, where: str, n_keypoints: int) -> "ObjectSpec":
+        if not isinstance(d, dict):
+            raise _bad(where, "objects", "must be a list of objects")
+        oid = _num(d, "obj_id", where, 1, 10 ** 6, integer=True, prefix="objects.")
+        name = d.get("obj_name", obj_name(oid))
+        if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", name):
+            raise _bad(where, "objects.obj_name", "must be a plain name (letters, digits, _ . -)")
+        try:
+            kp = np.asarray(d.get("keypoints_3d"), dtype=np.float64)
+        except (TypeError, ValueError):
+            kp = np.zeros((0,))
+        if kp.shape != (n_keypoints, 3) or not np.all(np.isfinite(kp)):
+            raise _bad(where, "objects.keypoints_3d", f"must be {n_keypoints} finite (x, y, z) mm")
+        diameter = _num(d, "diameter", where, 1e-3, 1e6, prefix="objects.")
+        box = d.get("bbox_3d")
+        keys = ("min_x", "min_y", "min_z", "size_x", "size_y", "size_z")
+        if not isinstance(box, dict) or any(not isinstance(box.get(k), (int, float)) for k in keys):
+            raise _bad(where, "objects.bbox_3d", f"must give {', '.join(keys)} in mm")
+        syms = d.get("symmetries_discrete", [])
+        try:
+            ok = isinstance(syms, list) and all(np.asarray(s, float).shape == (16,) for s in syms)
+        except (TypeError, ValueError):
+            ok = False
+        if not ok or len(syms) > 1000:
+            raise _bad(where, "objects.symmetries_discrete", "must be a list of 4x4 row-major matrices (16 numbers)")
+        cont = d.get("symmetries_continuous", [])
+        if not isinstance(cont, list):
+            raise _bad(where, "objects.symmetries_continuous", "must be a list")
+        return cls(oid, name, kp, diameter, [list(map(float, s)) for s in syms], cont,
+                   {k: float(box[k]) for k in keys})
+
+
+@dataclass
+class Manifest:
+    """The bundle contract, version 2. Graph interface:
+
+    initializer: roi (B,3,R,R) float32 RGB [0,1] [, obj (B,) int64] -> heatmaps (B,N,R/4,R/4),
+                 f_app (B,C,s,s) [, log_size (B,) when translation == "size_head"]
+    encoder:     f_app [, anchor (B,N,2)] [, obj] -> f_enc (B,T,d), cross_kv (B,L,T,2d)
+    step:        d_k (B,M,N,2), k (B,) float32, [f_enc,] cross_kv [, obj] -> d0_hat (B,M,N,2)
+    """
+
+    objects: list[ObjectSpec]
+    roi_size: int
+    heatmap_size: int
+    pad_ratio: float
+    n_keypoints: int
+    condition: str
+    default_mode: str
+    translation: str
+    diffusion: dict                 # schedule, cosine_s, K, parameterisation, clip, ddim_steps, n_samples
+    moc: dict                       # n_kernels, n_iter
+    graphs: dict                    # name -> {"file", "sha256"}
+    precision: dict                 # name -> "fp32" | "int8 ..." description
+    model_config: dict = field(default_factory=dict)
+    recipe: dict = field(default_factory=dict)
+    accuracy: dict = field(default_factory=dict)     # obj_name -> measured figures, commands
+    parity: dict = field(default_factory=dict)
+    units: str = "mm"
+
+    @property
+    def obj_ids(self) -> list[int]:
+        return [o.obj_id for o in self.objects]
+
+    @property
+    def is_int8(self) -> bool:
+        return any(str(v).startswith("int8") for v in self.precision.values())
+
+    def obj(self, obj_id: int) -> ObjectSpec:
+        for o in self.objects:
+            if o.obj_id == obj_id:
+                return o
+        raise SixdError(f"this bundle serves {', '.join(f'{o.obj_name} ({o.obj_id})' for o in self.objects)}, "
+                        f"not object {obj_name(obj_id)} ({obj_id})")
+
+    def to_json(self) -> str:
+        d = {"format": BUNDLE_FORMAT, "version": BUNDLE_VERSION, **asdict(self)}
+        d["objects"] = [o.to_dict() for o in self.objects]
+        return json.dumps(d, indent=1)
+
+    @classmethod
+    def from_json(cls, text: str, where: str = "?") -> "Manifest":
+        """Parse and validate; a SixdError names the bundle and the first bad field."""
+        try:
+            d = json.loads(text)
+        except (json.JSONDecodeError, RecursionError, ValueError) as e:
+            raise SixdError(f"bundle {where}: {MANIFEST} is not valid JSON ({e.__class__.__name__})")
+        if not isinstance(d, dict) or d.get("format") != BUNDLE_FORMAT:
+            raise SixdError(f"bundle {where}: {MANIFEST} is not a sixd bundle manifest")
+        if d.get("version") == 1:
+            raise SixdError(f"bundle {where}: manifest version 1; convert it once with `sixd upgrade {where}`")
+        if d.get("version") != BUNDLE_VERSION:
+            raise SixdError(f"bundle {where}: manifest version {str(d.get('version'))[:20]!r} is not supported "
+                            f"(this runtime reads {BUNDLE_VERSION})")
+        L = LIMITS
+        roi = _num(d, "roi_size", where, 16, L["roi_size"], integer=True)
+        hm = _num(d, "heatmap_size", where, 1, L["roi_size"], integer=True)
+        if roi % 16 or hm != roi // 4:
+            raise _bad(where, "heatmap_size", f"must be roi_size / 4 with roi_size a multiple of 16 (roi_size {roi})")
+        n = _num(d, "n_keypoints", where, 4, L["n_keypoints"], integer=True)
+        objs = d.get("objects")
+        if not isinstance(objs, list) or not 1 <= len(objs) <= L["objects"]:
+            raise _bad(where, "objects", f"must be a list of 1 to {L['objects']} objects")
+        objects = [ObjectSpec.from_dict(o, where, n) for o in objs]
+        if len({o.obj_id for o in objects}) != len(objects):
+            raise _bad(where, "objects", "lists an object twice")
+        dif = _dict(d, "diffusion", where)
+        if dif.get("schedule") != "cosine" or dif.get("parameterisation") != "x0":
+            raise _bad(where, "diffusion", "must be the cosine schedule with the x0 parameterisation")
+        diffusion = {"schedule": "cosine", "parameterisation": "x0",
+                     "K": _num(dif, "K", where, 1, L["K"], integer=True, prefix="diffusion."),
+                     "cosine_s": _num(dif, "cosine_s", where, 0.0, 1.0, prefix="diffusion."),
+                     "clip": _num(dif, "clip", where, 0.1, 100.0, prefix="diffusion."),
+                     "ddim_steps": _num(dif, "ddim_steps", where, 1, L["ddim_steps"], integer=True, prefix="diffusion."),
+                     "n_samples": _num(dif, "n_samples", where, 1, L["n_samples"], integer=True, prefix="diffusion.")}
+        moc = _dict(d, "moc", where)
+        moc = {"n_kernels": _num(moc, "n_kernels", where, 1, L["n_kernels"], integer=True, prefix="moc."),
+               "n_iter": _num(moc, "n_iter", where, 1, L["n_iter"], integer=True, prefix="moc.")}
+        graphs = _dict(d, "graphs", where)
+        for g in GRAPHS:
+            e = graphs.get(g)
+            if not isinstance(e, dict) or not isinstance(e.get("file"), str) or not _FILE_RE.match(e["file"]) \
+                    or not isinstance(e.get("sha256"), str):
+                raise _bad(where, f"graphs.{g}", "must give a plain file name inside the bundle and its sha256")
+        precision = d.get("precision", {})
+        if not isinstance(precision, dict):
+            raise _bad(where, "precision", "must be an object")
+        extra = {}
+        for k in ("model_config", "recipe", "accuracy", "parity"):
+            v = d.get(k, {})
+            if not isinstance(v, dict):
+                raise _bad(where, k, "must be an object")
+            extra[k] = v
+        return cls(objects=objects, roi_size=roi, heatmap_size=hm,
+                   pad_ratio=_num(d, "pad_ratio", where, 1.0, 10.0), n_keypoints=n,
+                   condition=_choice(d, "condition", where, CONDITIONS),
+                   default_mode=_choice(d, "default_mode", where, MODES),
+                   translation=_choice(d, "translation", where, TRANSLATIONS),
+                   diffusion=diffusion, moc=moc, graphs={g: dict(graphs[g]) for g in GRAPHS},
+                   precision={str(k): str(v) for k, v in precision.items()}, units="mm", **extra)
+
+
+def upgrade_v1(d: dict) -> dict:
+    """A version-1 manifest dict (one object, defaults implied) -> the version-2 dict, every default
+    written out (pad_ratio 1.5, cosine_s 0.008, default_mode diffusion, condition none, PnP translation)."""
+    obj = {k: d.get(k) for k in ("obj_id", "obj_name", "keypoints_3d", "diameter", "symmetries_discrete",
+                                 "symmetries_continuous", "bbox_3d")}
+    obj["symmetries_discrete"] = obj["symmetries_discrete"] or []
+    obj["symmetries_continuous"] = obj["symmetries_continuous"] or []
+    dif = dict(d.get("diffusion") or {})
+    dif.setdefault("cosine_s", 0.008)
+    acc = d.get("accuracy") or {}
+    name = d.get("obj_name") or obj_name(int(d.get("obj_id", 0) or 0))
+    return {"format": BUNDLE_FORMAT, "version": BUNDLE_VERSION, "objects": [obj],
+            "roi_size": d.get("roi_size"), "heatmap_size": d.get("heatmap_size"),
+            "pad_ratio": d.get("pad_ratio", 1.5), "n_keypoints": d.get("n_keypoints", len(d.get("keypoints_3d") or [])),
+            "condition": d.get("condition", "none"), "default_mode": d.get("default_mode", "diffusion"),
+            "translation": "pnp", "diffusion": dif, "moc": d.get("moc"), "graphs": d.get("graphs"),
+            "precision": d.get("precision") or {g: "fp32" for g in GRAPHS},
+            "model_config": d.get("model_config") or {}, "recipe": {**(d.get("recipe") or {}), "upgraded_from": 1},
+            "accuracy": {name: acc} if acc else {}, "parity": d.get("parity_max_abs_diff") or {}, "units": "mm"}
 
 
 @dataclass
 class Bundle:
+    """A validated bundle folder: its path and Manifest."""
+
     path: Path
-    manifest: dict
+    manifest: Manifest
 
     @property
-    def obj_id(self) -> int:
-        return int(self.manifest["obj_id"])
-
-    @property
-    def obj_name(self) -> str:
-        return self.manifest.get("obj_name") or obj_name(self.obj_id)
+    def obj_ids(self) -> list[int]:
+        return self.manifest.obj_ids
 
     @property
     def precision(self) -> str:
-        """"int8" when the manifest's "precision" names an int8 graph (a `sixd quantize` bundle), else "fp32"."""
-        p = self.manifest.get("precision") or {}
-        return "int8" if any(str(v).startswith("int8") for v in p.values()) else "fp32"
-
-    @property
-    def keypoints_3d(self) -> np.ndarray:
-        """(N,3) float64 mm."""
-        return np.asarray(self.manifest["keypoints_3d"], dtype=np.float64)
+        return "int8" if self.manifest.is_int8 else "fp32"
 
     def graph(self, name: str) -> Path:
-        return self.path / self.manifest["graphs"][name]["file"]
+        return self.path / self.manifest.graphs[name]["file"]
+
+
+def _inside(path: Path, root: Path) -> bool:
+    try:
+        path.resolve(strict=True).relative_to(root.resolve(strict=True))
+        return True
+    except (OSError, ValueError):
+        return False
+
+
+def read_manifest(path: Path) -> Manifest:
+    """The validated Manifest of the bundle folder `path` (no graph is opened)."""
+    mf = Path(path) / MANIFEST
+    if not mf.is_file() or mf.is_symlink() or not _inside(mf, Path(path)):
+        raise SixdError(f"bundle {path}: no {MANIFEST} in it (give a bundle folder from `sixd export`)")
+    try:
+        if mf.stat().st_size > _MAX_MANIFEST_BYTES:
+            raise SixdError(f"bundle {path}: {MANIFEST} is larger than {_MAX_MANIFEST_BYTES >> 20} MB")
+        text = mf.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise SixdError(f"bundle {path}: cannot read {MANIFEST} ({e.__class__.__name__})")
+    return Manifest.from_json(text, str(path))
+
+
+def load_bundle(path: Path | str, verify: bool = True) -> Bundle:
+    """Read and check a bundle folder: the manifest, and each graph a regular file inside the
+    folder whose sha256 matches the manifest (verify)."""
+    path = Path(path)
+    if not path.is_dir():
+        raise SixdError(f"model bundle {path} not found: give a bundle folder")
+    m = read_manifest(path)
+    for g in GRAPHS:
+        f = path / m.graphs[g]["file"]
+        if f.is_symlink() or not f.is_file() or not _inside(f, path):
+            raise SixdError(f"bundle {path}: graph {g} is not a file inside the bundle; re-export it with `sixd export`")
+        if verify and hashlib.sha256(f.read_bytes()).hexdigest() != m.graphs[g]["sha256"]:
+            raise SixdError(f"bundle {path}: {f.name} does not match the manifest (sha256); re-export the bundle")
+    return Bundle(path, m)
+
+
+# ------------------------------------------------------------------------------------------ lookup
 
 
 def model_dirs(extra: Path | str | None = None) -> list[Path]:
-    """Where bundles are looked up by name: the given dir, $SIXD_MODEL_DIR (os.pathsep list), shipped."""
+    """Where bundles are looked up by object: the given dir, $SIXD_MODEL_DIR (os.pathsep list), shipped."""
     dirs = [Path(extra)] if extra else []
     dirs += [Path(p) for p in os.environ.get("SIXD_MODEL_DIR", "").split(os.pathsep) if p]
     return dirs + [SHIPPED_DIR]
 
 
-def _read_manifest(path: Path) -> dict:
-    try:
-        m = json.loads((path / MANIFEST).read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise SixdError(f"bundle {path}: cannot read {MANIFEST} ({e.__class__.__name__}); re-export it with `sixd export`")
-    if m.get("format") != BUNDLE_FORMAT:
-        raise SixdError(f"bundle {path}: {MANIFEST} is not a sixd bundle manifest; re-export it with `sixd export`")
-    if m.get("version") != BUNDLE_VERSION:
-        raise SixdError(f"bundle {path}: manifest version {m.get('version')} is not supported (need {BUNDLE_VERSION})")
-    return m
+@dataclass(frozen=True)
+class IndexEntry:
+    path: Path
+    obj_ids: tuple
+    precision: str
 
 
-def _dir_bundles(d: Path) -> list[Bundle]:
-    """The readable bundles directly under one folder, by name."""
-    out = []
-    if d.is_dir():
-        for p in sorted(d.iterdir()):
-            if (p / MANIFEST).is_file():
-                try:
-                    out.append(Bundle(p, _read_manifest(p)))
-                except SixdError:
-                    continue
-    return out
+_INDEX: dict[Path, tuple[list[IndexEntry], list[str]]] = {}
 
 
-def list_bundles(model_dir: Path | str | None = None, precision: str | None = None) -> list[Bundle]:
-    """Every readable bundle in the lookup dirs, the first one per (object, precision) winning;
-    precision "fp32" | "int8" keeps only those."""
+def dir_index(d: Path) -> tuple[list[IndexEntry], list[str]]:
+    """(the readable bundles directly under folder d, notes on the unreadable ones), read once per
+    process and folder; a broken bundle is skipped with a note, never breaks the others."""
+    key = Path(d).absolute()
+    if key not in _INDEX:
+        out, notes = [], []
+        if key.is_dir():
+            for p in sorted(key.iterdir()):
+                if p.is_dir() and (p / MANIFEST).exists():
+                    try:
+                        m = read_manifest(p)
+                    except SixdError as e:
+                        notes.append(str(e))
+                        continue
+                    out.append(IndexEntry(p, tuple(m.obj_ids), "int8" if m.is_int8 else "fp32"))
+        _INDEX[key] = (out, notes)
+    return _INDEX[key]
+
+
+def clear_index() -> None:
+    """Forget the bundle index (after writing bundles into a lookup folder)."""
+    _INDEX.clear()
+
+
+def list_bundles(model_dir: Path | str | None = None, precision: str | None = None) -> list[IndexEntry]:
+    """The bundles that serve some object first (per object and precision) in the lookup dirs."""
     out, seen = [], set()
     for d in model_dirs(model_dir):
-        for b in _dir_bundles(d):
-            if (b.obj_id, b.precision) not in seen and precision in (None, b.precision):
-                seen.add((b.obj_id, b.precision))
-                out.append(b)
+        for e in dir_index(d)[0]:
+            new = {(o, e.precision) for o in e.obj_ids} - seen
+            if new and precision in (None, e.precision):
+                seen |= new
+                out.append(e)
     return out
 
 
@@ -104,46 +370,51 @@ def check_precision(precision: str) -> str:
     return precision
 
 
-def find_bundle(name_or_path: str | Path, model_dir: Path | str | None = None, precision: str | None = None) -> Path:
-    """A bundle folder from a path (taken as it is), or from an object name / id (`duck`, `9`,
-    `obj_000009`): the first lookup dir that has a bundle of the object [of that precision, "fp32"
-    or "int8"] wins, and its fp32 bundle when it holds both and no precision is asked for."""
-    p = Path(name_or_path)
-    if p.is_dir():
-        return p
-    if str(name_or_path).endswith(("/", MANIFEST)) or os.sep in str(name_or_path):
-        raise SixdError(f"model bundle {name_or_path} not found: give a bundle folder or an object name")
-    oid = resolve_obj(name_or_path)
+def find_bundle(obj_id: int, precision: str | None = None, model_dir: Path | str | None = None) -> Path:
+    """The bundle folder for a BOP object id: the first lookup dir that has a bundle serving it [of
+    that precision] wins, and its fp32 bundle when it holds both and no precision is asked for."""
     if precision is not None:
         check_precision(precision)
     for d in model_dirs(model_dir):
-        here = [b for b in _dir_bundles(d) if b.obj_id == oid and precision in (None, b.precision)]
+        here = [e for e in dir_index(d)[0] if obj_id in e.obj_ids and precision in (None, e.precision)]
         if here:
-            return min(here, key=lambda b: b.precision != "fp32").path
+            return min(here, key=lambda e: e.precision != "fp32").path
     int8 = precision == "int8"
     hint = "build one with `sixd quantize BUNDLE --out DIR --data SYNTH` and pass --model-dir" if int8 \
         else "pass a bundle folder (--model / --model-dir) or set SIXD_MODEL_DIR"
-    raise SixdError(f"no {'int8 ' if int8 else ''}model bundle for object {obj_name(oid)} ({oid}) in "
+    raise SixdError(f"no {'int8 ' if int8 else ''}model bundle for object {obj_name(obj_id)} ({obj_id}) in "
                     f"{[str(d) for d in model_dirs(model_dir)]}: {hint}")
 
 
-def load_bundle(name_or_path: str | Path, model_dir: Path | str | None = None, verify: bool = True,
-                precision: str | None = None) -> Bundle:
-    """Read and check a bundle: manifest keys, the three ONNX files present and matching their sha256."""
-    path = find_bundle(name_or_path, model_dir, precision)
-    m = _read_manifest(path)
-    for key in ("obj_id", "keypoints_3d", "diameter", "roi_size", "heatmap_size", "diffusion", "graphs", "moc"):
-        if key not in m:
-            raise SixdError(f"bundle {path}: manifest lacks {key!r}; re-export it with `sixd export`")
-    b = Bundle(path, m)
-    for g in GRAPHS:
-        if g not in m["graphs"]:
-            raise SixdError(f"bundle {path}: manifest names no {g} graph; re-export it with `sixd export`")
-        f = b.graph(g)
-        if not f.is_file():
-            raise SixdError(f"bundle {path}: {f.name} is missing; re-export it with `sixd export`")
-        if verify and hashlib.sha256(f.read_bytes()).hexdigest() != m["graphs"][g].get("sha256"):
-            raise SixdError(f"bundle {path}: {f.name} does not match the manifest (sha256); re-export the bundle")
-    if len(m["keypoints_3d"]) != m.get("n_keypoints", len(m["keypoints_3d"])):
-        raise SixdError(f"bundle {path}: manifest keypoint count mismatch")
-    return b
+def bundle_path(spec: str | int | Path, precision: str | None = None, model_dir: Path | str | None = None) -> Path:
+    """A bundle folder from a Path or a string with a path separator (taken as it is), else from an
+    object name / id (`duck`, `9`, `obj_000009`) through find_bundle, so that a folder named like
+    an object in the working directory never changes which bundle an object gets."""
+    from .objects import resolve_obj
+    if isinstance(spec, Path) or os.sep in str(spec) or (os.altsep and os.altsep in str(spec)):
+        return Path(spec)
+    try:
+        oid = resolve_obj(spec)
+    except SixdError as e:
+        raise SixdError(f"{e}; for a bundle folder give its path (./{spec})") from None
+    return find_bundle(oid, precision, model_dir)
+
+
+def upgrade_bundle(path: Path | str) -> Path:
+    """Rewrite a version-1 bundle's manifest as version 2, in place (the graphs are kept)."""
+    path = Path(path)
+    mf = path / MANIFEST
+    try:
+        d = json.loads(mf.read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise SixdError(f"bundle {path}: cannot read {MANIFEST} ({e.__class__.__name__})")
+    if not isinstance(d, dict) or d.get("format") != BUNDLE_FORMAT:
+        raise SixdError(f"bundle {path}: {MANIFEST} is not a sixd bundle manifest")
+    if d.get("version") == BUNDLE_VERSION:
+        return path
+    if d.get("version") != 1:
+        raise SixdError(f"bundle {path}: manifest version {d.get('version')!r} cannot be upgraded")
+    m = Manifest.from_json(json.dumps(upgrade_v1(d)), str(path))
+    mf.write_text(m.to_json())
+    clear_index()
+    return path

@@ -91,10 +91,10 @@ class ObjectBudget:
 def diagnose(dataset_root, detections_path, objects: list[int], *, model_dir=None, limit: int | None = None,
              seed: int = 0, threads: int = 2, progress: Callable[[int, int], None] | None = None) -> dict:
     """{obj_id: ObjectBudget.summary()} over the targets of the split's test_targets_bop19.json."""
-    from .estimator import PoseEstimator
+    from .batch import object_estimators
     ds = BopDataset(dataset_root)
     dets = load_detections(detections_path)
-    est = {o: PoseEstimator.from_bundle(str(o), model_dir, threads=threads) for o in objects}
+    est = object_estimators(objects, model_dir, threads=threads)
     targets = [t for t in ds.targets() if t.obj_id in est and ds.has_image(t.scene_id, t.im_id)
                and ds.has_gt(t.scene_id, t.im_id)]
     images = sorted({(t.scene_id, t.im_id) for t in targets})
@@ -103,13 +103,14 @@ def diagnose(dataset_root, detections_path, objects: list[int], *, model_dir=Non
         targets = [t for t in targets if (t.scene_id, t.im_id) in kept]
     if not targets:
         raise SixdError(f"no targets with images and ground truth for objects {objects} under {ds.root}")
-    budgets = {o: ObjectBudget(o, est[o].obj_name) for o in objects}
+    budgets = {o: ObjectBudget(o, est[o].objects[o].obj_name) for o in objects}
     pts = {o: ds.model_points(o, max_points=2000) for o in objects}
     trees = {o: build_tree(pts[o]) for o in objects}
     rng = np.random.default_rng(seed)
     key, img = None, None
     for i, t in enumerate(sorted(targets, key=lambda t: (t.scene_id, t.im_id))):
         e, bud, info = est[t.obj_id], budgets[t.obj_id], ds.object_info(t.obj_id)
+        kp3d = e.objects[t.obj_id].keypoints_3d
         if key != (t.scene_id, t.im_id):                 # each image is read once
             key = (t.scene_id, t.im_id)
             img = cv2.cvtColor(cv2.imread(str(ds.image_path(*key))), cv2.COLOR_BGR2RGB)
@@ -127,21 +128,21 @@ def diagnose(dataset_root, detections_path, objects: list[int], *, model_dir=Non
             gi = 0
         g, boxes = gts[gi], {"gt": gt_boxes[gi], "det": det[0].bbox if det else None}
         # Keypoint error against the closest symmetric-equivalent GT pose (ADD-S spirit).
-        gt_uvs = [project(e.kp3d, g.R, g.t, K)] + [project(e.kp3d, g.R @ S[:3, :3], g.R @ S[:3, 3] + g.t, K)
+        gt_uvs = [project(kp3d, g.R, g.t, K)] + [project(kp3d, g.R @ S[:3, :3], g.R @ S[:3, 3] + g.t, K)
                                                    for S in info.symmetries_discrete]
         for b in BOXES:
             for m in MODES:
                 if boxes[b] is None or boxes[b][2] < 2 or boxes[b][3] < 2:
                     bud.correct[(b, m)].append(False)
                     continue
-                pose = e.predict(img, K, boxes[b], diffusion=(m == "diffusion"), seed=seed)
+                pose = e.predict(img, K, boxes[b], obj=t.obj_id, diffusion=(m == "diffusion"), seed=seed)
                 err = min(float(np.median(np.linalg.norm(pose.keypoints_2d - uv, axis=1))) for uv in gt_uvs)
                 bud.kp_err[(b, m)].append(err)
                 ok = pose.success and add_or_adds(pose.R, pose.t, g.R, g.t, pts[t.obj_id], info.symmetric,
                                                   trees[t.obj_id]) < 0.1 * info.diameter
                 bud.correct[(b, m)].append(bool(ok))
                 if b == "gt":
-                    bud.headroom[m].append(pnp_headroom(e.kp3d, pts[t.obj_id], g.R, g.t, K, err, rng, info.diameter,
+                    bud.headroom[m].append(pnp_headroom(kp3d, pts[t.obj_id], g.R, g.t, K, err, rng, info.diameter,
                                                          symmetric=info.symmetric, tree=trees[t.obj_id]))
         if progress:
             progress(i + 1, len(targets))

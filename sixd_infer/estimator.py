@@ -5,16 +5,18 @@
 """
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .bundle import Bundle, load_bundle
+from .bundle import GRAPHS, TRANSLATIONS, Bundle, ObjectSpec, bundle_path, load_bundle
 from .diffusion import cosine_alpha_bar, ddim_sample
 from .errors import SixdError
 from .moc import fit_moc, heatmap_argmax, sample_moc
+from .objects import resolve_obj
 from .pnp import solve_pnp
 from .roi import Roi, roi_from_bbox, to_network_input
 from .sessions import AdaptiveSession, make_session
@@ -40,6 +42,7 @@ class Pose:
     spread_px: float | None
     reason: str
     timings_ms: dict = field(default_factory=dict)
+    translation: str = "pnp"          # how t was found: "pnp" or "size_head" (PnP's ray, the head's depth)
 
     def to_dict(self) -> dict:
         return {"obj_id": self.obj_id, "obj_name": self.obj_name, "success": self.success,
@@ -51,6 +54,7 @@ class Pose:
                 "pnp": {"path": self.pnp_path, "n_inliers": int(self.n_inliers), "rmse_px": float(self.rmse_px),
                         "sample_spread_px": None if self.spread_px is None else float(self.spread_px),
                         "reason": self.reason},
+                "translation": self.translation,
                 "timings_ms": {k: round(v, 3) for k, v in self.timings_ms.items()}}
 
 
@@ -85,123 +89,175 @@ def check_options(steps: int | None, samples: int | None) -> None:
 
 
 class PoseEstimator:
-    """The torch-free 6D-Diff runtime for one object's bundle. Sessions are built once."""
+    """The torch-free 6D-Diff runtime over one bundle, which may serve several objects; sessions
+    are built once. `obj_id` is the object predict() uses when not told (the one asked for in
+    from_bundle, else the bundle's first)."""
 
-    def __init__(self, bundle: Bundle, threads: int = 2, device: str = "cpu"):
+    def __init__(self, bundle: Bundle, threads: int = 2, device: str = "cpu", obj_id: int | None = None):
         self.bundle = bundle
         m = bundle.manifest
-        self.obj_id, self.obj_name = bundle.obj_id, bundle.obj_name
-        self.kp3d = bundle.keypoints_3d
-        self.diameter = float(m["diameter"])
-        self.roi_size, self.pad_ratio = int(m["roi_size"]), float(m.get("pad_ratio", 1.5))
-        dif = m["diffusion"]
-        if dif.get("parameterisation") != "x0" or dif.get("schedule") != "cosine":
-            raise SixdError(f"bundle {bundle.path}: diffusion {dif.get('schedule')}/{dif.get('parameterisation')} "
-                            "is not supported by this runtime (need cosine/x0)")
-        self.abar = cosine_alpha_bar(int(dif["K"]), float(dif.get("cosine_s", 0.008)))
-        self.clip = float(dif["clip"])
-        self.default_steps, self.default_samples = int(dif["ddim_steps"]), int(dif["n_samples"])
+        self.objects = {o.obj_id: o for o in m.objects}
+        self.index = {o.obj_id: i for i, o in enumerate(m.objects)}
+        self.obj_id = m.objects[0].obj_id if obj_id is None else m.obj(obj_id).obj_id
+        self.roi_size, self.pad_ratio = m.roi_size, m.pad_ratio
+        dif = m.diffusion
+        self.abar = cosine_alpha_bar(dif["K"], dif["cosine_s"])
+        self.clip = dif["clip"]
+        self.default_steps, self.default_samples = dif["ddim_steps"], dif["n_samples"]
         # "diffusion" (heatmaps -> MoC -> DDIM -> PnP) or "heatmap" (argmax -> PnP), chosen per bundle by
         # accuracy measured on held-out synthetic data; predict(diffusion=True/False) overrides it.
-        self.default_mode = m.get("default_mode", "diffusion")
-        self.n_kernels, self.moc_iters = int(m["moc"]["n_kernels"]), int(m["moc"]["n_iter"])
-        self.condition = m.get("condition", "none")
-        if self.condition not in ("none", "heatmap_argmax"):
-            raise SixdError(f"bundle {bundle.path}: denoiser condition {self.condition!r} is not supported")
+        self.default_mode = m.default_mode
+        self.translation = m.translation
+        self.n_kernels, self.moc_iters = m.moc["n_kernels"], m.moc["n_iter"]
+        self.condition = m.condition
         # the transformer graphs pick 1 or `threads` threads per input shape (AdaptiveSession); the
         # CNN always gains from every thread
         adaptive = threads > 1 and device == "cpu"
         self.sessions = {g: AdaptiveSession(bundle.graph(g), threads) if adaptive and g != "initializer"
                          else make_session(bundle.graph(g), threads=threads, device=device)
-                         for g in ("initializer", "encoder", "step")}
+                         for g in GRAPHS}
         self._check_graphs()
 
+    # the default object's figures (the single-object API)
+    @property
+    def spec(self) -> ObjectSpec:
+        return self.objects[self.obj_id]
+
+    @property
+    def obj_name(self) -> str:
+        return self.spec.obj_name
+
+    @property
+    def kp3d(self) -> np.ndarray:
+        return self.spec.keypoints_3d
+
+    @property
+    def diameter(self) -> float:
+        return self.spec.diameter
+
     @classmethod
-    def from_bundle(cls, path_or_name: str | Path, model_dir: str | Path | None = None, threads: int = 2,
+    def from_bundle(cls, path_or_obj: str | int | Path, model_dir: str | Path | None = None, threads: int = 2,
                     device: str = "cpu", precision: str | None = None) -> "PoseEstimator":
-        """By bundle folder, or by object name/id [and precision "fp32" | "int8"] (bundle.find_bundle)."""
-        return cls(load_bundle(path_or_name, model_dir, precision=precision), threads=threads, device=device)
+        """By bundle folder (a Path, or a string with a path separator), or by object (`duck`, `9`,
+        `obj_000009`) [and precision "fp32" | "int8"], looked up with bundle.find_bundle."""
+        path = bundle_path(path_or_obj, precision, model_dir)
+        oid = None if path_or_obj is path or isinstance(path_or_obj, Path) or os.sep in str(path_or_obj) \
+            else resolve_obj(path_or_obj)
+        return cls(load_bundle(path), threads=threads, device=device, obj_id=oid)
 
     def _check_graphs(self) -> None:
         ins = {i.name: i.shape for i in self.sessions["initializer"].get_inputs()}
-        outs = {o.name: o.shape for o in self.sessions["initializer"].get_outputs()}
-        n = len(self.kp3d)
-        if "roi" not in ins or ins["roi"][2:] != [self.roi_size, self.roi_size] or outs.get("heatmaps", [0, 0])[1] != n:
+        outs = [o.name for o in self.sessions["initializer"].get_outputs()]
+        shapes = {o.name: o.shape for o in self.sessions["initializer"].get_outputs()}
+        n = self.bundle.manifest.n_keypoints
+        multi = len(self.objects) > 1
+        self.feeds_obj = {g: "obj" in {i.name for i in self.sessions[g].get_inputs()} for g in GRAPHS}
+        if ("roi" not in ins or ins["roi"][2:] != [self.roi_size, self.roi_size] or outs[:2] != ["heatmaps", "f_app"]
+                or shapes["heatmaps"][1] != n or (multi and not all(self.feeds_obj.values()))):
             raise SixdError(f"bundle {self.bundle.path}: initializer.onnx does not match the manifest "
-                            f"(roi {ins.get('roi')}, heatmaps {outs.get('heatmaps')}); re-export the bundle")
-        enc_in = {i.name for i in self.sessions["encoder"].get_inputs()}
+                            f"(roi {ins.get('roi')}, outputs {outs}); re-export the bundle")
+        if self.translation == "size_head" and "log_size" not in outs:
+            raise SixdError(f"bundle {self.bundle.path}: the manifest asks for the size head but initializer.onnx "
+                            "has no log_size output; re-export the bundle")
+        enc_in = {i.name for i in self.sessions["encoder"].get_inputs()} - {"obj"}
         if enc_in != ({"f_app", "anchor"} if self.condition == "heatmap_argmax" else {"f_app"}):
             raise SixdError(f"bundle {self.bundle.path}: encoder.onnx inputs {sorted(enc_in)} do not match the "
                             f"manifest's condition {self.condition!r}; re-export the bundle")
         step_in = {i.name: i.shape for i in self.sessions["step"].get_inputs()}
-        # the step takes d_k, k and encoder outputs by name: f_enc, and cross_kv in bundles that
-        # compute the cross-attention keys/values once per ROI (older bundles: f_enc alone)
+        # the step takes d_k, k [, obj] and encoder outputs by name: f_enc and/or cross_kv
         self.encoder_outputs = [o.name for o in self.sessions["encoder"].get_outputs()]
-        self.step_from_encoder = [s for s in step_in if s not in ("d_k", "k")]
+        self.step_from_encoder = [s for s in step_in if s not in ("d_k", "k", "obj")]
         if ({"d_k", "k"} - set(step_in) or not set(self.step_from_encoder) <= set(self.encoder_outputs)
                 or self.encoder_outputs[0] != "f_enc" or step_in["d_k"][2] != n):
             raise SixdError(f"bundle {self.bundle.path}: step.onnx does not match the manifest; re-export the bundle")
 
-    def encode(self, heatmaps: np.ndarray, f_app: np.ndarray) -> dict:
+    def with_obj(self, graph: str, feed: dict, obj_index: np.ndarray) -> dict:
+        """feed plus obj (B,) int64 when the graph takes the object index."""
+        if self.feeds_obj[graph]:
+            feed["obj"] = obj_index
+        return feed
+
+    def object_index(self, obj_ids) -> np.ndarray:
+        """(B,) int64 indices into the bundle's object list, for BOP ids (a SixdError for others)."""
+        return np.array([self.index[self.bundle.manifest.obj(int(o)).obj_id] for o in obj_ids], np.int64)
+
+    def encode(self, heatmaps: np.ndarray, f_app: np.ndarray, obj_index: np.ndarray) -> dict:
         """The encoder graph's outputs that the step graph takes, by name (f_enc and/or cross_kv)."""
-        out = dict(zip(self.encoder_outputs, self.sessions["encoder"].run(None, self.encoder_feed(heatmaps, f_app))))
+        out = dict(zip(self.encoder_outputs, self.sessions["encoder"].run(
+            None, self.encoder_feed(heatmaps, f_app, obj_index))))
         return {name: out[name] for name in self.step_from_encoder}
 
-    def encoder_feed(self, heatmaps: np.ndarray, f_app: np.ndarray) -> dict:
-        """Inputs of the encoder graph: f_app, plus the heatmap argmax (B,N,2) when the bundle is conditioned."""
+    def encoder_feed(self, heatmaps: np.ndarray, f_app: np.ndarray, obj_index: np.ndarray) -> dict:
+        """Inputs of the encoder graph: f_app [, the heatmap argmax (B,N,2) when conditioned] [, obj]."""
         feed = {"f_app": f_app}
         if self.condition == "heatmap_argmax":
             feed["anchor"] = heatmap_argmax(heatmaps).astype(np.float32)
-        return feed
+        return self.with_obj("encoder", feed, obj_index)
 
     # --- stages -----------------------------------------------------------------------------
-    def keypoints(self, rois: np.ndarray, *, diffusion: bool | None = None, steps: int | None = None,
-                  samples: int | None = None, seed: int = 0, timings: dict | None = None):
-        """(B,R,R,3) uint8 RGB ROIs -> mean keypoints (B,N,2) and samples (B,M,N,2), normalised coords."""
+    def keypoints(self, rois: np.ndarray, obj_index: np.ndarray | None = None, *, diffusion: bool | None = None,
+                  steps: int | None = None, samples: int | None = None, seed: int = 0, timings: dict | None = None):
+        """(B,R,R,3) uint8 RGB ROIs of objects obj_index (B,) (indices into the bundle's objects;
+        default: the default object) -> mean keypoints (B,N,2), samples (B,M,N,2) or None,
+        log_size (B,) or None; keypoints in normalised ROI coords."""
         tm = timings if timings is not None else {}
+        if obj_index is None:
+            obj_index = np.full(len(rois), self.index[self.obj_id], np.int64)
         if diffusion is None:
             diffusion = self.default_mode == "diffusion"
         t0 = time.perf_counter()
-        hm, f_app = self.sessions["initializer"].run(None, {"roi": to_network_input(rois)})
+        out = self.sessions["initializer"].run(None, self.with_obj("initializer", {"roi": to_network_input(rois)},
+                                                                obj_index))
+        hm, f_app = out[0], out[1]
+        log_size = out[2] if len(out) > 2 else None
         t1 = time.perf_counter()
         tm["initializer"] = (t1 - t0) * 1e3
         if not diffusion:
             kp = heatmap_argmax(hm)
             tm["keypoints"] = (time.perf_counter() - t1) * 1e3
-            return kp, None
+            return kp, None, log_size
         moc = fit_moc(hm, n_kernels=self.n_kernels, n_iter=self.moc_iters)
         d_K, mu = sample_moc(moc, samples or self.default_samples, np.random.default_rng(seed), clip=self.clip)
         t2 = time.perf_counter()
         tm["moc"] = (t2 - t1) * 1e3
-        enc = self.encode(hm, f_app)
+        enc = self.encode(hm, f_app, obj_index)
         t3 = time.perf_counter()
         tm["encoder"] = (t3 - t2) * 1e3
         step = self.sessions["step"]
-        d0 = ddim_sample(lambda d, k: step.run(None, {"d_k": d, "k": k, **enc})[0],
+        d0 = ddim_sample(lambda d, k: step.run(None, self.with_obj("step", {"d_k": d, "k": k, **enc}, obj_index))[0],
                          d_K, mu, self.abar, steps or self.default_steps, self.clip)
         tm["ddim"] = (time.perf_counter() - t3) * 1e3
-        return d0.mean(axis=1), d0
+        return d0.mean(axis=1), d0, log_size
 
-    def predict(self, image: np.ndarray, K: np.ndarray, bbox, *, diffusion: bool | None = None, steps: int | None = None,
-                samples: int | None = None, seed: int = 0) -> Pose:
-        """6D pose of the bundle's object in an (H,W,3) uint8 RGB image, given K (3,3) and a box [x,y,w,h] px.
+    def predict(self, image: np.ndarray, K: np.ndarray, bbox, *, obj: int | str | None = None,
+                diffusion: bool | None = None, steps: int | None = None, samples: int | None = None,
+                seed: int = 0, translation: str | None = None) -> Pose:
+        """6D pose of an object in an (H,W,3) uint8 **RGB** image (OpenCV reads BGR: convert first),
+        given K (3,3) and its box [x,y,w,h] px.
 
-        diffusion: True runs the reverse diffusion, False the heatmap argmax (Variant A), None the
-        bundle's default_mode.
+        obj: the object (name or BOP id; default: the estimator's obj_id). diffusion: True runs the
+        reverse diffusion, False the heatmap argmax (Variant A), None the bundle's default_mode.
+        translation: "pnp" (t from PnP) or "size_head" (PnP's t rescaled to the size head's depth);
+        None: the bundle's choice.
         """
         image, K, bb = check_inputs(image, K, bbox)
         check_options(steps, samples)
+        oid = self.obj_id if obj is None else resolve_obj(obj, self.objects)
         tm: dict = {}
         t0 = time.perf_counter()
         roi = roi_from_bbox(bb, self.roi_size, self.pad_ratio)
         crop = roi.crop(image)[None]
         tm["roi"] = (time.perf_counter() - t0) * 1e3
-        kp, smp = self.keypoints(crop, diffusion=diffusion, steps=steps, samples=samples, seed=seed, timings=tm)
-        return self._solve(roi, kp[0], None if smp is None else smp[0], K, bb, tm, t0)
+        kp, smp, ls = self.keypoints(crop, self.object_index([oid]), diffusion=diffusion, steps=steps,
+                                     samples=samples, seed=seed, timings=tm)
+        return self._solve(oid, roi, kp[0], None if smp is None else smp[0], None if ls is None else float(ls[0]),
+                           K, bb, tm, t0, translation)
 
-    def predict_batch(self, image: np.ndarray, K: np.ndarray, boxes, *, diffusion: bool | None = None,
-                      steps: int | None = None, samples: int | None = None, seed: int = 0) -> tuple[list, dict]:
-        """All boxes of one image as one batch through the graphs, then PnP per box.
+    def predict_batch(self, image: np.ndarray, K: np.ndarray, boxes, objs=None, *, diffusion: bool | None = None,
+                      steps: int | None = None, samples: int | None = None, seed: int = 0,
+                      translation: str | None = None) -> tuple[list, dict]:
+        """All boxes of one image, of any objects of the bundle (objs: one name/id per box; default:
+        the estimator's obj_id), as one batch through the graphs, then PnP per box.
 
         -> (list of Pose, timings in ms of the whole batch: roi, initializer, moc, encoder, ddim, pnp, total).
         """
@@ -211,29 +267,53 @@ class PoseEstimator:
         checked = [check_inputs(image, K, b) for b in boxes]
         if not checked:
             return [], tm
+        oids = [self.obj_id] * len(checked) if objs is None else [resolve_obj(o, self.objects) for o in objs]
+        if len(oids) != len(checked):
+            raise SixdError(f"{len(checked)} boxes but {len(oids)} objects: give one object per box")
         image, K = checked[0][0], checked[0][1]
         rois = [roi_from_bbox(bb, self.roi_size, self.pad_ratio) for _, _, bb in checked]
         crops = np.stack([r.crop(image) for r in rois])
         tm["roi"] = (time.perf_counter() - t0) * 1e3
-        kp, smp = self.keypoints(crops, diffusion=diffusion, steps=steps, samples=samples, seed=seed, timings=tm)
+        kp, smp, ls = self.keypoints(crops, self.object_index(oids), diffusion=diffusion, steps=steps,
+                                     samples=samples, seed=seed, timings=tm)
         t1 = time.perf_counter()
-        poses = [self._solve(r, kp[i], None if smp is None else smp[i], K, c[2], {}, t1)
-                 for i, (r, c) in enumerate(zip(rois, checked))]
+        poses = [self._solve(o, r, kp[i], None if smp is None else smp[i], None if ls is None else float(ls[i]),
+                             K, c[2], {}, t1, translation)
+                 for i, (o, r, c) in enumerate(zip(oids, rois, checked))]
         tm["pnp"] = (time.perf_counter() - t1) * 1e3
         tm["total"] = (time.perf_counter() - t0) * 1e3
         return poses, tm
 
-    def _solve(self, roi: Roi, kp_norm, samples_norm, K, bb, tm, t0) -> Pose:
+    def _solve(self, oid: int, roi: Roi, kp_norm, samples_norm, log_size, K, bb, tm, t0, translation) -> Pose:
         t = time.perf_counter()
+        spec = self.objects[oid]
+        translation = translation or self.translation
+        if translation not in TRANSLATIONS or (translation == "size_head" and log_size is None):
+            raise SixdError(f"translation {translation!r}: this bundle offers "
+                            f"{'pnp or size_head' if log_size is not None else 'pnp only'}")
         kp_img = roi.norm_to_image(kp_norm)
         smp_img = None if samples_norm is None else roi.norm_to_image(samples_norm)
-        res = solve_pnp(kp_img, self.kp3d, K, samples_2d=smp_img, diameter_mm=self.diameter)
+        res = solve_pnp(kp_img, spec.keypoints_3d, K, samples_2d=smp_img, diameter_mm=spec.diameter)
+        tvec = np.asarray(res.t, float).reshape(3)
+        if translation == "size_head" and res.success:
+            tvec = rescale_depth(tvec, size_head_depth(log_size, K, spec.diameter, roi.side))
         tm["pnp"] = (time.perf_counter() - t) * 1e3
         tm["total"] = (time.perf_counter() - t0) * 1e3
-        n = len(self.kp3d)
+        n = len(spec.keypoints_3d)
         score = 0.0
         if res.success:
             score = (res.n_inliers / n) / (1.0 + (res.rmse_px / 2.0) ** 2)
-        return Pose(self.obj_id, self.obj_name, np.asarray(res.R, float), np.asarray(res.t, float).reshape(3),
+        return Pose(oid, spec.obj_name, np.asarray(res.R, float), tvec,
                     float(score), bool(res.success), bb.tolist(), K, kp_img, smp_img, res.path, int(res.n_inliers),
-                    float(res.rmse_px), res.spread_px, res.reason, tm)
+                    float(res.rmse_px), res.spread_px, res.reason, tm, translation)
+
+
+def size_head_depth(log_size: float, K: np.ndarray, diameter: float, roi_side: float) -> float:
+    """Depth z mm from the size head (CDPN's scale-invariant depth, Li et al. ICCV 2019):
+    z = f D / (exp(log_size) S), f = sqrt(fx fy) px, D the diameter mm, S the ROI side px."""
+    return float(np.sqrt(K[0, 0] * K[1, 1]) * diameter / (np.exp(log_size) * roi_side))
+
+
+def rescale_depth(t: np.ndarray, z: float) -> np.ndarray:
+    """t (3,) mm moved along its own viewing ray to depth z mm (its projection is unchanged)."""
+    return t * (z / t[2]) if t[2] > 1e-6 and z > 0 else t
