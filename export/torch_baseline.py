@@ -39,7 +39,7 @@ def random_bundle(preset: str, cache_dir: Path | str, models_dir: Path | str, ob
     cfg = get_config(preset)
     cfg_d = to_dict(cfg)
     # the last item names the export form (sub-pixel head, fused attention, cross_kv): a new form rebuilds
-    tag = hashlib.sha1(json.dumps([cfg_d, obj_id, seed, "subpixel+mha+cross_kv"], sort_keys=True).encode()).hexdigest()[:8]
+    tag = hashlib.sha1(json.dumps([cfg_d, obj_id, seed, "subpixel+mha+cross_kv+obj+v2"], sort_keys=True).encode()).hexdigest()[:8]
     root = Path(cache_dir) / f"random_{preset}_obj{obj_id}_{tag}"
     ck_path, bdir = root / "stage2.pt", root / "bundle"
     if ck_path.is_file() and (bdir / "manifest.json").is_file():

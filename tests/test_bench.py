@@ -71,12 +71,12 @@ def test_step_graph_flops_match_the_network(tiny_random):
     B, M = 2, 3
     T = cfg.feat_size ** 2
     fl = bench.count_flops(bdir / "step.onnx", {"d_k": [B, M, cfg.n_keypoints, 2], "k": [B], "f_enc": [B, T, cfg.d_model],
-                                                 "cross_kv": [B, cfg.dec_layers, T, 2 * cfg.d_model]})
+                                                 "cross_kv": [B, cfg.dec_layers, T, 2 * cfg.d_model], "obj": [B]})
     assert fl["unresolved"] == []
     assert fl["total"] == _step_flops(cfg, B, M)
     # the encoder graph computes the cross-attention keys/values once per ROI
     enc = bench.count_flops(bdir / "encoder.onnx", {"f_app": [B, cfg.widths[-1], cfg.feat_size, cfg.feat_size],
-                                                    "anchor": [B, cfg.n_keypoints, 2]})
+                                                    "anchor": [B, cfg.n_keypoints, 2], "obj": [B]})
     d, f, Te = cfg.d_model, cfg.ff_dim, T + cfg.n_keypoints                # image + anchor tokens
     layer = 2 * B * Te * d * d * 4 + 2 * 2 * B * Te * Te * d + 2 * B * Te * d * f * 2
     io = 2 * B * cfg.widths[-1] * d * T + 2 * B * cfg.n_keypoints * 2 * d   # 1x1 proj conv, anchor Linear(2,d)
