@@ -120,7 +120,8 @@ def parity(init, den, out_dir: Path, cfg, batches=(1, 3), m: int | None = None) 
         enc_feed = {"f_app": f_app.numpy(), "obj": x["obj"]}
         if anchor is not None:
             enc_feed["anchor"] = x["anchor"]
-        o_enc, o_kv = sess["encoder"].run(None, enc_feed)
+        enc_names = {i.name for i in sess["encoder"].get_inputs()}     # obj is pruned when unused (no anchors)
+        o_enc, o_kv = sess["encoder"].run(None, {k: v for k, v in enc_feed.items() if k in enc_names})
         feed = {"d_k": x["d_k"], "k": x["k"], "f_enc": f_enc.numpy(), "cross_kv": kv.numpy(), "obj": x["obj"]}
         (o_d0,) = sess["step"].run(None, {i.name: feed[i.name] for i in sess["step"].get_inputs()})
         r = {"heatmaps": float(np.abs(o_init[0] - hm.numpy()).max()),

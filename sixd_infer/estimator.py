@@ -153,7 +153,7 @@ class PoseEstimator:
         multi = len(self.objects) > 1
         self.feeds_obj = {g: "obj" in {i.name for i in self.sessions[g].get_inputs()} for g in GRAPHS}
         if ("roi" not in ins or ins["roi"][2:] != [self.roi_size, self.roi_size] or outs[:2] != ["heatmaps", "f_app"]
-                or shapes["heatmaps"][1] != n or (multi and not all(self.feeds_obj.values()))):
+                or shapes["heatmaps"][1] != n or (multi and not self.feeds_obj["initializer"])):
             raise SixdError(f"bundle {self.bundle.path}: initializer.onnx does not match the manifest "
                             f"(roi {ins.get('roi')}, outputs {outs}); re-export the bundle")
         if self.translation == "size_head" and "log_size" not in outs:

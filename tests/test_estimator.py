@@ -133,7 +133,8 @@ def test_adaptive_session_picks_a_thread_count_per_shape_without_changing_result
     assert [i.name for i in ad.get_inputs()] == [i.name for i in ref.get_inputs()]
     rng = np.random.default_rng(0)
     feeds = {B: {"f_app": rng.random((B, 32, 4, 4), dtype=np.float32),
-                 "anchor": rng.uniform(-1, 1, (B, 8, 2)).astype(np.float32)} for B in (1, 3)}
+                 "anchor": rng.uniform(-1, 1, (B, 8, 2)).astype(np.float32),
+                 "obj": np.zeros(B, np.int64)} for B in (1, 3)}
     for _ in range(6):                                 # (1 warm-up + 2 trials) x 2 sessions, then the choice
         for B, f in feeds.items():
             for a, b in zip(ad.run(None, f), ref.run(None, f)):

@@ -15,22 +15,27 @@ def test_parity_two_batch_sizes(tiny_run, tiny_bundle):
     rep = parity(init, den, tiny_bundle, cfg, batches=(1, 4), m=2)
     assert set(rep) == {"1", "4"}
     for r in rep.values():
-        assert set(r) == {"heatmaps", "f_app", "f_enc", "cross_kv", "step"}
+        assert set(r) == {"heatmaps", "f_app", "f_enc", "cross_kv", "step"}   # the tiny config has no size head
         assert max(r.values()) <= PARITY_TOL
 
 
 def test_manifest_has_what_the_runtime_needs(tiny_bundle, lmo_root):
-    m = json.loads((tiny_bundle / "manifest.json").read_text())
+    from sixd_infer.bundle import read_manifest
+    raw = json.loads((tiny_bundle / "manifest.json").read_text())
+    assert raw["version"] == 2 and raw["format"] == "sixd-bundle"
+    m = read_manifest(tiny_bundle)
     info = json.loads((lmo_root / "models" / "models_info.json").read_text())["9"]
-    assert m["obj_id"] == 9 and m["obj_name"] == "duck"
-    assert abs(m["diameter"] - info["diameter"]) < 1e-6
-    kp = np.array(m["keypoints_3d"])
-    assert kp.shape == (m["n_keypoints"], 3)
+    (o,) = m.objects
+    assert o.obj_id == 9 and o.obj_name == "duck"
+    assert abs(o.diameter - info["diameter"]) < 1e-6
+    kp = o.keypoints_3d
+    assert kp.shape == (m.n_keypoints, 3)
     lo = np.array([info["min_x"], info["min_y"], info["min_z"]])
     hi = lo + np.array([info["size_x"], info["size_y"], info["size_z"]])
     assert np.all(kp >= lo - 1.0) and np.all(kp <= hi + 1.0)     # on the model, in mm
-    assert m["diffusion"]["parameterisation"] == "x0" and m["diffusion"]["K"] == 20
-    assert m["heatmap_size"] * 4 == m["roi_size"]
+    assert m.diffusion["parameterisation"] == "x0" and m.diffusion["K"] == 20
+    assert m.heatmap_size * 4 == m.roi_size and m.translation == "pnp"
+    assert m.recipe["train_cfg"]["stage1_iters"] == 4 and m.recipe["stage2_iters"] == 3
 
 
 def test_export_refuses_stage1_checkpoint(tiny_run, tmp_path):
@@ -47,13 +52,13 @@ def test_int8_bundle_loads_and_stays_close(tiny_bundle, tiny_data, tmp_path):
     from sixd_infer import PoseEstimator
     from sixd_infer.bundle import load_bundle
     m = quantize_bundle(tiny_bundle, tmp_path / "q", [tiny_data], n_calib=8)
-    assert "int8" in m["precision"]["initializer"]
+    assert "int8" in m.precision["initializer"] and m.recipe["quantize"]["n_calib"] == 8
     ops = {n.op_type for n in onnx.load(str(tmp_path / "q" / "initializer.onnx")).graph.node}
     assert "QuantizeLinear" in ops and "DequantizeLinear" in ops
     e32, e8 = PoseEstimator.from_bundle(tiny_bundle), PoseEstimator.from_bundle(tmp_path / "q")
-    x = calibration_rois([tiny_data], load_bundle(tiny_bundle), 4, seed=1)
-    h32 = e32.sessions["initializer"].run(None, {"roi": x})[0]
-    h8 = e8.sessions["initializer"].run(None, {"roi": x})[0]
+    x, obj = calibration_rois([tiny_data], load_bundle(tiny_bundle), 4, seed=1)
+    h32 = e32.sessions["initializer"].run(None, {"roi": x, "obj": obj})[0]
+    h8 = e8.sessions["initializer"].run(None, {"roi": x, "obj": obj})[0]
     assert np.abs(h8 - h32).max() < 0.25 * (np.abs(h32).max() + 1e-6)
 
 
@@ -73,15 +78,15 @@ def test_paper_method_without_condition_exports_and_runs(tmp_path, tiny_run):
     save_checkpoint(tmp_path / "s2.pt", **{**ck, "model_cfg": asdict(cfg), "initializer": init.state_dict(),
                                            "denoiser": den.state_dict()})
     m = export_bundle(tmp_path / "s2.pt", tmp_path / "b")
-    assert m["condition"] == "none"
+    assert m.condition == "none"
     enc = ort.InferenceSession(str(tmp_path / "b" / "encoder.onnx"), providers=["CPUExecutionProvider"])
-    assert [i.name for i in enc.get_inputs()] == ["f_app"]
+    assert [i.name for i in enc.get_inputs()] == ["f_app"]       # obj unused without anchor tokens: pruned
     rep = parity(init.eval(), den.eval(), tmp_path / "b", cfg, batches=(1, 2), m=2)
     assert max(v for r in rep.values() for v in r.values()) <= PARITY_TOL
     est = PoseEstimator.from_bundle(tmp_path / "b")
     img = (np.random.default_rng(0).random((120, 160, 3)) * 255).astype(np.uint8)
-    kp, smp = est.keypoints(np.stack([img[:64, :64]]), samples=2)
-    assert kp.shape == (1, 8, 2) and smp.shape == (1, 2, 8, 2)
+    kp, smp, ls = est.keypoints(np.stack([img[:64, :64]]), diffusion=True, samples=2)
+    assert kp.shape == (1, 8, 2) and smp.shape == (1, 2, 8, 2) and ls is None
 
 
 @pytest.mark.parametrize("hw", [(5, 7), (8, 8)])
@@ -138,7 +143,7 @@ def test_full_int8_bundle_quantizes_the_denoiser_and_keeps_its_keypoints(tiny_bu
     from sixd_export.quantize import quantize_bundle
     from sixd_models.config import PRESETS
     m = quantize_bundle(tiny_bundle, tmp_path / "q", [tiny_data], n_calib=8)
-    assert all("int8" in m["precision"][g] for g in ("initializer", "encoder", "step"))
+    assert all("int8" in m.precision[g] for g in ("initializer", "encoder", "step"))
     ops = {n.op_type for n in onnx.load(str(tmp_path / "q" / "step.onnx")).graph.node}
     assert ops & {"MatMulInteger", "DynamicQuantizeMatMul", "MatMulIntegerToFloat", "DynamicQuantizeLinear"}
     from sixd_infer import PoseEstimator
@@ -146,15 +151,17 @@ def test_full_int8_bundle_quantizes_the_denoiser_and_keeps_its_keypoints(tiny_bu
     x = example_inputs(cfg, 3, 2, seed=5)
     f_app = np.random.default_rng(0).random((3, cfg.widths[-1], cfg.feat_size, cfg.feat_size), np.float32)
     e32 = PoseEstimator.from_bundle(tiny_bundle)
-    enc = dict(zip(e32.encoder_outputs, e32.sessions["encoder"].run(None, {"f_app": f_app, "anchor": x["anchor"]})))
-    feed = {"d_k": x["d_k"], "k": x["k"], "f_enc": enc["f_enc"], "cross_kv": enc["cross_kv"]}
+    obj = np.zeros(3, np.int64)
+    enc = dict(zip(e32.encoder_outputs, e32.sessions["encoder"].run(None, {"f_app": f_app, "anchor": x["anchor"],
+                                                                           "obj": obj})))
+    feed = {"d_k": x["d_k"], "k": x["k"], "f_enc": enc["f_enc"], "cross_kv": enc["cross_kv"], "obj": obj}
     y32 = ort.InferenceSession(str(tiny_bundle / "step.onnx"), providers=["CPUExecutionProvider"]).run(None, feed)[0]
     y8 = ort.InferenceSession(str(tmp_path / "q" / "step.onnx"), providers=["CPUExecutionProvider"]).run(None, feed)[0]
     corr = y32 - x["d_k"]                                  # the denoiser's correction, what int8 may perturb
     assert np.abs(corr).max() > 1e-4                       # a trained step: not the identity
     assert np.abs(y8 - y32).max() < 0.1 * np.abs(corr).max() + 1e-3
     m8 = quantize_bundle(tiny_bundle, tmp_path / "q2", [tiny_data], n_calib=8, denoiser=False)
-    assert m8["precision"]["step"] == "fp32"
+    assert m8.precision["step"] == "fp32"
     from sixd_infer.errors import SixdError
     with pytest.raises(SixdError, match="already an int8 bundle"):
         quantize_bundle(tmp_path / "q", tmp_path / "q3", [tiny_data], n_calib=8)
@@ -175,21 +182,22 @@ def test_int8_bundles_are_found_by_name_beside_fp32(tiny_bundle, tiny_data, tmp_
     monkeypatch.setattr(bundle, "SHIPPED_DIR", tmp_path / "no_shipped_bundles")
     d = tmp_path / "models"
     shutil.copytree(tiny_bundle, d / "duck")
+    bundle.clear_index()
     with pytest.raises(SixdError, match="no int8 model bundle for object duck.*sixd quantize"):
-        find_bundle("duck", d, "int8")
+        find_bundle(9, "int8", d)
     quantize_bundle(d / "duck", d / "duck-int8", [tiny_data], n_calib=8)
-    assert find_bundle("duck", d) == d / "duck"
-    assert find_bundle("duck", d, "int8") == d / "duck-int8"
-    assert find_bundle(d / "duck-int8", None, "fp32") == d / "duck-int8"        # a folder is taken as given
+    assert find_bundle(9, None, d) == d / "duck"
+    assert find_bundle(9, "int8", d) == d / "duck-int8"
+    assert bundle.bundle_path(d / "duck-int8", "fp32") == d / "duck-int8"        # a folder is taken as given
     only8 = tmp_path / "only_int8"                        # a dir of int8 bundles wins over the shipped fp32 ones
     shutil.copytree(d / "duck-int8", only8 / "duck-int8")
-    assert find_bundle("duck", only8) == only8 / "duck-int8"
+    assert find_bundle(9, None, only8) == only8 / "duck-int8"
     with pytest.raises(SixdError, match="no model bundle for object duck"):
-        find_bundle("duck", only8, "fp32")
+        find_bundle(9, "fp32", only8)
     assert [(b.path, b.precision) for b in list_bundles(d)] == [(d / "duck", "fp32"), (d / "duck-int8", "int8")]
     assert [b.path for b in list_bundles(d, "int8")] == [d / "duck-int8"]
     with pytest.raises(SixdError, match="unknown precision"):
-        find_bundle("duck", d, "fp16")
+        find_bundle(9, "fp16", d)
     r = CliRunner().invoke(app, ["models", "--model-dir", str(d)], env={"COLUMNS": "250"})
     assert r.exit_code == 0 and "int8" in r.output
 
@@ -210,7 +218,7 @@ def test_bundle_without_cross_kv_cache_still_runs_the_same(tiny_run, tiny_bundle
     f_app = init(torch.from_numpy(x["roi"]))[1].detach()
     anchor = torch.from_numpy(x["anchor"])
     with torch.no_grad():
-        f_enc = den.encoder(f_app, anchor)
+        f_enc = den.encoder(f_app, anchor)              # graphs of that time: no obj input
     _export(den.encoder, (f_app, anchor), old / "encoder.onnx", ["f_app", "anchor"], ["f_enc"],
             {"f_app": {0: "B"}, "anchor": {0: "B"}, "f_enc": {0: "B"}})
     _export(den.step, (torch.from_numpy(x["d_k"]), torch.from_numpy(x["k"]), f_enc), old / "step.onnx",
@@ -222,8 +230,8 @@ def test_bundle_without_cross_kv_cache_still_runs_the_same(tiny_run, tiny_bundle
     e_old, e_new = PoseEstimator.from_bundle(old), PoseEstimator.from_bundle(tiny_bundle)
     assert e_old.step_from_encoder == ["f_enc"] and e_new.step_from_encoder == ["f_enc", "cross_kv"]
     rois = np.random.default_rng(0).integers(0, 255, (2, cfg.roi_size, cfg.roi_size, 3), dtype=np.uint8)
-    k_old, s_old = e_old.keypoints(rois, diffusion=True, seed=3)
-    k_new, s_new = e_new.keypoints(rois, diffusion=True, seed=3)
+    k_old, s_old, _ = e_old.keypoints(rois, diffusion=True, seed=3)
+    k_new, s_new, _ = e_new.keypoints(rois, diffusion=True, seed=3)
     assert np.abs(s_old - s_new).max() < 1e-4 and np.abs(s_new - s_new[:, :1]).max() > 0
 
 

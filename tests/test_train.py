@@ -114,47 +114,56 @@ def test_multi_object_sampler_balances_objects(multi_run):
     assert np.isfinite(b["keypoints"][[i0, i1]]).all()
 
 
-def test_multi_object_export_specialises_exactly(multi_run, tmp_path):
-    """Each exported bundle computes exactly its object's slice of the shared network."""
+def test_multi_object_bundle_computes_each_objects_outputs(multi_run, tmp_path, lmo_root):
+    """One bundle for the two-object network: fed obj, each graph computes exactly that object's
+    outputs of the torch network, and predict_batch over mixed objects equals predict per box."""
     import onnxruntime as ort
     import torch
 
     from sixd_export.onnx_export import export_bundle, example_inputs
-    from sixd_infer.errors import SixdError
+    from sixd_infer import PoseEstimator
     from sixd_infer.bundle import load_bundle
     from sixd_models.networks import select_heatmaps
     from sixd_models.train import load_checkpoint, models_from_checkpoint
     _, run, kp = multi_run
     ck = load_checkpoint(run / "stage2.pt")
     assert ck["obj_ids"] == [1, 9] and ck["model_cfg"]["n_objects"] == 2
-    with pytest.raises(SixdError, match="name one with --obj"):
-        export_bundle(run / "stage2.pt", tmp_path / "x")
-    with pytest.raises(SixdError, match="has no object 5"):
-        export_bundle(run / "stage2.pt", tmp_path / "x", obj=5)
+    m = export_bundle(run / "stage2.pt", tmp_path / "b")
+    assert m.obj_ids == [1, 9] and [o.obj_name for o in m.objects] == ["ape", "duck"]
+    b = load_bundle(tmp_path / "b")
+    for index in range(2):
+        np.testing.assert_allclose(b.manifest.objects[index].keypoints_3d, kp[index], atol=1e-4)
     cfg, init, den = models_from_checkpoint(ck)
     x = example_inputs(cfg, 2, 3, seed=7)
+    sess = {g: ort.InferenceSession(str(b.graph(g)), providers=["CPUExecutionProvider"])
+            for g in ("initializer", "encoder", "step")}
     heat = []
-    for index, oid in enumerate((1, 9)):
-        m = export_bundle(run / "stage2.pt", tmp_path / str(oid), obj=oid)
-        assert m["obj_id"] == oid and m["network_objects"] == [1, 9]
-        b = load_bundle(tmp_path / str(oid))
-        np.testing.assert_allclose(b.keypoints_3d, kp[index], atol=1e-4)
-        sess = {g: ort.InferenceSession(str(b.graph(g)), providers=["CPUExecutionProvider"])
-                for g in ("initializer", "encoder", "step")}
+    for index in range(2):
         obj = torch.full((2,), index, dtype=torch.long)
         with torch.no_grad():
-            hm, f_app = init(torch.from_numpy(x["roi"]))
-            hm = select_heatmaps(hm, obj, cfg.n_keypoints)
+            hm_all, f_app = init(torch.from_numpy(x["roi"]))
+            hm = select_heatmaps(hm_all, obj, cfg.n_keypoints)       # slice of every object's heatmaps
             f_enc = den.encoder(f_app, torch.from_numpy(x["anchor"]), obj)
             d0 = den.step(torch.from_numpy(x["d_k"]), torch.from_numpy(x["k"]), f_enc, obj)
-        o_hm, _ = sess["initializer"].run(None, {"roi": x["roi"]})
-        o_enc, o_kv = sess["encoder"].run(None, {"f_app": f_app.numpy(), "anchor": x["anchor"]})
-        (o_d0,) = sess["step"].run(None, {"d_k": x["d_k"], "k": x["k"], "f_enc": o_enc, "cross_kv": o_kv})
+        o_hm, _ = sess["initializer"].run(None, {"roi": x["roi"], "obj": obj.numpy()})
+        o_enc, o_kv = sess["encoder"].run(None, {"f_app": f_app.numpy(), "anchor": x["anchor"], "obj": obj.numpy()})
+        (o_d0,) = sess["step"].run(None, {"d_k": x["d_k"], "k": x["k"], "f_enc": o_enc, "cross_kv": o_kv,
+                                          "obj": obj.numpy()})
         assert np.abs(o_hm - hm.numpy()).max() < 1e-4
         assert np.abs(o_enc - f_enc.numpy()).max() < 1e-4
         assert np.abs(o_d0 - d0.numpy()).max() < 1e-4
         heat.append(o_hm)
     assert np.abs(heat[0] - heat[1]).max() > 1e-3       # the two objects' heads really differ
+    est = PoseEstimator.from_bundle(tmp_path / "b")
+    img = (np.random.default_rng(1).random((240, 320, 3)) * 255).astype(np.uint8)
+    K = np.array([[572.4, 0, 160], [0, 573.6, 120], [0, 0, 1]])
+    boxes, objs = [[40, 30, 60, 50], [150, 80, 70, 90], [200, 20, 40, 40]], ["ape", "duck", 1]
+    poses, _ = est.predict_batch(img, K, boxes, objs, diffusion=False)   # (diffusion: the batch draws other noise)
+    for bb, o, p in zip(boxes, objs, poses):
+        q = est.predict(img, K, bb, obj=o, diffusion=False)
+        assert q.obj_id == p.obj_id and np.abs(q.keypoints_2d - p.keypoints_2d).max() < 1e-3
+    assert [p.obj_id for p in poses] == [1, 9, 1]
+
 
 
 def test_canonical_pose_makes_symmetric_labels_consistent():
