@@ -31,6 +31,8 @@ def bop(
     device: str = typer.Option("cpu", "--device"),
     threads: int = typer.Option(2, "--threads"),
     int8: bool = typer.Option(False, "--int8", help="Use the objects' int8 bundles (sixd quantize variants)."),
+    translation: Optional[str] = typer.Option(None, "--translation",
+                                              help="pnp, size_head or fused (default: the bundle's choice)."),
 ):
     """Estimate every target of a BOP split from detections; rows are flushed image by image."""
     from sixd_infer.batch import run_bop
@@ -47,7 +49,7 @@ def bop(
             s = run_bop(dataset, detections, out, targets_path=targets, objects=objects, model_dir=model_dir,
                         limit=limit, resume=resume, vis_dir=vis, diffusion=diffusion, steps=steps,
                         samples=samples, seed=seed, threads=threads, device=device,
-                        precision="int8" if int8 else None, progress=cb)
+                        precision="int8" if int8 else None, translation=translation, progress=cb)
         for m in s.messages:
             err_console.print(f"[yellow]note:[/] {m}", highlight=False)
         t = Table(title=f"sixd bop -> {out}")

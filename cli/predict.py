@@ -49,7 +49,7 @@ def read_image(path: Path) -> np.ndarray:
 
 
 def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, seed, diffusion, steps,
-             samples, device, threads, int8):
+             samples, device, threads, int8, translation=None):
     from sixd_infer.estimator import PoseEstimator
     from sixd_infer.objects import resolve_obj
     from sixd_infer.overlay import draw_pose
@@ -66,7 +66,8 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
                                     precision="int8" if int8 else None)
     if oid is not None and oid not in est.objects:
         raise SixdError(f"bundle {est.bundle.path} serves objects {sorted(est.objects)}, not {oid}")
-    pose = est.predict(img, K, bb, obj=oid, diffusion=diffusion, steps=steps, samples=samples, seed=seed)
+    pose = est.predict(img, K, bb, obj=oid, diffusion=diffusion, steps=steps, samples=samples, seed=seed,
+                       translation=translation)
     spec = est.objects[pose.obj_id]
     show(pose)
     d = pose.to_dict()
@@ -96,6 +97,8 @@ def show(pose) -> None:
     t.add_row("t (mm)", "  ".join(f"{v:.2f}" for v in pose.t))
     t.add_row("score", f"{pose.score:.3f}")
     t.add_row("mode", "diffusion (MoC -> DDIM)" if pose.samples_2d is not None else "heatmap argmax")
+    t.add_row("translation", {"pnp": "PnP", "size_head": "PnP ray, size-head depth",
+                              "fused": "PnP ray, mean of PnP and size-head depth"}[pose.translation])
     t.add_row("PnP", f"{pose.pnp_path}, {pose.n_inliers} inliers, RMSE {pose.rmse_px:.2f} px"
               + ("" if pose.spread_px is None else f", sample spread {pose.spread_px:.2f} px"))
     t.add_row("time (ms)", ", ".join(f"{k} {v:.1f}" for k, v in pose.timings_ms.items()))
@@ -122,10 +125,12 @@ def predict(
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
     threads: int = typer.Option(2, "--threads", help="onnxruntime threads."),
     int8: bool = typer.Option(False, "--int8", help="Use the object's int8 bundle (faster; accuracy in `sixd models`)."),
+    translation: Optional[str] = typer.Option(None, "--translation",
+                                              help="pnp, size_head or fused (default: the bundle's choice)."),
 ):
     """6D pose of one known object in a photo, given its box and the camera intrinsics."""
     run_guarded(_predict, image, obj, bbox, K, camera, model, model_dir, out, overlay, seed, diffusion, steps,
-                samples, device, threads, int8)
+                samples, device, threads, int8, translation)
 
 
 def accuracy_summary(manifest, obj_name: str) -> str:

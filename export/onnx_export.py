@@ -169,7 +169,7 @@ def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None,
                   translation: str | None = None) -> Manifest:
     """Write initializer.onnx, encoder.onnx, step.onnx and manifest.json for every object of a
     stage-2 checkpoint; fail if parity > 1e-4. accuracy: {obj_name: measured figures};
-    translation: "pnp" | "size_head" (default: size_head when the network has one)."""
+    translation: "pnp" | "size_head" | "fused" (default: size_head when the network has one)."""
     checkpoint, out_dir = Path(checkpoint), Path(out_dir)
     if not checkpoint.is_file():
         raise SixdError(f"checkpoint {checkpoint} not found: train with `sixd train` first")
@@ -181,7 +181,7 @@ def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None,
     objects = checkpoint_objects(ck)
     cfg, init, den = models_from_checkpoint(ck)
     translation = translation or ("size_head" if cfg.size_head else "pnp")
-    allowed = ("pnp", "size_head") if cfg.size_head else ("pnp",)
+    allowed = ("pnp", "size_head", "fused") if cfg.size_head else ("pnp",)
     if translation not in allowed:
         raise SixdError(f"translation {translation!r}: this network allows {' or '.join(allowed)}")
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from .bop import BopDataset, Estimate, ResultsWriter, check_detections, load_detections, top_detections
-from .bundle import find_bundle, list_bundles, load_bundle
+from .bundle import TRANSLATIONS, find_bundle, list_bundles, load_bundle
 from .errors import SixdError
 from .objects import obj_name, resolve_obj
 
@@ -57,13 +57,15 @@ def object_estimators(ids, model_dir=None, precision: str | None = None, threads
 def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, objects: str | None = None,
             model_dir=None, limit: int | None = None, resume: bool = False, vis_dir=None, diffusion: bool | None = None,
             steps: int | None = None, samples: int | None = None, seed: int = 0, threads: int = 2,
-            device: str = "cpu", precision: str | None = None,
+            device: str = "cpu", precision: str | None = None, translation: str | None = None,
             progress: Callable[[int, int, BatchSummary], None] | None = None) -> BatchSummary:
     """Run every target of a BOP split; returns a summary. Rows are flushed image by image."""
     from .estimator import check_inputs, check_options
     from .overlay import draw_pose
 
     check_options(steps, samples)          # once here: inside the loop a SixdError means a bad detection box
+    if translation is not None and translation not in TRANSLATIONS:
+        raise SixdError(f"--translation {translation!r}: use one of {', '.join(TRANSLATIONS)}")
     ds = BopDataset(dataset_root)
     ids = select_objects(objects, model_dir, precision)
     estimators = object_estimators(ids, model_dir, precision, threads, device)
@@ -125,7 +127,8 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
                 est = estimators[job[0][0]]
                 # every detection of the image that this bundle serves, of any object, in one batch
                 poses, tm = est.predict_batch(rgb, K, [d.bbox for _, d in job], [o for o, _ in job],
-                                              diffusion=diffusion, steps=steps, samples=samples, seed=seed)
+                                              diffusion=diffusion, steps=steps, samples=samples, seed=seed,
+                                              translation=translation)
                 for (oid, d), pose in zip(job, poses):
                     for s_, v in tm.items():
                         summary.timings_ms[oid][s_].append(v / len(job))

@@ -42,7 +42,7 @@ class Pose:
     spread_px: float | None
     reason: str
     timings_ms: dict = field(default_factory=dict)
-    translation: str = "pnp"          # how t was found: "pnp" or "size_head" (PnP's ray, the head's depth)
+    translation: str = "pnp"          # how t was found: "pnp", "size_head" or "fused" (PnP's ray, other depth)
 
     def to_dict(self) -> dict:
         return {"obj_id": self.obj_id, "obj_name": self.obj_name, "success": self.success,
@@ -237,8 +237,8 @@ class PoseEstimator:
 
         obj: the object (name or BOP id; default: the estimator's obj_id). diffusion: True runs the
         reverse diffusion, False the heatmap argmax (Variant A), None the bundle's default_mode.
-        translation: "pnp" (t from PnP) or "size_head" (PnP's t rescaled to the size head's depth);
-        None: the bundle's choice.
+        translation: "pnp" (t from PnP), "size_head" (PnP's t moved along its ray to the size head's
+        depth) or "fused" (to the geometric mean of both depths); None: the bundle's choice.
         """
         image, K, bb = check_inputs(image, K, bbox)
         check_options(steps, samples)
@@ -288,15 +288,17 @@ class PoseEstimator:
         t = time.perf_counter()
         spec = self.objects[oid]
         translation = translation or self.translation
-        if translation not in TRANSLATIONS or (translation == "size_head" and log_size is None):
+        if translation not in TRANSLATIONS or (translation != "pnp" and log_size is None):
             raise SixdError(f"translation {translation!r}: this bundle offers "
-                            f"{'pnp or size_head' if log_size is not None else 'pnp only'}")
+                            f"{', '.join(TRANSLATIONS) if log_size is not None else 'pnp only'}")
         kp_img = roi.norm_to_image(kp_norm)
         smp_img = None if samples_norm is None else roi.norm_to_image(samples_norm)
         res = solve_pnp(kp_img, spec.keypoints_3d, K, samples_2d=smp_img, diameter_mm=spec.diameter)
         tvec = np.asarray(res.t, float).reshape(3)
-        if translation == "size_head" and res.success:
-            tvec = rescale_depth(tvec, size_head_depth(log_size, K, spec.diameter, roi.side))
+        if translation != "pnp" and res.success and tvec[2] > 0:
+            z = size_head_depth(log_size, K, spec.diameter, roi.side)
+            # fused: the geometric mean of the two depths (equal weights in log depth)
+            tvec = rescale_depth(tvec, z if translation == "size_head" else float(np.sqrt(z * tvec[2])))
         tm["pnp"] = (time.perf_counter() - t) * 1e3
         tm["total"] = (time.perf_counter() - t0) * 1e3
         n = len(spec.keypoints_3d)

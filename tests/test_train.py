@@ -186,3 +186,32 @@ def test_canonical_pose_makes_symmetric_labels_consistent():
         # The label pose is one of the two equivalent poses.
         assert any(np.allclose(a[0], Rx) and np.allclose(a[1], tx) for Rx, tx in ((R, t), (R2, t2)))
     np.testing.assert_allclose(canonical_pose(np.eye(3), np.zeros(3), [])[0], np.eye(3))
+
+
+def test_bop_batches_every_object_of_an_image_through_one_estimator(multi_run, tmp_path, lmo_root, monkeypatch):
+    """sixd bop over a two-object bundle: one estimator (one set of sessions) for both objects, one
+    predict_batch call per image holding the detections of both; rows for both objects."""
+    from sixd_export.onnx_export import export_bundle
+    from sixd_infer import batch
+    from sixd_infer.bop import read_results
+    from sixd_infer.errors import SixdError
+    from sixd_infer.estimator import PoseEstimator
+    _, run, _ = multi_run
+    d = tmp_path / "models"
+    export_bundle(run / "stage2.pt", d / "ape_duck")
+    ests = batch.object_estimators([1, 9], d)
+    assert ests[1] is ests[9]
+    calls = []
+    real = PoseEstimator.predict_batch
+
+    def spy(self, image, K, boxes, objs=None, **kw):
+        calls.append(sorted(set(objs)))
+        return real(self, image, K, boxes, objs, **kw)
+    monkeypatch.setattr(PoseEstimator, "predict_batch", spy)
+    dets = lmo_root / "detections" / "cosypose-maskrcnn-pbr_lmo-test.json"
+    s = batch.run_bop(lmo_root, dets, tmp_path / "r.csv", objects="ape,duck", model_dir=d, limit=3,
+                      diffusion=False, translation="pnp")
+    assert len(calls) == s.n_images == 3 and [1, 9] in calls
+    assert {r.obj_id for r in read_results(tmp_path / "r.csv")} <= {1, 9}
+    with pytest.raises(SixdError, match="--translation"):
+        batch.run_bop(lmo_root, dets, tmp_path / "r2.csv", objects="ape", model_dir=d, limit=1, translation="guess")
