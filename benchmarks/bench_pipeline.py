@@ -9,7 +9,7 @@ preparation, initializer, MoC fit + sampling, encoder, DDIM loop, PnP) median an
 object and for one image's detections as a batch, a batch-size sweep, whole-split objects/s, each
 ONNX graph's GFLOP/s beside a numpy matmul peak of the same run, the torch eager baseline on the
 same checkpoint, and peak RSS (this process and a `sixd predict` subprocess). The library code is
-sixd_infer.bench; the options and tables are those of sixd_cli.bench_cmd.
+sixd_export.bench; the options and tables are those of sixd_cli.bench_cmd.
 """
 from __future__ import annotations
 

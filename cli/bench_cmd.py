@@ -208,7 +208,7 @@ def bench(
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write all figures as JSON."),
 ):
     """Where each millisecond goes: per-stage median/p90, graph GFLOP/s vs matmul peak, torch baseline, memory."""
-    from sixd_infer.bench import DEFAULT_CACHE, DEFAULT_DATASET, BenchOptions, run_benchmark, write_json
+    from sixd_export.bench import DEFAULT_CACHE, DEFAULT_DATASET, BenchOptions, run_benchmark, write_json
 
     def go():
         opt = BenchOptions(bundle=bundle, config=config, checkpoint=str(checkpoint) if checkpoint else None,

@@ -35,7 +35,7 @@ def bop(
                                               help="pnp, size_head or fused (default: the bundle's choice)."),
 ):
     """Estimate every target of a BOP split from detections; rows are flushed image by image."""
-    from sixd_infer.batch import run_bop
+    from sixd_infer.bop.batch import run_bop
     from sixd_infer.objects import obj_name
 
     def go():

@@ -25,8 +25,8 @@ def diagnose(
     """Run each target from the detection box and from the GT box, in heatmap and diffusion mode:
     detection rate and IoU, median keypoint error (px), ADD(-S) at 0.1 d, and PnP headroom (the ADD
     that PnP reaches on GT keypoints with noise of the measured size)."""
-    from sixd_infer.batch import select_objects
-    from sixd_infer.diagnose import diagnose as run
+    from sixd_infer.bop.batch import select_objects
+    from sixd_infer.bop.diagnose import diagnose as run
 
     def go():
         ids = select_objects(objects, model_dir)

@@ -19,7 +19,7 @@ def _fmt(x: float) -> str:
 
 
 def results_table(report: dict, title: str = "") -> Table:
-    """A rich table of an :func:`sixd_infer.evaluate.evaluate` report (percentages)."""
+    """A rich table of an :func:`sixd_infer.bop.evaluate.evaluate` report (percentages)."""
     table = Table(title=title or None, show_footer=False)
     table.add_column("object")
     table.add_column("id", justify="right")
@@ -54,7 +54,7 @@ def eval_command(
 ) -> None:
     """Evaluate a BOP results CSV: ADD(-S) recall at 0.1 d (ADD-S for symmetric objects) and the
     PoseCNN AUC (0-10 cm) of ADD-S and ADD(-S), per object and averaged over objects."""
-    from sixd_infer.evaluate import evaluate
+    from sixd_infer.bop.evaluate import evaluate
 
     console = Console()
     err = Console(stderr=True)

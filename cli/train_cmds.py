@@ -12,7 +12,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from sixd_infer.errors import SixdError
 
-from sixd_infer.bop import object_meta
+from sixd_models.datasets import object_meta
 
 from .main import app, console, run_guarded
 
@@ -129,7 +129,7 @@ def train(
 
 
 def _hardware() -> str:
-    from sixd_infer.bench import machine_info
+    from sixd_export.bench import machine_info
     m = machine_info()
     return f"{m['cpu']}, {m['cores']} cores, torch {m['versions']['torch']}"
 

@@ -1,4 +1,4 @@
-"""Torch side of the pipeline benchmark (sixd_infer.bench): random-weight bundles of a model preset
+"""Torch side of the pipeline benchmark (sixd_export.bench): random-weight bundles of a model preset
 and the torch eager baseline that runs a checkpoint through the runtime's own pipeline code.
 
 torch is imported inside the functions, so importing this module leaves the benchmark's
@@ -17,7 +17,7 @@ from typing import Callable
 
 import numpy as np
 
-from sixd_infer.bop import object_meta
+from sixd_models.datasets import object_meta
 from sixd_infer.errors import SixdError
 
 Progress = Callable[[str], None]

@@ -8,9 +8,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from sixd_infer.bop.inout import read_json
 from sixd_infer.errors import SixdError
+from sixd_infer.objects import obj_name
 from sixd_infer.pnp import project
-from sixd_infer.roi import dynamic_zoom_in, roi_from_bbox
+from sixd_infer.roi import Roi, roi_from_bbox
 
 from .config import ModelConfig, TrainConfig
 
@@ -72,6 +74,19 @@ def load_instances(roots, obj_ids, min_visib: float = 0.3, symmetries: dict | No
         raise SixdError(f"no training instances of object(s) {missing} under {list(map(str, roots))}: "
                         "generate data with `sixd synth` first")
     return out
+
+
+def dynamic_zoom_in(bbox_xywh, size: int, rng: np.random.Generator, pad_ratio: float = 1.5,
+                    scale: float = 0.25, shift: float = 0.25) -> Roi:
+    """Training-time dynamic zoom-in (Li et al., CDPN, ICCV 2019): random shift and scale of the box.
+
+    Centre moves by up to +-shift * (w, h); the side is multiplied by a factor in [1-scale, 1+scale].
+    """
+    x, y, w, h = (float(v) for v in bbox_xywh)
+    base = roi_from_bbox(bbox_xywh, size, pad_ratio)
+    dx, dy = rng.uniform(-shift, shift, 2) * np.array([w, h])
+    f = rng.uniform(1 - scale, 1 + scale)
+    return Roi(cx=base.cx + dx, cy=base.cy + dy, side=base.side * f, size=int(size))
 
 
 def gaussian_heatmaps(kp_norm: np.ndarray, h: int, sigma: float) -> np.ndarray:
@@ -207,3 +222,21 @@ class RoiSampler:
         x = rois.astype(np.float32).transpose(0, 3, 1, 2) / 255.0
         obj = np.array([self.inst[i].obj for i in picks], np.int64)
         return {"roi": np.ascontiguousarray(x), "heatmaps": heat, "keypoints": kps, "obj": obj, "log_size": sizes}
+
+
+def object_meta(models_dir: str | Path, obj_id: int) -> dict:
+    """Name, diameter (mm), symmetries and 3D box of an object from a BOP models_info.json
+    (what a model bundle's manifest records about its object)."""
+    models_dir = Path(models_dir)
+    info_path = models_dir / "models_info.json"
+    if not info_path.is_file():
+        raise SixdError(f"{info_path} not found: give a BOP models folder (obj_XXXXXX.ply + models_info.json)")
+    info = read_json(info_path, "models_info.json").get(str(obj_id))
+    if info is None:
+        raise SixdError(f"object {obj_id} is not in {info_path}")
+    return {"obj_id": obj_id, "obj_name": obj_name(obj_id), "diameter": float(info["diameter"]),
+            "symmetries_discrete": info.get("symmetries_discrete", []),
+            "symmetries_continuous": info.get("symmetries_continuous", []),
+            "bbox_3d": {k: float(info[k]) for k in ("min_x", "min_y", "min_z", "size_x", "size_y", "size_z")},
+            "model_path": str(models_dir / f"obj_{obj_id:06d}.ply")}
+

@@ -1,4 +1,4 @@
-"""ROI crop by bounding box, training-time dynamic zoom-in, and the exact inverse map.
+"""ROI crop by bounding box and the exact inverse map.
 
 An ROI is a square window of side S image px centred at (cx, cy), resized to R x R px:
 u_roi = (u - cx) * R / S + (R - 1) / 2 (same for v; OpenCV pixel-centre convention, so the
@@ -61,19 +61,6 @@ def roi_from_bbox(bbox_xywh, size: int, pad_ratio: float = 1.5) -> Roi:
     """
     x, y, w, h = (float(v) for v in bbox_xywh)
     return Roi(cx=x + (w - 1) / 2, cy=y + (h - 1) / 2, side=pad_ratio * max(w, h, 1.0), size=int(size))
-
-
-def dynamic_zoom_in(bbox_xywh, size: int, rng: np.random.Generator, pad_ratio: float = 1.5,
-                    scale: float = 0.25, shift: float = 0.25) -> Roi:
-    """Training-time dynamic zoom-in (Li et al., CDPN, ICCV 2019): random shift and scale of the box.
-
-    Centre moves by up to +-shift * (w, h); the side is multiplied by a factor in [1-scale, 1+scale].
-    """
-    x, y, w, h = (float(v) for v in bbox_xywh)
-    base = roi_from_bbox(bbox_xywh, size, pad_ratio)
-    dx, dy = rng.uniform(-shift, shift, 2) * np.array([w, h])
-    f = rng.uniform(1 - scale, 1 + scale)
-    return Roi(cx=base.cx + dx, cy=base.cy + dy, side=base.side * f, size=int(size))
 
 
 def to_network_input(rois_rgb: np.ndarray) -> np.ndarray:

@@ -32,7 +32,7 @@ def tiny_run(tmp_path_factory, tiny_data, lmo_root) -> Path:
     """A tiny config trained for a few iterations of both stages."""
     from dataclasses import replace
 
-    from sixd_infer.bop import object_meta
+    from sixd_models.datasets import object_meta
     from sixd_models import train as tr
     from sixd_models.config import PRESETS, TrainConfig
     from sixd_models.keypoints import surface_keypoints

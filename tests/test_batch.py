@@ -2,7 +2,7 @@
 import pytest
 from typer.testing import CliRunner
 
-from sixd_infer.batch import run_bop
+from sixd_infer.bop.batch import run_bop
 from sixd_infer.bop import read_results
 
 

@@ -1,10 +1,10 @@
-"""sixd_infer.bench: the FLOP counter against the analytic counts, and one tiny end-to-end run."""
+"""sixd_export.bench: the FLOP counter against the analytic counts, and one tiny end-to-end run."""
 import json
 
 import numpy as np
 import pytest
 
-from sixd_infer import bench
+from sixd_export import bench
 
 onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper  # noqa: E402

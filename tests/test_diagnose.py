@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from sixd_infer.diagnose import box_iou, diagnose, pnp_headroom, projected_box
+from sixd_infer.bop.diagnose import box_iou, diagnose, pnp_headroom, projected_box
 
 K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
 

@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 from sixd_cli.evaluate import eval_command
 from sixd_infer.bop import Estimate, Target, write_results
 from sixd_infer.errors import SixdError
-from sixd_infer.evaluate import evaluate, match_errors
+from sixd_infer.bop.evaluate import evaluate, match_errors
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 LMO = SHARED / "lmo"

@@ -1,7 +1,7 @@
 """ROI crop, dynamic zoom-in and the exact inverse map."""
 import numpy as np
 
-from sixd_infer.roi import Roi, dynamic_zoom_in, roi_from_bbox
+from sixd_infer.roi import Roi, roi_from_bbox
 
 
 def test_roundtrip_image_roi_norm_exact():
@@ -38,6 +38,7 @@ def test_norm_extent_and_centre():
 
 
 def test_dynamic_zoom_in_bounds():
+    from sixd_models.datasets import dynamic_zoom_in
     rng = np.random.default_rng(1)
     bb = [100, 100, 40, 80]
     base = roi_from_bbox(bb, 128, 1.5)

@@ -80,7 +80,7 @@ def multi_run(tmp_path_factory, lmo_root):
     """One tiny network for two objects (ape 1, duck 9), a few iterations of both stages."""
     from dataclasses import replace
 
-    from sixd_infer.bop import object_meta
+    from sixd_models.datasets import object_meta
     from sixd_models import train as tr
     from sixd_models.config import PRESETS, TrainConfig
     from sixd_models.keypoints import surface_keypoints
@@ -192,7 +192,7 @@ def test_bop_batches_every_object_of_an_image_through_one_estimator(multi_run, t
     """sixd bop over a two-object bundle: one estimator (one set of sessions) for both objects, one
     predict_batch call per image holding the detections of both; rows for both objects."""
     from sixd_export.onnx_export import export_bundle
-    from sixd_infer import batch
+    from sixd_infer.bop import batch
     from sixd_infer.bop import read_results
     from sixd_infer.errors import SixdError
     from sixd_infer.estimator import PoseEstimator

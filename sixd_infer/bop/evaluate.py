@@ -23,10 +23,11 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
-from . import metrics
-from .bop import BopDataset, Estimate, Target, read_results
-from .errors import SixdError
-from .objects import obj_name, resolve_objs
+from .. import metrics
+from ..errors import SixdError
+from ..objects import obj_name, resolve_objs
+from .inout import BopDataset, Estimate, Target
+from .results import read_results
 
 
 def match_errors(errors: np.ndarray, n_inst: int, threshold: float = np.inf) -> np.ndarray:

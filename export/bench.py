@@ -52,7 +52,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .errors import SixdError
+from sixd_infer.errors import SixdError
 
 STAGES = ("roi", "initializer", "moc", "encoder", "ddim", "pnp", "total")
 GRAPH_OPS = ("Conv", "ConvTranspose", "MatMul", "Gemm", "MultiHeadAttention")
@@ -253,7 +253,7 @@ class Frame:
 def load_frames(dataset: Path | str, detections: Path | str | None, obj_id: int, limit: int | None = None) -> list[Frame]:
     """The split's images (on disk) with detections, in (scene, im) order; boxes as `sixd bop` picks them:
     per target (obj, inst_count) the top inst_count detections of that object."""
-    from .bop import BopDataset, load_detections, top_detections
+    from sixd_infer.bop import BopDataset, load_detections, top_detections
     ds = BopDataset(dataset)
     if detections is None:
         cands = sorted((ds.root / "detections").glob("*.json")) if (ds.root / "detections").is_dir() else []
@@ -395,8 +395,8 @@ def _split(est, frames, steps, samples) -> dict:
 
 def _graph_feeds(est, crops: np.ndarray, m: int) -> dict:
     """Real feeds of the three graphs for a batch of crops (B,R,R,3) uint8."""
-    from .moc import fit_moc, sample_moc
-    from .roi import to_network_input
+    from sixd_infer.moc import fit_moc, sample_moc
+    from sixd_infer.roi import to_network_input
     roi = to_network_input(crops)
     obj = np.full(len(crops), est.index[est.obj_id], np.int64)
     init_feed = est.with_obj("initializer", {"roi": roi}, obj)
@@ -473,7 +473,7 @@ def _graphs(backends: dict, crops, batches, m, repeats, flops_ok: bool, matmul_n
 
 def _int8_estimator(opt: BenchOptions, est, torch_side, say):
     """The int8 backend: opt.int8, or one built from the benchmark's bundle with opt.int8_calib; else None."""
-    from .estimator import PoseEstimator
+    from sixd_infer.estimator import PoseEstimator
     path = opt.int8
     if path is None and opt.int8_calib:
         if torch_side is None:
@@ -581,8 +581,8 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
     torch_side: the module ``sixd_export.torch_baseline`` (or None where torch is not installed),
     which builds random-weight bundles for ``opt.config`` and the torch eager baseline.
     """
-    from .bundle import bundle_path, load_bundle
-    from .estimator import PoseEstimator, check_options
+    from sixd_infer.bundle import bundle_path, load_bundle
+    from sixd_infer.estimator import PoseEstimator, check_options
     say = progress or (lambda s: None)
     if opt.repeats < 1:
         raise SixdError("--repeats must be >= 1")
@@ -623,7 +623,7 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
     frames = load_frames(opt.dataset, opt.detections, est.obj_id, opt.split_images)
     say(f"{len(frames)} images, {sum(len(f.boxes) for f in frames)} detections")
     images = ImageCache()
-    from .roi import roi_from_bbox
+    from sixd_infer.roi import roi_from_bbox
     need, crops = max(16, *opt.batch_sizes), []          # real ROIs for the sweep and the graphs alone
     for f in frames:
         crops += [roi_from_bbox(b, est.roi_size, est.pad_ratio).crop(images[f.path]) for b in f.boxes]

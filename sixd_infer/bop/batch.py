@@ -10,10 +10,12 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from .bop import BopDataset, Estimate, ResultsWriter, check_detections, load_detections, top_detections
-from .bundle import TRANSLATIONS, find_bundle, list_bundles, load_bundle
-from .errors import SixdError
-from .objects import obj_name, resolve_obj
+from ..bundle import TRANSLATIONS, find_bundle, list_bundles, load_bundle
+from ..errors import SixdError
+from ..objects import obj_name, resolve_obj
+from .detections import check_detections, load_detections, top_detections
+from .inout import BopDataset, Estimate
+from .results import ResultsWriter
 
 
 @dataclass
@@ -48,7 +50,7 @@ def object_estimators(ids, model_dir=None, precision: str | None = None, threads
                       device: str = "cpu") -> dict:
     """{obj_id: PoseEstimator}, one estimator (one set of sessions) per bundle, shared by the
     objects it serves."""
-    from .estimator import PoseEstimator
+    from ..estimator import PoseEstimator
     paths = {o: find_bundle(o, precision, model_dir) for o in ids}
     built = {p: PoseEstimator(load_bundle(p), threads=threads, device=device) for p in dict.fromkeys(paths.values())}
     return {o: built[p] for o, p in paths.items()}
@@ -60,8 +62,8 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
             device: str = "cpu", precision: str | None = None, translation: str | None = None,
             progress: Callable[[int, int, BatchSummary], None] | None = None) -> BatchSummary:
     """Run every target of a BOP split; returns a summary. Rows are flushed image by image."""
-    from .estimator import check_inputs, check_options
-    from .overlay import draw_pose
+    from ..estimator import check_inputs, check_options
+    from ..overlay import draw_pose
 
     check_options(steps, samples)          # once here: inside the loop a SixdError means a bad detection box
     if translation is not None and translation not in TRANSLATIONS:

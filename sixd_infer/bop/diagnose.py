@@ -19,10 +19,11 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from .bop import BopDataset, load_detections, top_detections
-from .errors import SixdError
-from .metrics import add_or_adds, build_tree
-from .pnp import project, solve_pnp
+from ..errors import SixdError
+from ..metrics import add_or_adds, build_tree
+from ..pnp import project, solve_pnp
+from .detections import load_detections, top_detections
+from .inout import BopDataset
 
 MODES = ("heatmap", "diffusion")
 BOXES = ("det", "gt")
