@@ -165,11 +165,14 @@ def quantize(
     n_calib: int = typer.Option(64, "--n-calib", help="Calibration ROIs."),
     denoiser: bool = typer.Option(True, "--denoiser/--initializer-only",
                                   help="Also int8 matmuls in the encoder and step graphs (dynamic)."),
+    accuracy: Optional[Path] = typer.Option(None, "--accuracy",
+                                            help="JSON of the int8 bundle's measured accuracy, keyed by object name."),
 ):
     """int8 bundle: static QDQ initializer calibrated on synthetic ROIs; dynamic int8 denoiser matmuls."""
     def go():
         _need_train_extra()
         from sixd_export.quantize import quantize_bundle
-        quantize_bundle(bundle, out, data, n_calib, denoiser)
+        acc = json.loads(accuracy.read_text()) if accuracy else None
+        quantize_bundle(bundle, out, data, n_calib, denoiser, accuracy=acc)
         console.print(f"int8 bundle written to {out}")
     run_guarded(go)

@@ -65,9 +65,11 @@ def quantize_denoiser_graph(src: Path, dst: Path) -> None:
     pre.unlink()
 
 
-def quantize_bundle(bundle_dir: Path, out_dir: Path, data_roots, n_calib: int = 64, denoiser: bool = True):
+def quantize_bundle(bundle_dir: Path, out_dir: Path, data_roots, n_calib: int = 64, denoiser: bool = True,
+                    accuracy: dict | None = None):
     """Copy a bundle, replace initializer.onnx by a static QDQ int8 version and (denoiser) the
-    encoder and step graphs by dynamic-int8 ones; update the manifest's hashes and precision."""
+    encoder and step graphs by dynamic-int8 ones; update the manifest's hashes and precision.
+    accuracy: the int8 bundle's own measured figures {obj_name: ...} (the fp32 record is dropped)."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
     b = load_bundle(bundle_dir)
@@ -102,7 +104,7 @@ def quantize_bundle(bundle_dir: Path, out_dir: Path, data_roots, n_calib: int = 
     m.precision = precision
     m.recipe = {**m.recipe, "quantize": {"from": str(b.path), "n_calib": len(rois), "denoiser": denoiser,
                                          "data": [str(d) for d in data_roots]}}
-    m.accuracy = {}                                   # an int8 bundle's accuracy is measured anew
+    m.accuracy = accuracy or {}                       # an int8 bundle's accuracy is measured anew
     (out_dir / MANIFEST).write_text(m.to_json())
     clear_index()
     return m

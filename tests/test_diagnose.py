@@ -46,6 +46,10 @@ def test_diagnose_on_real_photos(tiny_bundle, lmo_root, tmp_path):
     assert s["det_iou_median"] > 0.6
     for key in ("kp_err_px_det_heatmap", "kp_err_px_gt_diffusion"):
         assert s[key] > 0
+    for b in ("det", "gt"):
+        for m in ("heatmap", "diffusion"):
+            assert 0 <= s[f"add_{b}_{m}"] <= 100 and 0 <= s[f"add_true_depth_{b}_{m}"] <= 100
+            assert s[f"rot_err_deg_{b}_{m}"] is None or 0 <= s[f"rot_err_deg_{b}_{m}"] <= 180
     out = tmp_path / "d.json"
     r = CliRunner().invoke(app, ["diagnose", str(lmo_root), "--detections", str(dets), "--objects", "duck",
                                  "--model-dir", str(tiny_bundle.parent), "--limit", "1", "--json", str(out)])

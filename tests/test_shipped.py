@@ -8,8 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
+from sixd_infer.bundle import SHIPPED_DIR as BUNDLES       # the installed package's (the wheel's in CI)
+
 REPO = Path(__file__).resolve().parents[1]
-BUNDLES = REPO / "sixd_infer" / "bundles"
 LMO_NAMES = ["ape", "can", "cat", "driller", "duck", "eggbox", "glue", "holepuncher"]
 
 

@@ -5,7 +5,9 @@ pipeline runs twice, from the detector's box and from the ground-truth box (the 
 model's box), each in heatmap mode and in diffusion mode, and records:
   - detection: found or not, IoU of the detection box with the GT box;
   - keypoints: per-keypoint image-px error against the GT projection of the 3D keypoints;
-  - pose: ADD(-S) at 0.1 d (BOP's ADD for asymmetric, ADI for symmetric objects).
+  - pose: ADD(-S) at 0.1 d (BOP's ADD for asymmetric, ADI for symmetric objects), the rotation
+    error (deg, the closest symmetric equivalent), the depth error |z - z_gt| / z_gt (%) and the
+    ADD(-S) the same pose would have with its t moved along its ray to the true depth.
 The gap between the two boxes is what the detector costs; the keypoint error on real photographs
 against the same figure on a synthetic split is the domain gap; PnP's share is the difference
 between the ADD of PnP on the predicted keypoints and the ADD a keypoint error of that size allows
@@ -21,7 +23,8 @@ import numpy as np
 
 from ..errors import SixdError
 from ..metrics import add_or_adds, build_tree
-from ..pnp import project, solve_pnp
+from ..pnp import project, rotation_error_deg, solve_pnp
+from ..estimator import rescale_depth
 from .detections import load_detections, top_detections
 from .inout import BopDataset
 
@@ -72,6 +75,9 @@ class ObjectBudget:
     kp_err: dict = field(default_factory=lambda: {(b, m): [] for b in BOXES for m in MODES})    # median px per target
     correct: dict = field(default_factory=lambda: {(b, m): [] for b in BOXES for m in MODES})   # bool per target
     headroom: dict = field(default_factory=lambda: {m: [] for m in MODES})                       # GT box
+    rot_err: dict = field(default_factory=lambda: {(b, m): [] for b in BOXES for m in MODES})   # deg
+    depth_err: dict = field(default_factory=lambda: {(b, m): [] for b in BOXES for m in MODES})  # % of z_gt
+    correct_true_depth: dict = field(default_factory=lambda: {(b, m): [] for b in BOXES for m in MODES})
 
     def summary(self) -> dict:
         """Percentages and medians; ADD over all targets (a missed detection counts as wrong)."""
@@ -84,6 +90,9 @@ class ObjectBudget:
             for m in MODES:
                 out[f"kp_err_px_{b}_{m}"] = med(self.kp_err[(b, m)])
                 out[f"add_{b}_{m}"] = pct(self.correct[(b, m)], self.n_targets)
+                out[f"rot_err_deg_{b}_{m}"] = med(self.rot_err[(b, m)])
+                out[f"depth_err_pct_{b}_{m}"] = med(self.depth_err[(b, m)])
+                out[f"add_true_depth_{b}_{m}"] = pct(self.correct_true_depth[(b, m)], self.n_targets)
         for m in MODES:
             out[f"pnp_headroom_{m}"] = pct(self.headroom[m], len(self.headroom[m]))
         return out
@@ -142,6 +151,15 @@ def diagnose(dataset_root, detections_path, objects: list[int], *, model_dir=Non
                 ok = pose.success and add_or_adds(pose.R, pose.t, g.R, g.t, pts[t.obj_id], info.symmetric,
                                                   trees[t.obj_id]) < 0.1 * info.diameter
                 bud.correct[(b, m)].append(bool(ok))
+                if pose.success and pose.t[2] > 0:
+                    bud.rot_err[(b, m)].append(min(rotation_error_deg(pose.R, g.R @ S[:3, :3])
+                                                   for S in [np.eye(4)] + list(info.symmetries_discrete)))
+                    bud.depth_err[(b, m)].append(100.0 * abs(pose.t[2] - g.t[2]) / g.t[2])
+                    t_true = rescale_depth(pose.t, g.t[2])
+                    bud.correct_true_depth[(b, m)].append(bool(add_or_adds(
+                        pose.R, t_true, g.R, g.t, pts[t.obj_id], info.symmetric, trees[t.obj_id]) < 0.1 * info.diameter))
+                else:
+                    bud.correct_true_depth[(b, m)].append(False)
                 if b == "gt":
                     bud.headroom[m].append(pnp_headroom(kp3d, pts[t.obj_id], g.R, g.t, K, err, rng, info.diameter,
                                                          symmetric=info.symmetric, tree=trees[t.obj_id]))

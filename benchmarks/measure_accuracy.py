@@ -1,0 +1,92 @@
+"""Measure a bundle's ADD(-S) at 0.1 d on a held-out synthetic split and the real LM-O photographs,
+in both modes and every translation, and write the accuracy record that `sixd export --accuracy`
+and `sixd quantize --accuracy` put into the manifest (OUT, keyed by object name; the means and
+the settings chosen on the synthetic split go to OUT with suffix .summary.json).
+
+    python benchmarks/measure_accuracy.py BUNDLE --synthetic data/synth_test --out acc.json [--int8]
+
+Each measurement is what these commands give (written into the record beside the figures):
+    sixd bop ROOT --detections DETS --out r.csv --model-dir DIR [--no-diffusion|--diffusion] --translation T
+    sixd eval r.csv --dataset ROOT --json e.json
+Synthetic: GT visible boxes (`detections_gt.json` of `sixd synth --split test`); real: the BOP'22
+default CosyPose detections of ../shared/data/lmo. The record keeps, per object and split, the
+figures of the bundle's own translation (chosen on the synthetic split, see --choose) under
+"heatmap" / "diffusion", and every translation's under "by_translation".
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+from sixd_infer.bop.batch import run_bop
+from sixd_infer.bop.evaluate import evaluate
+from sixd_infer.bundle import TRANSLATIONS, load_bundle
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo"
+REAL_DETS = "detections/cosypose-maskrcnn-pbr_lmo-test.json"
+
+
+def measure(bundle: Path, root: Path, dets: Path, diffusion: bool, translation: str, int8: bool) -> dict:
+    """{obj_name: eval figures} and the mean, for one split, mode and translation."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "r.csv"
+        run_bop(root, dets, out, model_dir=bundle.parent, diffusion=diffusion, translation=translation,
+                precision="int8" if int8 else "fp32")
+        e = evaluate(out, root)
+    return {o["name"]: {k: o[k] for k in ("add_s_01d", "auc_add_s", "n_targets", "n_missing")}
+            for o in e["objects"].values()} | {"_mean": e["mean"]["add_s_01d"]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("bundle", type=Path)
+    ap.add_argument("--synthetic", type=Path, required=True, help="held-out `sixd synth --split test` root")
+    ap.add_argument("--synthetic-desc", default="held-out synthetic split")
+    ap.add_argument("--real", type=Path, default=REAL)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--int8", action="store_true", help="the bundle is an int8 variant")
+    ap.add_argument("--translations", default=",".join(TRANSLATIONS))
+    a = ap.parse_args()
+    b = load_bundle(a.bundle)
+    names = [o.obj_name for o in b.manifest.objects]
+    has_size = b.manifest.model_config.get("size_head", False)
+    trs = [t for t in a.translations.split(",") if t == "pnp" or has_size]
+    splits = {"synthetic": (a.synthetic, a.synthetic / "detections_gt.json", a.synthetic_desc + ", GT visible boxes"),
+              "real_lmo": (a.real, a.real / REAL_DETS, "the 100 real LM-O photographs in ../shared/data/lmo, "
+                                                      "BOP'22 default CosyPose detections")}
+    figures = {}
+    for split, (root, dets, _) in splits.items():
+        for mode in ("heatmap", "diffusion"):
+            for tr in trs:
+                figures[(split, mode, tr)] = r = measure(a.bundle, root, dets, mode == "diffusion", tr, a.int8)
+                print(f"{split:9s} {mode:9s} {tr:9s} mean {r['_mean']:5.1f}  " +
+                      " ".join(f"{n} {r[n]['add_s_01d']:.1f}" for n in names if n in r), flush=True)
+    # the translation and the mode are chosen on the synthetic split alone (mean over objects)
+    best_tr = max(trs, key=lambda t: figures[("synthetic", "heatmap", t)]["_mean"] +
+                  figures[("synthetic", "diffusion", t)]["_mean"])
+    best_mode = max(("heatmap", "diffusion"), key=lambda m: figures[("synthetic", m, best_tr)]["_mean"])
+    flag = " --int8" if a.int8 else ""
+    acc = {}
+    for n in names:
+        acc[n] = {}
+        for split, (root, dets, desc) in splits.items():
+            rec = {"data": desc, "command": f"sixd bop {root} --detections {dets} --out r.csv [--no-diffusion|--diffusion]"
+                                            f" --translation {best_tr}{flag}; sixd eval r.csv --dataset {root}",
+                   "translation": best_tr}
+            for mode in ("heatmap", "diffusion"):
+                if n in figures[(split, mode, best_tr)]:
+                    rec[mode] = figures[(split, mode, best_tr)][n]
+            rec["by_translation"] = {f"{mode}/{t}": round(figures[(split, mode, t)][n]["add_s_01d"], 2)
+                                     for mode in ("heatmap", "diffusion") for t in trs if n in figures[(split, mode, t)]}
+            acc[n][split] = rec
+    summary = {f"{s}/{m}/{t}": round(float(v["_mean"]), 2) for (s, m, t), v in figures.items()}
+    a.out.write_text(json.dumps(acc, indent=1))
+    side = a.out.with_suffix(".summary.json")
+    side.write_text(json.dumps({"chosen": {"translation": best_tr, "default_mode": best_mode}, "means": summary}, indent=1))
+    print(f"chosen on the synthetic split: translation {best_tr}, default mode {best_mode}; written {a.out}, {side}")
+
+
+if __name__ == "__main__":
+    main()
