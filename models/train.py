@@ -8,6 +8,7 @@ forward process (sixd_infer.diffusion.forward_sample), loss ||M_diff(d_k, f_app,
 from __future__ import annotations
 
 import json
+import pickle
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, replace
@@ -18,12 +19,13 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from sixd_infer.errors import SixdError
 from sixd_infer.diffusion import cosine_alpha_bar, forward_sample
 from sixd_infer.moc import fit_moc, heatmap_argmax, sample_moc
 
 from .config import ModelConfig, TrainConfig, config_from_dict
 from .datasets import RoiSampler, load_instances
-from .networks import build, select_heatmaps, upgrade_state
+from .networks import build, upgrade_state
 
 Progress = Callable[[str, int, int, float], None]   # (stage, iteration, total, loss)
 
@@ -69,8 +71,24 @@ def save_checkpoint(path: Path, **state) -> None:
     tmp.replace(path)
 
 
+def _numpy_globals() -> list:
+    """The numpy reconstructors a checkpoint's keypoint arrays and scalars need: plain arrays of
+    numeric dtypes, nothing that runs code (torch.load's weights_only allowlist)."""
+    import numpy._core.multiarray as ma
+    return [ma._reconstruct, ma.scalar, np.ndarray, np.dtype] + \
+        [type(np.dtype(t)) for t in (np.float64, np.float32, np.int64, np.int32, np.bool_)]
+
+
 def load_checkpoint(path: Path) -> dict:
-    return torch.load(path, map_location="cpu", weights_only=False)
+    """A checkpoint loaded with torch.load(weights_only=True): tensors, containers, numbers and plain
+    numpy arrays only, so a crafted file cannot run code. A file that needs more is refused."""
+    from torch.serialization import safe_globals
+    try:
+        with safe_globals(_numpy_globals()):
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        raise SixdError(f"checkpoint {path} holds objects other than tensors and arrays; refusing to load it "
+                        f"({str(e).splitlines()[-1][:120] if str(e) else 'unpickling error'})") from None
 
 
 def models_from_checkpoint(ck: dict):

@@ -215,3 +215,31 @@ def test_bop_batches_every_object_of_an_image_through_one_estimator(multi_run, t
     assert {r.obj_id for r in read_results(tmp_path / "r.csv")} <= {1, 9}
     with pytest.raises(SixdError, match="--translation"):
         batch.run_bop(lmo_root, dets, tmp_path / "r2.csv", objects="ape", model_dir=d, limit=1, translation="guess")
+
+
+class _Payload:
+    """Unpickling this runs code: what a hostile checkpoint would hold."""
+
+    def __reduce__(self):
+        import os
+        return (os.system, ("touch /tmp/sixd_pwned_by_checkpoint",))
+
+
+def test_checkpoint_that_would_run_code_is_refused(tmp_path):
+    import os
+
+    import torch
+
+    from sixd_infer.errors import SixdError
+    from sixd_models.train import load_checkpoint
+    p = tmp_path / "evil.pt"
+    torch.save({"initializer": {}, "x": _Payload()}, p)
+    if os.path.exists("/tmp/sixd_pwned_by_checkpoint"):
+        os.remove("/tmp/sixd_pwned_by_checkpoint")
+    with pytest.raises(SixdError, match="refusing to load"):
+        load_checkpoint(p)
+    assert not os.path.exists("/tmp/sixd_pwned_by_checkpoint")
+    ok = tmp_path / "ok.pt"                     # tensors, numbers, strings and plain numpy arrays load
+    torch.save({"w": torch.ones(2), "kp": np.zeros((3, 3)), "n": np.int64(4), "name": "duck"}, ok)
+    ck = load_checkpoint(ok)
+    assert ck["kp"].shape == (3, 3) and ck["name"] == "duck"
