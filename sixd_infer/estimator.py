@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .bundle import GRAPHS, TRANSLATIONS, Bundle, ObjectSpec, bundle_path, load_bundle
+from .bundle import GRAPHS, LIMITS, TRANSLATIONS, Bundle, ObjectSpec, bundle_path, load_bundle
 from .diffusion import cosine_alpha_bar, ddim_sample
 from .errors import SixdError
 from .moc import fit_moc, heatmap_argmax, sample_moc
@@ -80,12 +80,14 @@ def check_inputs(image: np.ndarray, K: np.ndarray, bbox) -> tuple[np.ndarray, np
     return image, K, bb
 
 
-def check_options(steps: int | None, samples: int | None) -> None:
-    """DDIM steps and sample sets, when given, are positive."""
-    if steps is not None and steps < 1:
-        raise SixdError("--steps must be >= 1")
-    if samples is not None and samples < 1:
-        raise SixdError("--samples must be >= 1")
+def check_options(steps: int | None, samples: int | None, seed: int = 0) -> None:
+    """DDIM steps and sample sets, when given, within [1, bundle.LIMITS]; the seed a non-negative integer."""
+    if steps is not None and not 1 <= steps <= LIMITS["ddim_steps"]:
+        raise SixdError(f"--steps must be in 1..{LIMITS['ddim_steps']}, got {steps}")
+    if samples is not None and not 1 <= samples <= LIMITS["n_samples"]:
+        raise SixdError(f"--samples must be in 1..{LIMITS['n_samples']}, got {samples}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise SixdError(f"--seed must be an integer >= 0, got {seed!r}")
 
 
 class PoseEstimator:
@@ -241,7 +243,7 @@ class PoseEstimator:
         depth) or "fused" (to the geometric mean of both depths); None: the bundle's choice.
         """
         image, K, bb = check_inputs(image, K, bbox)
-        check_options(steps, samples)
+        check_options(steps, samples, seed)
         oid = self.obj_id if obj is None else resolve_obj(obj, self.objects)
         tm: dict = {}
         t0 = time.perf_counter()
@@ -263,7 +265,7 @@ class PoseEstimator:
         """
         tm: dict = {}
         t0 = time.perf_counter()
-        check_options(steps, samples)
+        check_options(steps, samples, seed)
         checked = [check_inputs(image, K, b) for b in boxes]
         if not checked:
             return [], tm

@@ -50,6 +50,13 @@ def _nn_dist(index, query: np.ndarray) -> np.ndarray:
     return out
 
 
+def is_rotation(R, tol: float = 1e-3) -> bool:
+    """R (3,3) finite with R^T R = I (max abs deviation <= tol) and det R = +1: a proper rotation."""
+    R = np.asarray(R, np.float64)
+    return bool(R.shape == (3, 3) and np.all(np.isfinite(R)) and np.abs(R.T @ R - np.eye(3)).max() <= tol
+                and np.linalg.det(R) > 0)
+
+
 def adi(R_e, t_e, R_g, t_g, pts, tree=None) -> float:
     """ADD-S / ADI (Hinterstoisser et al., ACCV 2012): mean over model points x of the distance
     from R_g x + t_g to the nearest estimated-pose point R_e y + t_e (y over the model), mm.
@@ -59,6 +66,8 @@ def adi(R_e, t_e, R_g, t_g, pts, tree=None) -> float:
     serves every pose. Equals bop_toolkit's ``adi``.
     """
     R_e = np.asarray(R_e, np.float64)
+    if not is_rotation(R_e):         # the model-frame shortcut needs R_e^-1 = R_e^T: the definition instead
+        return float(_nn_dist(build_tree(transform_pts(pts, R_e, t_e)), transform_pts(pts, R_g, t_g)).mean())
     q = (transform_pts(pts, R_g, t_g) - np.asarray(t_e, np.float64).reshape(1, 3)) @ R_e
     if tree is None:
         tree = build_tree(pts)

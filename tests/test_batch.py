@@ -59,4 +59,7 @@ def test_bad_switch_is_an_error_not_a_run_of_failed_poses(tiny_bundle, lmo_root,
     from sixd_infer.errors import SixdError
     with pytest.raises(SixdError, match="--steps"):
         run_bop(lmo_root, dets, tmp_path / "r.csv", objects="duck", model_dir=tiny_bundle.parent, limit=1, steps=0)
-    assert not (tmp_path / "r.csv").exists()
+    for kw, flag in (({"seed": -1}, "--seed"), ({"samples": 10 ** 6}, "--samples"), ({"steps": 10 ** 5}, "--steps")):
+        with pytest.raises(SixdError, match=flag):
+            run_bop(lmo_root, dets, tmp_path / "r.csv", objects="duck", model_dir=tiny_bundle.parent, limit=1, **kw)
+    assert not (tmp_path / "r.csv").exists()              # no header-only file left behind

@@ -374,3 +374,19 @@ def test_real_peer_all_vertices_all_objects():
     assert round(rep["mean"]["add_s_01d"], 1) == 44.8
     assert rep["mean"]["auc_adds"] == pytest.approx(64.33695075, abs=1e-6)
     assert rep["mean"]["auc_add_s"] == pytest.approx(56.43201700, abs=1e-6)
+
+
+@needs_real
+def test_non_rotations_cannot_game_add_s(tmp_path):
+    """R = 0 (or 1e-9 I) with any t once scored ADD-S 100 % on eggbox and glue: such rows are now
+    rejected and counted, and the symmetric objects score 0."""
+    from sixd_infer.bop import read_results, write_results
+    from dataclasses import replace
+    rows = [replace(r, R=np.zeros((3, 3)) if i % 2 else 1e-9 * np.eye(3))
+            for i, r in enumerate(read_results(PEER[0])) if r.obj_id in (10, 11)]
+    p = tmp_path / "zero_R.csv"
+    write_results(p, rows)
+    rep = evaluate(p, LMO, objects="10,11", max_points=300)
+    assert rep["meta"]["n_estimates_not_rotation"] == len(rows) > 100
+    assert all(o["add_s_01d"] == 0.0 for o in rep["objects"].values())
+    assert any("not a rotation" in n for n in rep["meta"]["notes"])

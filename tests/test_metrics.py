@@ -123,3 +123,17 @@ def test_recall_is_strict():
     assert recall([0.0, np.inf, np.nan, 5.0], diameter=100) == pytest.approx(0.5)
     assert recall([19.9, 20.0], diameter=100, frac=0.2) == pytest.approx(0.5)
     assert math.isnan(recall([], diameter=100))
+
+
+def test_adi_is_the_definition_for_any_matrix(cloud):
+    """A scaled, reflected or zero R is no rigid motion: ADD-S then follows its definition (nearest
+    estimated point in the camera frame), not the R^T shortcut that would reward R = 0."""
+    from scipy.spatial import cKDTree
+    R_g, t = rot([0, 1, 1], 25), np.array([5.0, 0.0, 700.0])
+    for R_e in (np.zeros((3, 3)), 1e-9 * np.eye(3), 2.0 * R_g, R_g @ np.diag([1.0, 1.0, -1.0])):
+        est = cloud @ R_e.T + t
+        ref = cKDTree(est).query(cloud @ R_g.T + t)[0].mean()
+        assert adi(R_e, t, R_g, t, cloud) == pytest.approx(ref, rel=1e-9)
+    assert adi(np.zeros((3, 3)), t, R_g, t, cloud) > 20.0         # R = 0 is far from a pose, not 0 mm
+    assert metrics.is_rotation(R_g) and not metrics.is_rotation(R_g @ np.diag([1.0, 1.0, -1.0]))
+    assert not metrics.is_rotation(np.full((3, 3), np.nan)) and not metrics.is_rotation(1.01 * R_g)

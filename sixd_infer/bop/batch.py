@@ -65,7 +65,7 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
     from ..estimator import check_inputs, check_options
     from ..overlay import draw_pose
 
-    check_options(steps, samples)          # once here: inside the loop a SixdError means a bad detection box
+    check_options(steps, samples, seed)    # once here: inside the loop a SixdError means a bad detection box
     if translation is not None and translation not in TRANSLATIONS:
         raise SixdError(f"--translation {translation!r}: use one of {', '.join(TRANSLATIONS)}")
     ds = BopDataset(dataset_root)

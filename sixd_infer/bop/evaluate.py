@@ -118,6 +118,13 @@ def evaluate(results: str | Path | Sequence[Estimate], dataset_root: str | Path,
         raise SixdError(f"no target of {targets_src} can be evaluated: "
                         f"{len(no_image)} without image, {len(no_gt)} without ground truth")
 
+    # estimates whose R is not a rotation (scaled, reflected, zero, NaN) are rejected, as BOP's
+    # checks do: they would otherwise score under ADD-S, whose definition assumes a rigid motion
+    bad_R = [e for e in ests if not metrics.is_rotation(e.R)]
+    if bad_R:
+        notes.append(f"rejected {len(bad_R)} estimates whose R is not a rotation (R^T R != I or det R != 1): "
+                     "they count as missing")
+        ests = [e for e in ests if metrics.is_rotation(e.R)]
     # estimates of each (scene, im, obj), best score first (stable: file order among ties)
     by_key: dict[tuple[int, int, int], list[Estimate]] = {}
     for e in ests:
@@ -206,6 +213,7 @@ def evaluate(results: str | Path | Sequence[Estimate], dataset_root: str | Path,
         "skipped_no_gt": len(no_gt),
         "n_estimates": len(ests),
         "n_estimates_used": int(n_used),
+        "n_estimates_not_rotation": len(bad_R),
         "model_points": {str(o): int(len(ds.model_points(o, max_points))) for o in sorted(per_obj)},
         "max_points": max_points,
         "notes": notes,
