@@ -13,7 +13,9 @@ err_console = Console(stderr=True)
 
 
 def fail(msg: str, code: int = 1) -> None:
-    err_console.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
+    """One line on stderr; the message is escaped, so brackets from paths or values print as they are."""
+    from rich.markup import escape
+    err_console.print(f"[bold red]error:[/] {escape(msg)}", highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
 

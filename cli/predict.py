@@ -8,6 +8,7 @@ from typing import Optional
 import cv2
 import numpy as np
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from sixd_infer.errors import SixdError
@@ -74,24 +75,32 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
     d["image"] = str(image)
     d["model"] = str(est.bundle.path)
     if out:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(d, indent=1))
-        console.print(f"pose written to {out}")
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(d, indent=1))
+        except OSError as e:
+            raise SixdError(f"cannot write --out {out} ({e.strerror or e.__class__.__name__}): give a file path "
+                            "in a writable folder") from None
+        console.print(f"pose written to {escape(str(out))}", highlight=False)
     if overlay:
         vis = draw_pose(cv2.cvtColor(img, cv2.COLOR_RGB2BGR), pose.R, pose.t, K, spec.bbox_3d,
                         0.5 * spec.diameter, keypoints_2d=pose.keypoints_2d, label=f"{pose.obj_name} {pose.score:.2f}")
         x, y, w, h = (int(round(v)) for v in bb)
         cv2.rectangle(vis, (x, y), (x + w - 1, y + h - 1), (200, 200, 200), 1)
-        overlay.parent.mkdir(parents=True, exist_ok=True)
-        if not cv2.imwrite(str(overlay), vis):
+        try:
+            overlay.parent.mkdir(parents=True, exist_ok=True)
+            ok = not overlay.is_dir() and cv2.imwrite(str(overlay), vis)
+        except (OSError, cv2.error):
+            ok = False
+        if not ok:
             raise SixdError(f"cannot write overlay {overlay}: use a .png or .jpg path in a writable folder")
-        console.print(f"overlay written to {overlay}")
+        console.print(f"overlay written to {escape(str(overlay))}", highlight=False)
     if not pose.success:
         raise SixdError(f"no pose: {pose.reason}")
 
 
 def show(pose) -> None:
-    t = Table(title=f"{pose.obj_name} (obj {pose.obj_id})", show_header=False)
+    t = Table(title=escape(f"{pose.obj_name} (obj {pose.obj_id})"), show_header=False)
     R = pose.R
     t.add_row("R", "\n".join("  ".join(f"{v:+.5f}" for v in row) for row in R))
     t.add_row("t (mm)", "  ".join(f"{v:.2f}" for v in pose.t))

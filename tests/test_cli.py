@@ -1,5 +1,6 @@
 """`sixd predict` end to end on a tiny bundle, and its one-line errors for bad input."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -98,3 +99,22 @@ def test_predict_int8_picks_the_int8_bundle(tiny_bundle, tiny_data, example, mon
     quantize_bundle(d / "duck", d / "duck-int8", [tiny_data], n_calib=8)
     run(*args, "--out", tmp / "i8.json")
     assert json.loads((tmp / "i8.json").read_text())["model"] == str(d / "duck-int8")
+
+
+def test_bad_output_paths_and_markup_are_one_line_errors(tmp_path):
+    """--out a folder, --overlay with an unknown extension, --seed -1, and a message holding [brackets]:
+    one escaped line, exit 1, no traceback."""
+    from typer.testing import CliRunner
+
+    from sixd_cli.main import app
+    ex = Path(__file__).resolve().parents[1] / "examples" / "eggbox"
+    base = ["predict", str(ex / "000000.png"), "--obj", "eggbox", "--camera", str(ex / "camera.json"),
+            "--bbox", "333,121,128,122", "--no-diffusion"]
+    for extra, words in (([ "--out", str(tmp_path)], "cannot write --out"),
+                         (["--overlay", str(tmp_path / "o.xyz")], "cannot write overlay"),
+                         (["--seed", "-1"], "--seed")):
+        r = CliRunner().invoke(app, base + extra)
+        assert r.exit_code == 1 and words in r.output and "Traceback" not in r.output, r.output
+    odd = tmp_path / "[bold]x[/bold].png"
+    r = CliRunner().invoke(app, ["predict", str(odd), "--obj", "duck", "--bbox", "1,1,5,5", "--K", "1,1,1,1"])
+    assert r.exit_code == 1 and "[bold]x[/bold].png" in r.output, r.output

@@ -128,6 +128,10 @@ class ResultsWriter:
                             "or remove it")
         if not self.path.parent.is_dir():
             raise SixdError(f"folder of results file does not exist: {self.path.parent}")
+        if self.path.is_dir():
+            raise SixdError(f"--out {self.path} is a folder: give a results file path (r.csv)")
+        if not os.access(self.path.parent, os.W_OK):
+            raise SixdError(f"cannot write results into {self.path.parent}: give --out in a writable folder")
         journal: list[tuple[ImageKey, int, int]] = []
         if exists and resume:
             journal = self._repair()
