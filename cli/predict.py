@@ -40,18 +40,10 @@ def intrinsics(K_text: Optional[str], camera: Optional[Path], image_path: Path) 
     raise SixdError("no intrinsics: give --K fx,fy,cx,cy or --camera camera.json")
 
 
-def read_image(path: Path) -> np.ndarray:
-    if not path.is_file():
-        raise SixdError(f"image {path} not found")
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise SixdError(f"cannot read image {path}: not an image file OpenCV can decode")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-
 def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, seed, diffusion, steps,
              samples, device, threads, int8, translation=None):
     from sixd_infer.estimator import PoseEstimator
+    from sixd_infer.images import read_rgb
     from sixd_infer.objects import resolve_obj
     from sixd_infer.overlay import draw_pose
 
@@ -61,7 +53,9 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
     if bbox is None:
         raise SixdError("no box: give --bbox x,y,w,h in px (this command has no detector yet)")
     bb = parse_floats(bbox, 4, "--bbox")
-    img = read_image(image)
+    img, note = read_rgb(image, with_note=True)
+    if note:
+        err_console.print(f"note: {escape(str(image))}: {note}", highlight=False)
     K = intrinsics(K_text, camera, image)
     est = PoseEstimator.from_bundle(Path(model) if model else oid, model_dir, threads=threads, device=device,
                                     precision="int8" if int8 else None)

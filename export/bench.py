@@ -53,6 +53,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from sixd_infer.errors import SixdError
+from sixd_infer.images import read_rgb
 
 STAGES = ("roi", "initializer", "moc", "encoder", "ddim", "pnp", "total")
 GRAPH_OPS = ("Conv", "ConvTranspose", "MatMul", "Gemm", "MultiHeadAttention")
@@ -282,14 +283,6 @@ def load_frames(dataset: Path | str, detections: Path | str | None, obj_id: int,
     if not frames:
         raise SixdError(f"no images with detections under {ds.root}")
     return frames
-
-
-def read_rgb(path: Path) -> np.ndarray:
-    import cv2
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise SixdError(f"cannot read image {path}")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 class ImageCache(dict):

@@ -10,6 +10,7 @@ import numpy as np
 
 from sixd_infer.bop.inout import read_json
 from sixd_infer.errors import SixdError
+from sixd_infer.images import read_rgb
 from sixd_infer.objects import obj_name
 from sixd_infer.pnp import project
 from sixd_infer.roi import Roi, roi_from_bbox
@@ -193,10 +194,7 @@ class RoiSampler:
     def image(self, path: Path) -> np.ndarray:
         img = self.cache.get(path)
         if img is None:
-            bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-            if bgr is None:
-                raise SixdError(f"cannot read training image {path}")
-            img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            img = read_rgb(path)
             if self.cache_images:
                 self.cache[path] = img
         return img

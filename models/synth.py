@@ -23,12 +23,10 @@ import cv2
 import numpy as np
 
 from sixd_infer.errors import SixdError
+from sixd_infer.objects import LMO_K
 
 from .render import Light, Material, Mesh, load_mesh, make_renderer, mask_bbox, mesh_from_trimesh
 
-# LM-O / LINEMOD camera, 640 x 480.
-LMO_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
-LMO_SIZE = (640, 480)
 
 # Fast PNG settings (zlib level 1, SUB filter; Huffman-only for the noisy RGB): ~3x faster than defaults.
 _SUB = [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB] if hasattr(cv2, "IMWRITE_PNG_FILTER") else []

@@ -7,6 +7,8 @@ from __future__ import annotations
 import re
 from typing import Iterable
 
+import numpy as np
+
 from .errors import SixdError
 
 #: LM-O (Brachmann et al. 2014, BOP version) object ids -> names.
@@ -20,6 +22,8 @@ LMO_OBJECTS: dict[int, str] = {
     11: "glue",
     12: "holepuncher",
 }
+#: The LM-O / LINEMOD camera (Brachmann et al. 2014; BOP lmo camera.json), 640 x 480 px.
+LMO_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 _NAME_TO_ID = {name: obj_id for obj_id, name in LMO_OBJECTS.items()}
 _OBJ_RE = re.compile(r"^(?:obj_?)?0*(\d+)$", re.IGNORECASE)
 

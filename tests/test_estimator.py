@@ -9,7 +9,7 @@ import pytest
 
 from sixd_infer.errors import SixdError
 
-K = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1]])
+from sixd_infer.objects import LMO_K as K  # noqa: E402
 
 
 @pytest.fixture(scope="module")

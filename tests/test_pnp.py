@@ -10,7 +10,7 @@ import pytest
 from sixd_infer.errors import SixdError
 from sixd_infer.pnp import PoseResult, project, rotation_error_deg, solve_multi, solve_pnp
 
-K_LMO = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+from sixd_infer.objects import LMO_K as K_LMO  # noqa: E402
 T_LMO = np.array([50.0, -30.0, 900.0])
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 

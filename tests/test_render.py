@@ -9,7 +9,7 @@ from sixd_infer.errors import SixdError
 from sixd_models.render import GLRenderer, NumpyRenderer, load_mesh, make_renderer, mesh_from_trimesh
 
 W, H = 640, 480
-K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+from sixd_infer.objects import LMO_K as K  # noqa: E402
 DUCK = "/work/shared/data/lmo/models/obj_000009.ply"
 
 

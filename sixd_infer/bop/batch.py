@@ -12,6 +12,7 @@ import numpy as np
 
 from ..bundle import TRANSLATIONS, find_bundle, list_bundles, load_bundle
 from ..errors import SixdError
+from ..images import read_rgb
 from ..objects import obj_name, resolve_obj
 from .detections import check_detections, load_detections, top_detections
 from .inout import BopDataset, Estimate
@@ -99,12 +100,9 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
         summary.n_images_resumed = len(images) - len(todo)
         for n_done, (scene, im) in enumerate(todo):
             t_img = time.perf_counter()
-            bgr = cv2.imread(str(ds.image_path(scene, im)), cv2.IMREAD_COLOR)
-            if bgr is None:
-                raise SixdError(f"cannot read image {ds.image_path(scene, im)}")
-            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            rgb = read_rgb(ds.image_path(scene, im))
             K = ds.K(scene, im)
-            rows, vis, det_time = [], (bgr.copy() if vis_dir else None), 0.0
+            rows, vis, det_time = [], (cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR) if vis_dir else None), 0.0
             jobs: dict[int, list] = defaultdict(list)          # id(estimator) -> [(obj_id, detection)]
             for tg in by_image[(scene, im)]:
                 summary.n_targets += 1

@@ -18,13 +18,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable
 
-import cv2
 import numpy as np
 
 from ..errors import SixdError
 from ..metrics import add_or_adds, build_tree
 from ..pnp import project, rotation_error_deg, solve_pnp
 from ..estimator import rescale_depth
+from ..images import read_rgb
 from .detections import load_detections, top_detections
 from .inout import BopDataset
 
@@ -123,7 +123,7 @@ def diagnose(dataset_root, detections_path, objects: list[int], *, model_dir=Non
         kp3d = e.objects[t.obj_id].keypoints_3d
         if key != (t.scene_id, t.im_id):                 # each image is read once
             key = (t.scene_id, t.im_id)
-            img = cv2.cvtColor(cv2.imread(str(ds.image_path(*key))), cv2.COLOR_BGR2RGB)
+            img = read_rgb(ds.image_path(*key))
         K = ds.K(t.scene_id, t.im_id)
         gts = ds.gt(t.scene_id, t.im_id, t.obj_id)
         gt_boxes = [projected_box(pts[t.obj_id], g.R, g.t, K, img.shape[1], img.shape[0]) for g in gts]
