@@ -21,6 +21,11 @@ def diagnose(
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N images."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the figures to this JSON file."),
     seed: int = typer.Option(0, "--seed"),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    threads: int = typer.Option(2, "--threads", help="onnxruntime threads."),
+    int8: bool = typer.Option(False, "--int8", help="Use the objects' int8 bundles."),
+    translation: Optional[str] = typer.Option(None, "--translation",
+                                              help="pnp, size_head or fused (default: the bundle's choice)."),
 ):
     """Run each target from the detection box and from the GT box, in heatmap and diffusion mode:
     detection rate and IoU, median keypoint error (px), ADD(-S) at 0.1 d, and PnP headroom (the ADD
@@ -29,11 +34,12 @@ def diagnose(
     from sixd_infer.bop.diagnose import diagnose as run
 
     def go():
-        ids = select_objects(objects, model_dir)
+        ids = select_objects(objects, model_dir, "int8" if int8 else None)
         with Progress(TextColumn("targets"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                       console=console, transient=True) as pg:
             task = pg.add_task("diagnose", total=None)
-            rep = run(dataset, detections, ids, model_dir=model_dir, limit=limit, seed=seed,
+            rep = run(dataset, detections, ids, model_dir=model_dir, limit=limit, seed=seed, threads=threads,
+                      device=device, precision="int8" if int8 else None, translation=translation,
                       progress=lambda i, n: pg.update(task, completed=i, total=n))
         t = Table(title=f"error budget on {dataset}")
         t.add_column("figure")

@@ -99,12 +99,14 @@ class ObjectBudget:
 
 
 def diagnose(dataset_root, detections_path, objects: list[int], *, model_dir=None, limit: int | None = None,
-             seed: int = 0, threads: int = 2, progress: Callable[[int, int], None] | None = None) -> dict:
-    """{obj_id: ObjectBudget.summary()} over the targets of the split's test_targets_bop19.json."""
+             seed: int = 0, threads: int = 2, device: str = "cpu", precision: str | None = None,
+             translation: str | None = None, progress: Callable[[int, int], None] | None = None) -> dict:
+    """{obj_id: ObjectBudget.summary()} over the targets of the split's test_targets_bop19.json
+    (precision "fp32" | "int8", translation as in PoseEstimator.predict)."""
     from .batch import object_estimators
     ds = BopDataset(dataset_root)
     dets = load_detections(detections_path)
-    est = object_estimators(objects, model_dir, threads=threads)
+    est = object_estimators(objects, model_dir, precision, threads=threads, device=device)
     targets = [t for t in ds.targets() if t.obj_id in est and ds.has_image(t.scene_id, t.im_id)
                and ds.has_gt(t.scene_id, t.im_id)]
     images = sorted({(t.scene_id, t.im_id) for t in targets})
@@ -145,7 +147,8 @@ def diagnose(dataset_root, detections_path, objects: list[int], *, model_dir=Non
                 if boxes[b] is None or boxes[b][2] < 2 or boxes[b][3] < 2:
                     bud.correct[(b, m)].append(False)
                     continue
-                pose = e.predict(img, K, boxes[b], obj=t.obj_id, diffusion=(m == "diffusion"), seed=seed)
+                pose = e.predict(img, K, boxes[b], obj=t.obj_id, diffusion=(m == "diffusion"), seed=seed,
+                                 translation=translation)
                 err = min(float(np.median(np.linalg.norm(pose.keypoints_2d - uv, axis=1))) for uv in gt_uvs)
                 bud.kp_err[(b, m)].append(err)
                 ok = pose.success and add_or_adds(pose.R, pose.t, g.R, g.t, pts[t.obj_id], info.symmetric,
