@@ -1,4 +1,4 @@
-"""Where each millisecond of a pose goes (issue 6): the same measurement as `sixd bench`.
+"""Where each millisecond of a pose goes: the same measurement as `sixd bench`.
 
     python benchmarks/bench_pipeline.py --config paper --repeats 20 --json bench_paper.json
     python benchmarks/bench_pipeline.py --bundle duck --checkpoint ../runs/duck_small/stage2.pt

@@ -1,4 +1,4 @@
-"""`sixd bench`: per-stage timings, graph GFLOP/s vs a matmul peak, torch baseline, memory (issue 6)."""
+"""`sixd bench`: per-stage timings, graph GFLOP/s vs a matmul peak, torch baseline, memory."""
 from __future__ import annotations
 
 import shlex

@@ -105,7 +105,7 @@ def train(
         out.mkdir(parents=True, exist_ok=True)
         kp_path = out / "keypoints.json"
         saved = json.loads(kp_path.read_text()) if kp_path.exists() else {}
-        if isinstance(saved, list):                      # one-object runs of session 1
+        if isinstance(saved, list):                      # one-object runs of the first format
             saved = {str(ids[0]): saved}
         for o, m in zip(ids, metas):
             if str(o) not in saved:

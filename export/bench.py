@@ -1,4 +1,4 @@
-"""Pipeline benchmark (issue 6): where each millisecond of a pose goes, on real LM-O ROIs.
+"""Pipeline benchmark: where each millisecond of a pose goes, on real LM-O ROIs.
 
     res = run_benchmark(BenchOptions(config="paper", repeats=10))   # dict, JSON-serialisable
     res["single"]["ort"]["stages"]["ddim"]["median"]                 # ms

@@ -40,7 +40,7 @@ class ModelConfig:
     # (the paper's "heatmaps as condition" variant); "none": f_app only (the paper's full method).
     condition: str = "heatmap_argmax"
     # Objects served by one network (GDR-Net style): a shared backbone and denoiser, per-object
-    # heatmap channels and keypoint embeddings. Export specialises it to one object per bundle.
+    # heatmap channels, depth outputs and keypoint embeddings; the export writes one bundle for all.
     n_objects: int = 1
     # "resnet" (from scratch, blocks/widths) or "efficientnet_lite0|1|2" (ImageNet-pretrained, to
     # stride 16; backbone_blocks keeps the first n MBConv blocks, None all of them).

@@ -315,30 +315,7 @@ def select_heatmaps(heatmaps: torch.Tensor, obj: torch.Tensor, n: int) -> torch.
     return heatmaps.view(b, -1, n, h, w)[torch.arange(b), obj]
 
 
-# Per-object parameters: name -> how to take object o's slice of it (N keypoints per object).
-_OBJECT_SLICES = {
-    "head.6.weight": lambda t, o, n: t[o * n:(o + 1) * n],
-    "head.6.bias": lambda t, o, n: t[o * n:(o + 1) * n],
-    "size_head.8.weight": lambda t, o, n: t[o:o + 1],
-    "size_head.8.bias": lambda t, o, n: t[o:o + 1],
-    "encoder.anchor_embed": lambda t, o, n: t[o:o + 1],
-    "step.kp_embed": lambda t, o, n: t[o:o + 1],
-}
-
-
 def upgrade_state(state: dict) -> dict:
     """Checkpoints written before n_objects existed hold (N,d) embeddings; make them (1,N,d)."""
     return {k: (v.unsqueeze(0) if k.endswith(("anchor_embed", "kp_embed")) and v.dim() == 2 else v)
             for k, v in state.items()}
-
-
-def specialise(cfg: ModelConfig, init: Initializer, den: Denoiser, o: int):
-    """The single-object networks (n_objects = 1) that compute exactly object o's outputs."""
-    from dataclasses import replace
-    one = replace(cfg, n_objects=1)
-    init1, den1 = build(one)
-    n = cfg.n_keypoints
-    for src, dst in ((init, init1), (den, den1)):
-        sd = {k: _OBJECT_SLICES[k](v, o, n) if k in _OBJECT_SLICES else v for k, v in src.state_dict().items()}
-        dst.load_state_dict(sd)
-    return one, init1.eval(), den1.eval()

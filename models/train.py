@@ -103,7 +103,7 @@ def models_from_checkpoint(ck: dict):
 
 def checkpoint_objects(ck: dict) -> list[tuple[int, np.ndarray, dict]]:
     """[(BOP obj_id, keypoints_3d (N,3) mm, object meta)] in the network's object order."""
-    if "obj_ids" not in ck:                       # single-object checkpoints of session 1
+    if "obj_ids" not in ck:                       # single-object checkpoints of the first format
         return [(int(ck["obj_id"]), np.asarray(ck["keypoints_3d"]), ck["meta"])]
     kp = np.asarray(ck["keypoints_3d"])
     return [(int(o), kp[i], m) for i, (o, m) in enumerate(zip(ck["obj_ids"], ck["metas"]))]

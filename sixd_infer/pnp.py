@@ -22,7 +22,7 @@ import numpy as np
 
 from .errors import SixdError
 
-# Defaults chosen by measurement (benchmarks/bench_pnp.py --sweep and the closing note of issue 3;
+# Defaults chosen by measurement (benchmarks/bench_pnp.py --sweep;
 # synthetic LM-O-like views, N=128, noise sigma 0.5-3 px per axis, 0-70 % outliers, error in excess
 # of least squares on the true inliers): with LM refinement AP3P, P3P, EPnP and SQPnP minimal
 # samples are equally accurate; AP3P/P3P samples (4 points) are the cheapest per RANSAC iteration
