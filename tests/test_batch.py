@@ -1,4 +1,5 @@
 """`sixd bop` over the real LM-O photographs with a tiny bundle: rows, resume, summary."""
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -63,3 +64,39 @@ def test_bad_switch_is_an_error_not_a_run_of_failed_poses(tiny_bundle, lmo_root,
         with pytest.raises(SixdError, match=flag):
             run_bop(lmo_root, dets, tmp_path / "r.csv", objects="duck", model_dir=tiny_bundle.parent, limit=1, **kw)
     assert not (tmp_path / "r.csv").exists()              # no header-only file left behind
+
+
+def test_shipped_bundle_through_sixd_bop_gives_poses_that_match_the_ground_truth(lmo_root, dets, tmp_path):
+    """The public path end to end on real photographs: the shipped duck bundle (ADD: asymmetric, so
+    a transposed R cannot pass) through run_bop, rows checked against the GT poses by sixd eval; a
+    dropped --diffusion changes no row."""
+    from sixd_infer.bop.evaluate import evaluate
+    out_h, out_d = tmp_path / "h.csv", tmp_path / "d.csv"
+    from sixd_infer.bop import BopDataset
+    from sixd_infer.pnp import rotation_error_deg
+    run_bop(lmo_root, dets, out_h, objects="duck", diffusion=False)
+    rep = evaluate(out_h, lmo_root, objects="duck")["objects"]["9"]
+    assert rep["n_correct"] >= 8, rep              # measured 10 of 92 (a transposed R: 6)
+    ds = BopDataset(lmo_root)
+    err = []
+    for r in read_results(out_h):
+        g = min(ds.gt(r.scene_id, r.im_id, 9), key=lambda g: np.linalg.norm(g.t - r.t))
+        err.append(rotation_error_deg(r.R, g.R))
+    assert np.median(err) < 45.0, np.median(err)   # the rotation itself against the GT poses
+    run_bop(lmo_root, dets, out_d, objects="duck", limit=3, diffusion=True, samples=2, steps=2)
+    rows_h = {(r.scene_id, r.im_id): r for r in read_results(out_h)}
+    rows_d = read_results(out_d)
+    assert rows_d and any(abs(rows_h[(r.scene_id, r.im_id)].t - r.t).max() > 1e-3 for r in rows_d)
+
+
+def test_an_unreadable_image_is_skipped_with_a_note(tiny_bundle, lmo_root, dets, tmp_path):
+    import shutil
+    root = tmp_path / "lmo"
+    shutil.copytree(lmo_root, root, ignore=shutil.ignore_patterns("*.ply"))
+    for ply in (lmo_root / "models").glob("*.ply"):
+        (root / "models" / ply.name).symlink_to(ply)
+    first = sorted((root / "test" / "000002" / "rgb").glob("*.png"))[0]
+    first.write_bytes(b"broken")
+    s = run_bop(root, dets, tmp_path / "r.csv", objects="duck", model_dir=tiny_bundle.parent, limit=2,
+                diffusion=False)
+    assert s.n_unreadable == 1 and s.n_images == 1 and any("cannot read image" in m for m in s.messages)

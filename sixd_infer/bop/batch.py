@@ -27,6 +27,7 @@ class BatchSummary:
     n_estimates: int = 0              # rows written
     n_no_detection: int = 0           # targets without any detection of their object
     n_failed: int = 0                 # detections whose pose failed (no row)
+    n_unreadable: int = 0             # images that could not be read (skipped, not marked done)
     messages: list[str] = field(default_factory=list)
     timings_ms: dict = field(default_factory=lambda: defaultdict(lambda: defaultdict(list)))  # obj -> stage -> [ms]
     complete: bool = False
@@ -100,7 +101,12 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
         summary.n_images_resumed = len(images) - len(todo)
         for n_done, (scene, im) in enumerate(todo):
             t_img = time.perf_counter()
-            rgb = read_rgb(ds.image_path(scene, im))
+            try:
+                rgb = read_rgb(ds.image_path(scene, im))
+            except SixdError as e:                       # an unreadable image: skipped, never the whole run
+                summary.n_unreadable += 1
+                summary.messages.append(f"skipped: {e}")
+                continue
             K = ds.K(scene, im)
             rows, vis, det_time = [], (cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR) if vis_dir else None), 0.0
             jobs: dict[int, list] = defaultdict(list)          # id(estimator) -> [(obj_id, detection)]
