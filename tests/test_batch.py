@@ -100,3 +100,28 @@ def test_an_unreadable_image_is_skipped_with_a_note(tiny_bundle, lmo_root, dets,
     s = run_bop(root, dets, tmp_path / "r.csv", objects="duck", model_dir=tiny_bundle.parent, limit=2,
                 diffusion=False)
     assert s.n_unreadable == 1 and s.n_images == 1 and any("cannot read image" in m for m in s.messages)
+
+
+def test_resume_with_other_settings_is_refused_and_a_second_writer_is_locked_out(tiny_bundle, lmo_root, dets, tmp_path):
+    from sixd_infer.bop import ResultsWriter
+    from sixd_infer.errors import SixdError
+    out = tmp_path / "r.csv"
+    run_bop(lmo_root, dets, out, objects="duck", model_dir=tiny_bundle.parent, limit=1, diffusion=False)
+    before = out.read_text()
+    with pytest.raises(SixdError, match="other settings.*diffusion"):
+        run_bop(lmo_root, dets, out, objects="duck", model_dir=tiny_bundle.parent, limit=2, resume=True,
+                diffusion=True, steps=1, samples=1)
+    other = tmp_path / "dets.json"
+    other.write_text("[]")
+    with pytest.raises(SixdError, match="detections_sha256"):
+        run_bop(lmo_root, other, out, objects="duck", model_dir=tiny_bundle.parent, limit=2, resume=True,
+                diffusion=False)
+    assert out.read_text() == before                        # nothing lost, nothing mixed in
+    s = run_bop(lmo_root, dets, out, objects="duck", model_dir=tiny_bundle.parent, limit=2, resume=True,
+                diffusion=False)
+    assert s.n_images_resumed == 1 and s.n_images == 1
+    w1 = ResultsWriter(tmp_path / "x.csv")
+    with pytest.raises(SixdError, match="another run is writing x.csv"):
+        ResultsWriter(tmp_path / "x.csv", resume=True)
+    w1.close()
+    ResultsWriter(tmp_path / "x.csv", resume=True).close()  # free again once the first run closed

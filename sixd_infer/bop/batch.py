@@ -1,6 +1,7 @@
 """Batch over a BOP test split with a detector's boxes, writing a BOP results CSV image by image."""
 from __future__ import annotations
 
+import hashlib
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -93,7 +94,14 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
         images = images[:max(0, int(limit))]
     if vis_dir:
         Path(vis_dir).mkdir(parents=True, exist_ok=True)
-    writer = ResultsWriter(out_csv, resume=resume)
+    bundles = sorted({str(e.bundle.path) for e in estimators.values()})
+    settings = {"detections_sha256": hashlib.sha256(Path(detections_path).read_bytes()).hexdigest(),
+                "objects": sorted(estimators), "bundles": bundles,
+                "graphs_sha256": sorted({e.bundle.manifest.graphs["initializer"]["sha256"] for e in estimators.values()}),
+                "diffusion": diffusion, "steps": steps, "samples": samples, "seed": seed,
+                "precision": precision, "translation": translation,
+                "targets": str(targets_path) if targets_path else None}
+    writer = ResultsWriter(out_csv, resume=resume, settings=settings)
     if writer.repaired:
         summary.messages.append(f"resume: {writer.repaired}")
     try:

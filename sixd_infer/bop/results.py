@@ -4,6 +4,7 @@ image by image (ResultsWriter), so a batch run never loses finished results.
 """
 from __future__ import annotations
 
+import json
 import math
 import os
 from pathlib import Path
@@ -98,6 +99,23 @@ def progress_path(path: str | Path) -> Path:
     return path.with_name(path.name + ".progress")
 
 
+def _lock_file(path: Path):
+    """An open file holding an exclusive non-blocking lock (fcntl.flock) for the run; a SixdError when
+    another run holds it. Where fcntl is missing (Windows) nothing is locked."""
+    f = open(path, "a+b")
+    try:
+        import fcntl
+    except ImportError:
+        return f
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.close()
+        raise SixdError(f"another run is writing {path.name[:-len('.lock')]} (it holds {path}); wait for it "
+                        "or write another file") from None
+    return f
+
+
 class ResultsWriter:
     """Appends rows to a BOP results CSV, one image at a time, crash-safe.
 
@@ -116,9 +134,13 @@ class ResultsWriter:
     the run has covered every image: it removes the journal, leaving the plain BOP CSV.
     """
 
-    def __init__(self, path: str | Path, resume: bool = False, overwrite: bool = False):
+    def __init__(self, path: str | Path, resume: bool = False, overwrite: bool = False,
+                 settings: dict | None = None):
+        """settings: what produced the rows (mode, objects, detections hash, ...), JSON-serialisable;
+        recorded beside the CSV, and a resume with other settings is refused, naming what differs."""
         self.path = Path(path)
         self.progress_path = progress_path(self.path)
+        self.settings_path = self.path.with_name(self.path.name + ".settings.json")
         self.done: set[ImageKey] = set()
         self.n_rows_existing = 0  # rows kept from an earlier run
         self.repaired: str | None = None  # what resume cut off, for the user
@@ -132,6 +154,16 @@ class ResultsWriter:
             raise SixdError(f"--out {self.path} is a folder: give a results file path (r.csv)")
         if not os.access(self.path.parent, os.W_OK):
             raise SixdError(f"cannot write results into {self.path.parent}: give --out in a writable folder")
+        self._lock = _lock_file(self.path.with_name(self.path.name + ".lock"))
+        try:
+            self._open(exists, resume, settings)
+        except BaseException:
+            self._lock.close()
+            raise
+
+    def _open(self, exists: bool, resume: bool, settings: dict | None) -> None:
+        if exists and resume and settings is not None:
+            self._check_settings(settings)
         journal: list[tuple[ImageKey, int, int]] = []
         if exists and resume:
             journal = self._repair()
@@ -147,6 +179,20 @@ class ResultsWriter:
         os.replace(tmp, self.progress_path)
         self._journal = open(self.progress_path, "ab", buffering=0)
         self._f = open(self.path, "ab", buffering=0)
+        if settings is not None:
+            self.settings_path.write_text(json.dumps(settings, indent=1, sort_keys=True))
+
+    def _check_settings(self, settings: dict) -> None:
+        try:
+            old = json.loads(self.settings_path.read_text())
+        except (OSError, ValueError):
+            return                       # a file from elsewhere or an older run: nothing to compare
+        new = json.loads(json.dumps(settings))
+        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+        if diff:
+            what = "; ".join(f"{k}: {str(old.get(k))[:60]} -> {str(new.get(k))[:60]}" for k in diff)
+            raise SixdError(f"{self.path} was written with other settings ({what}); resume it with the same "
+                            "settings or write a new file")
 
     # -- resume
     def _read_journal(self, csv_size: int):
@@ -292,17 +338,19 @@ class ResultsWriter:
         self.done.add(key)
 
     def finish(self) -> None:
-        """Close and remove the progress journal: the run covered every image."""
+        """Close and remove the progress journal: the run covered every image (the settings record
+        stays beside the CSV, saying what produced it)."""
         self.close()
-        try:
-            self.progress_path.unlink()
-        except FileNotFoundError:
-            pass
+        for f in (self.progress_path, self.path.with_name(self.path.name + ".lock")):
+            try:
+                f.unlink()
+            except FileNotFoundError:
+                pass
 
     def close(self) -> None:
-        for f in (getattr(self, "_f", None), getattr(self, "_journal", None)):
+        for f in (getattr(self, "_f", None), getattr(self, "_journal", None), getattr(self, "_lock", None)):
             if f is not None and not f.closed:
-                f.close()
+                f.close()                # closing the lock file releases the lock
 
     def __enter__(self) -> "ResultsWriter":
         return self
