@@ -57,6 +57,12 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
     if note:
         err_console.print(f"note: {escape(str(image))}: {note}", highlight=False)
     K = intrinsics(K_text, camera, image)
+    if camera:
+        from sixd_infer.bop import camera_size
+        size = camera_size(camera)
+        if size is not None and size != (img.shape[1], img.shape[0]):
+            raise SixdError(f"image {image} is {img.shape[1]}x{img.shape[0]} px but {camera} is for "
+                            f"{size[0]}x{size[1]}: give the camera of this image (or scale K with the image)")
     est = PoseEstimator.from_bundle(Path(model) if model else oid, model_dir, threads=threads, device=device,
                                     precision="int8" if int8 else None)
     if oid is not None and oid not in est.objects:

@@ -118,3 +118,18 @@ def test_bad_output_paths_and_markup_are_one_line_errors(tmp_path):
     odd = tmp_path / "[bold]x[/bold].png"
     r = CliRunner().invoke(app, ["predict", str(odd), "--obj", "duck", "--bbox", "1,1,5,5", "--K", "1,1,1,1"])
     assert r.exit_code == 1 and "[bold]x[/bold].png" in r.output, r.output
+
+
+def test_image_size_must_match_the_cameras(tmp_path):
+    """A photo 2x the size of the camera file's 640x480 is refused in one line, before any pose."""
+    import cv2
+    from typer.testing import CliRunner
+
+    from sixd_cli.main import app
+    ex = Path(__file__).resolve().parents[1] / "examples" / "eggbox"
+    big = tmp_path / "big.png"
+    img = cv2.imread(str(ex / "000000.png"))
+    cv2.imwrite(str(big), cv2.resize(img, (1280, 960)))
+    r = CliRunner().invoke(app, ["predict", str(big), "--obj", "eggbox", "--camera", str(ex / "camera.json"),
+                                 "--bbox", "666,242,256,244"])
+    assert r.exit_code == 1 and "1280x960" in r.output and "640x480" in r.output, r.output

@@ -5,7 +5,7 @@
 """
 from .detections import DetectionCheck, check_detections, load_detections, top_detections
 from .inout import (IMAGE_EXTS, RESULTS_HEADER, BopDataset, Detection, Estimate, GtPose, ImageKey, ObjectInfo,
-                    Target, camera_from_dict, load_camera, load_model_points, load_models_info, load_scene_camera,
+                    Target, camera_from_dict, camera_size, load_camera, load_model_points, load_models_info, load_scene_camera,
                     load_scene_gt, load_targets, read_json, subsample_points)
 from .results import ResultsWriter, format_results_row, progress_path, read_results, write_results
 

@@ -164,6 +164,22 @@ def load_camera(path: str | Path, im_id: int | None = None) -> np.ndarray:
     return camera_from_dict(read_json(path, "camera file"), im_id, str(path))
 
 
+def camera_size(path: str | Path) -> tuple[int, int] | None:
+    """(width, height) px a camera file states (BOP camera.json width/height, happypose resolution
+    [h, w]), or None when it gives none."""
+    d = read_json(path, "camera file")
+    if not isinstance(d, dict):
+        return None
+    try:
+        if "width" in d and "height" in d:
+            return int(d["width"]), int(d["height"])
+        if isinstance(d.get("resolution"), list) and len(d["resolution"]) == 2:
+            return int(d["resolution"][1]), int(d["resolution"][0])
+    except (TypeError, ValueError):
+        raise SixdError(f"{path}: width/height must be integers") from None
+    return None
+
+
 def load_scene_camera(path: str | Path) -> dict[int, np.ndarray]:
     """{im_id: K (3, 3)} of a BOP scene_camera.json."""
     data = read_json(path, "scene_camera.json")
