@@ -574,7 +574,7 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
     torch_side: the module ``sixd_export.torch_baseline`` (or None where torch is not installed),
     which builds random-weight bundles for ``opt.config`` and the torch eager baseline.
     """
-    from sixd_infer.bundle import bundle_path, load_bundle
+    from sixd_infer.bundle import bundle_path, read_manifest
     from sixd_infer.estimator import PoseEstimator, check_options
     say = progress or (lambda s: None)
     if opt.repeats < 1:
@@ -597,7 +597,8 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
                             "mostly takes its fallback path; its time is an upper bound")
     else:
         try:
-            bdir = load_bundle(bundle_path(opt.bundle, None, opt.model_dir)).path
+            bdir = bundle_path(opt.bundle, None, opt.model_dir)
+            read_manifest(bdir)                         # fails here with the bench's hint; loaded once below
         except SixdError as e:
             raise SixdError(f"{e} (bench: --bundle NAME|DIR, --model-dir DIR, or --config small|paper for an "
                             "untrained bundle)") from None

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sixd_infer.bundle import GRAPHS, MANIFEST, Manifest, ObjectSpec, clear_index
+from sixd_infer.bundle import GRAPHS, MANIFEST, MODES, TRANSLATIONS, Manifest, ObjectSpec, clear_index
 from sixd_infer.diffusion import schedule_metadata
 from sixd_infer.errors import SixdError
 from sixd_models.train import checkpoint_objects, load_checkpoint, models_from_checkpoint
@@ -90,7 +90,8 @@ class StepGraph(torch.nn.Module):
 def example_inputs(cfg, batch: int, m: int, seed: int = 0) -> dict[str, np.ndarray]:
     """Random inputs of the three graphs at a batch size (B ROIs, M sample sets)."""
     g = np.random.default_rng(seed)
-    return {"obj": g.integers(0, cfg.n_objects, batch).astype(np.int64),"roi": g.random((batch, 3, cfg.roi_size, cfg.roi_size), dtype=np.float32),
+    return {"obj": g.integers(0, cfg.n_objects, batch).astype(np.int64),
+            "roi": g.random((batch, 3, cfg.roi_size, cfg.roi_size), dtype=np.float32),
             "anchor": g.uniform(-1, 1, (batch, cfg.n_keypoints, 2)).astype(np.float32),
             "d_k": g.uniform(-1, 1, (batch, m, cfg.n_keypoints, 2)).astype(np.float32),
             "k": g.integers(1, cfg.diffusion_steps + 1, batch).astype(np.float32)}
@@ -174,14 +175,14 @@ def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None,
     if not checkpoint.is_file():
         raise SixdError(f"checkpoint {checkpoint} not found: train with `sixd train` first")
     ck = load_checkpoint(checkpoint)
-    if default_mode not in ("diffusion", "heatmap"):
-        raise SixdError(f"default mode {default_mode!r}: use diffusion or heatmap")
+    if default_mode not in MODES:
+        raise SixdError(f"default mode {default_mode!r}: use {' or '.join(MODES)}")
     if "denoiser" not in ck:
         raise SixdError(f"{checkpoint} is a stage-1 checkpoint; export needs stage2.pt (run stage 2 of `sixd train`)")
     objects = checkpoint_objects(ck)
     cfg, init, den = models_from_checkpoint(ck)
     translation = translation or ("size_head" if cfg.size_head else "pnp")
-    allowed = ("pnp", "size_head", "fused") if cfg.size_head else ("pnp",)
+    allowed = TRANSLATIONS if cfg.size_head else ("pnp",)
     if translation not in allowed:
         raise SixdError(f"translation {translation!r}: this network allows {' or '.join(allowed)}")
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -118,9 +118,9 @@ class Initializer(nn.Module):
 
     def load_pretrained(self) -> bool:
         """ImageNet weights into an EfficientNet-Lite backbone; False for the from-scratch ResNet."""
-        if self.backbone.__class__.__name__ != "EfficientNetLite":
+        from .efficientnet import EfficientNetLite, load_pretrained
+        if not isinstance(self.backbone, EfficientNetLite):
             return False
-        from .efficientnet import load_pretrained
         load_pretrained(self.backbone)
         return True
 

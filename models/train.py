@@ -116,8 +116,9 @@ def _autocast(tcfg: TrainConfig):
 def _freeze_early(init, n_blocks: int) -> list:
     """Freeze a pretrained backbone's stem and first n_blocks blocks (weights and BN statistics);
     -> the frozen modules, to be kept in eval mode."""
+    from .efficientnet import EfficientNetLite
     bb = init.backbone
-    if bb.__class__.__name__ != "EfficientNetLite" or n_blocks < 0:
+    if not isinstance(bb, EfficientNetLite) or n_blocks < 0:
         return []
     frozen = [bb._conv_stem, bb._bn0] + list(bb._blocks[:n_blocks])
     for m in frozen:
@@ -179,7 +180,7 @@ def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: Mo
         _warm_start(init, init_from)
     elif ck is None and init.load_pretrained():
         recipe["pretrained"] = f"{cfg.backbone} ImageNet ({cfg.backbone.replace('_', '-')}-pytorch-model)"
-    frozen = _freeze_early(init, tcfg.freeze_blocks) if cfg.backbone != "resnet" else []
+    frozen = _freeze_early(init, tcfg.freeze_blocks)
     if frozen:
         recipe["frozen"] = f"stem + blocks 0-{tcfg.freeze_blocks - 1}"
     if tcfg.bf16:

@@ -124,7 +124,7 @@ class Manifest:
     """The bundle contract, version 2. Graph interface:
 
     initializer: roi (B,3,R,R) float32 RGB [0,1] [, obj (B,) int64] -> heatmaps (B,N,R/4,R/4),
-                 f_app (B,C,s,s) [, log_size (B,) when translation == "size_head"]
+                 f_app (B,C,s,s) [, log_size (B,) when the network has a size head]
     encoder:     f_app [, anchor (B,N,2)] [, obj] -> f_enc (B,T,d), cross_kv (B,L,T,2d)
     step:        d_k (B,M,N,2), k (B,) float32, [f_enc,] cross_kv [, obj] -> d0_hat (B,M,N,2)
     """
@@ -152,8 +152,9 @@ class Manifest:
         return [o.obj_id for o in self.objects]
 
     @property
-    def is_int8(self) -> bool:
-        return any(str(v).startswith("int8") for v in self.precision.values())
+    def precision_kind(self) -> str:
+        """"int8" when a graph is int8 (a `sixd quantize` bundle), else "fp32"."""
+        return "int8" if any(str(v).startswith("int8") for v in self.precision.values()) else "fp32"
 
     def obj(self, obj_id: int) -> ObjectSpec:
         for o in self.objects:
@@ -263,7 +264,7 @@ class Bundle:
 
     @property
     def precision(self) -> str:
-        return "int8" if self.manifest.is_int8 else "fp32"
+        return self.manifest.precision_kind
 
     def graph(self, name: str) -> Path:
         return self.path / self.manifest.graphs[name]["file"]
@@ -341,7 +342,7 @@ def dir_index(d: Path) -> tuple[list[IndexEntry], list[str]]:
                     except SixdError as e:
                         notes.append(str(e))
                         continue
-                    out.append(IndexEntry(p, tuple(m.obj_ids), "int8" if m.is_int8 else "fp32"))
+                    out.append(IndexEntry(p, tuple(m.obj_ids), m.precision_kind))
         _INDEX[key] = (out, notes)
     return _INDEX[key]
 
@@ -386,18 +387,25 @@ def find_bundle(obj_id: int, precision: str | None = None, model_dir: Path | str
                     f"{[str(d) for d in model_dirs(model_dir)]}: {hint}")
 
 
-def bundle_path(spec: str | int | Path, precision: str | None = None, model_dir: Path | str | None = None) -> Path:
-    """A bundle folder from a Path or a string with a path separator (taken as it is), else from an
-    object name / id (`duck`, `9`, `obj_000009`) through find_bundle, so that a folder named like
-    an object in the working directory never changes which bundle an object gets."""
+def resolve_bundle(spec: str | int | Path, precision: str | None = None,
+                   model_dir: Path | str | None = None) -> tuple[Path, int | None]:
+    """(bundle folder, BOP object id or None): a Path or a string with a path separator is a folder,
+    taken as it is (id None); anything else is an object name / id (`duck`, `9`, `obj_000009`)
+    looked up with find_bundle, so a folder named like an object in the working directory never
+    changes which bundle an object gets."""
     from .objects import resolve_obj
     if isinstance(spec, Path) or os.sep in str(spec) or (os.altsep and os.altsep in str(spec)):
-        return Path(spec)
+        return Path(spec), None
     try:
         oid = resolve_obj(spec)
     except SixdError as e:
         raise SixdError(f"{e}; for a bundle folder give its path (./{spec})") from None
-    return find_bundle(oid, precision, model_dir)
+    return find_bundle(oid, precision, model_dir), oid
+
+
+def bundle_path(spec: str | int | Path, precision: str | None = None, model_dir: Path | str | None = None) -> Path:
+    """The bundle folder of resolve_bundle."""
+    return resolve_bundle(spec, precision, model_dir)[0]
 
 
 def upgrade_bundle(path: Path | str) -> Path:

@@ -5,14 +5,13 @@
 """
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .bundle import GRAPHS, LIMITS, TRANSLATIONS, Bundle, ObjectSpec, bundle_path, load_bundle
+from .bundle import GRAPHS, LIMITS, TRANSLATIONS, Bundle, ObjectSpec, load_bundle, resolve_bundle
 from .diffusion import cosine_alpha_bar, ddim_sample
 from .errors import SixdError
 from .moc import fit_moc, heatmap_argmax, sample_moc
@@ -142,9 +141,7 @@ class PoseEstimator:
                     device: str = "cpu", precision: str | None = None) -> "PoseEstimator":
         """By bundle folder (a Path, or a string with a path separator), or by object (`duck`, `9`,
         `obj_000009`) [and precision "fp32" | "int8"], looked up with bundle.find_bundle."""
-        path = bundle_path(path_or_obj, precision, model_dir)
-        oid = None if path_or_obj is path or isinstance(path_or_obj, Path) or os.sep in str(path_or_obj) \
-            else resolve_obj(path_or_obj)
+        path, oid = resolve_bundle(path_or_obj, precision, model_dir)
         return cls(load_bundle(path), threads=threads, device=device, obj_id=oid)
 
     def _check_graphs(self) -> None:
@@ -158,7 +155,8 @@ class PoseEstimator:
                 or shapes["heatmaps"][1] != n or (multi and not self.feeds_obj["initializer"])):
             raise SixdError(f"bundle {self.bundle.path}: initializer.onnx does not match the manifest "
                             f"(roi {ins.get('roi')}, outputs {outs}); re-export the bundle")
-        if self.translation == "size_head" and "log_size" not in outs:
+        self.has_size_head = "log_size" in outs
+        if self.translation != "pnp" and not self.has_size_head:
             raise SixdError(f"bundle {self.bundle.path}: the manifest asks for the size head but initializer.onnx "
                             "has no log_size output; re-export the bundle")
         enc_in = {i.name for i in self.sessions["encoder"].get_inputs()} - {"obj"}
@@ -180,8 +178,16 @@ class PoseEstimator:
         return feed
 
     def object_index(self, obj_ids) -> np.ndarray:
-        """(B,) int64 indices into the bundle's object list, for BOP ids (a SixdError for others)."""
-        return np.array([self.index[self.bundle.manifest.obj(int(o)).obj_id] for o in obj_ids], np.int64)
+        """(B,) int64 indices into the bundle's object list, for BOP ids the bundle serves."""
+        return np.array([self.index[int(o)] for o in obj_ids], np.int64)
+
+    def check_translation(self, translation: str | None) -> str:
+        """translation, or the bundle's choice for None; a SixdError for one the bundle cannot do."""
+        translation = translation or self.translation
+        if translation not in TRANSLATIONS or (translation != "pnp" and not self.has_size_head):
+            raise SixdError(f"translation {translation!r}: this bundle offers "
+                            f"{', '.join(TRANSLATIONS) if self.has_size_head else 'pnp only'}")
+        return translation
 
     def encode(self, heatmaps: np.ndarray, f_app: np.ndarray, obj_index: np.ndarray) -> dict:
         """The encoder graph's outputs that the step graph takes, by name (f_enc and/or cross_kv)."""
@@ -244,6 +250,7 @@ class PoseEstimator:
         """
         image, K, bb = check_inputs(image, K, bbox)
         check_options(steps, samples, seed)
+        translation = self.check_translation(translation)
         oid = self.obj_id if obj is None else resolve_obj(obj, self.objects)
         tm: dict = {}
         t0 = time.perf_counter()
@@ -266,6 +273,7 @@ class PoseEstimator:
         tm: dict = {}
         t0 = time.perf_counter()
         check_options(steps, samples, seed)
+        translation = self.check_translation(translation)
         checked = [check_inputs(image, K, b) for b in boxes]
         if not checked:
             return [], tm
@@ -289,10 +297,6 @@ class PoseEstimator:
     def _solve(self, oid: int, roi: Roi, kp_norm, samples_norm, log_size, K, bb, tm, t0, translation) -> Pose:
         t = time.perf_counter()
         spec = self.objects[oid]
-        translation = translation or self.translation
-        if translation not in TRANSLATIONS or (translation != "pnp" and log_size is None):
-            raise SixdError(f"translation {translation!r}: this bundle offers "
-                            f"{', '.join(TRANSLATIONS) if log_size is not None else 'pnp only'}")
         kp_img = roi.norm_to_image(kp_norm)
         smp_img = None if samples_norm is None else roi.norm_to_image(samples_norm)
         res = solve_pnp(kp_img, spec.keypoints_3d, K, samples_2d=smp_img, diameter_mm=spec.diameter)
