@@ -42,6 +42,8 @@ def synth(
     split: str = typer.Option("train", "--split", help="train, or test: also writes targets + GT-box detections."),
     backgrounds: Optional[Path] = typer.Option(None, "--backgrounds",
                                                help="Folder of photos/textures used for half the backgrounds."),
+    poses: str = typer.Option("uniform", "--poses",
+                              help="uniform (any rotation) or tabletop (resting on a table, camera above)."),
 ):
     """Render synthetic training images in BOP format (rgb, depth, mask_visib, scene_gt*, camera)."""
     def go():
@@ -54,7 +56,7 @@ def synth(
         with _progress() as pg:
             task = pg.add_task("synth", total=n, info="")
             generate(models_dir, ids, n, out, seed=seed, scene_id=scene_id, objects_per_image=(1, per_image),
-                     n_distractors=(0, distractors), backend=backend, split=split, backgrounds_dir=backgrounds,
+                     n_distractors=(0, distractors), backend=backend, split=split, backgrounds_dir=backgrounds, poses=poses,
                      progress=lambda i, tot: pg.update(task, completed=i))
         console.print(f"{n} images written under {out}")
         if split == "test":

@@ -46,6 +46,66 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
     ])
 
 
+POSES = ("uniform", "tabletop")
+
+
+def axis_rotation(axis: int, angle: float) -> np.ndarray:
+    """(3,3) rotation by angle (radians) about the coordinate axis 0 (x), 1 (y) or 2 (z)."""
+    c, s = np.cos(angle), np.sin(angle)
+    i, j = [a for a in range(3) if a != axis]
+    R = np.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
+
+
+def camera_from_table(elevation: float, roll: float) -> np.ndarray:
+    """(3,3) rotation table -> camera for a camera looking at a table plane (table z up) from
+    `elevation` radians above it (0: level, pi/2: straight down), rotated by `roll` radians about
+    its optical axis. Camera frame: OpenCV (x right, y down, z forward)."""
+    up = np.array([0.0, -np.cos(elevation), -np.sin(elevation)])   # table z in the camera frame
+    x = np.array([1.0, 0.0, 0.0])                                  # table x: level, to the right
+    return axis_rotation(2, roll) @ np.stack([x, np.cross(up, x), up], axis=1)
+
+
+class TabletopPoses:
+    """Object rotations as on a table seen from the upper hemisphere, the way LINEMOD-style data is
+    photographed (and BOP's PBR renders are made): each object rests upright as modelled (model z
+    up; LINEMOD models were scanned standing on their marker board) with probability p_upright, or
+    in one of its quasi-static stable poses (trimesh.poses.compute_stable_poses, drawn by their
+    probability), turned about the table normal uniformly; a fraction p_uniform of the rotations
+    stays uniform on SO(3) for coverage. Camera: elevation uniform in `elevation_deg`, roll normal
+    with sd `roll_deg`, shared by the objects of one image."""
+
+    def __init__(self, meshes: dict, p_upright: float = 0.5, p_uniform: float = 0.15,
+                 elevation_deg=(10.0, 85.0), roll_deg: float = 10.0):
+        import trimesh
+        self.p_upright, self.p_uniform = p_upright, p_uniform
+        self.elevation = np.radians(elevation_deg)
+        self.roll = np.radians(roll_deg)
+        self.rest = {}
+        for o, m in meshes.items():
+            T, prob = trimesh.poses.compute_stable_poses(trimesh.Trimesh(m.vertices, m.faces, process=False),
+                                                         n_samples=1)
+            self.rest[o] = (np.asarray(T)[:, :3, :3], np.asarray(prob) / np.sum(prob))
+
+    def camera(self, rng: np.random.Generator) -> np.ndarray:
+        """(3,3) table -> camera rotation for one image."""
+        roll = float(np.clip(rng.normal(0, self.roll), -3 * self.roll, 3 * self.roll))
+        return camera_from_table(float(rng.uniform(*self.elevation)), roll)
+
+    def rotation(self, rng: np.random.Generator, obj: int, cam: np.ndarray) -> np.ndarray:
+        """(3,3) model -> camera rotation of object obj under the image's camera rotation cam."""
+        u = rng.random()
+        if u < self.p_uniform:
+            return random_rotation(rng)
+        if u < self.p_uniform + self.p_upright:
+            rest = np.eye(3)
+        else:
+            Rs, prob = self.rest[obj]
+            rest = Rs[rng.choice(len(prob), p=prob)]
+        return cam @ axis_rotation(2, rng.uniform(0, 2 * np.pi)) @ rest
+
+
 # ----------------------------------------------------------------------------------- backgrounds
 
 
@@ -201,11 +261,18 @@ def distractor_library(rng: np.random.Generator, n: int = 32) -> list[Mesh]:
 # ------------------------------------------------------------------------------------- generator
 
 
-def _sample_light(rng) -> Light:
-    d = rng.standard_normal(3)
-    d[2] = -abs(d[2]) - 0.3  # towards the camera side
-    return Light(direction=tuple(d / np.linalg.norm(d)), ambient=float(rng.uniform(0.15, 0.55)),
-                 diffuse=float(rng.uniform(0.4, 1.0)))
+def _sample_light(rng, up=None) -> Light:
+    """Random directional light. up: (3,) table normal in the camera frame for tabletop scenes
+    (light from above the table, as from a ceiling, and a brighter ambient), None: any direction."""
+    if up is None:
+        d = rng.standard_normal(3)
+        d[2] = -abs(d[2]) - 0.3  # towards the camera side
+        return Light(direction=tuple(d / np.linalg.norm(d)), ambient=float(rng.uniform(0.15, 0.55)),
+                     diffuse=float(rng.uniform(0.4, 1.0)))
+    d = np.asarray(up, np.float64) + rng.normal(0, 0.6, 3)
+    d[2] = -abs(d[2]) - 0.1
+    return Light(direction=tuple(d / np.linalg.norm(d)), ambient=float(rng.uniform(0.3, 0.65)),
+                 diffuse=float(rng.uniform(0.35, 0.9)))
 
 
 def _sample_material(rng) -> Material:
@@ -244,7 +311,7 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
              width: int = 640, height: int = 480, dist_range_mm=(500.0, 1300.0), objects_per_image=(1, 1),
              n_distractors=(0, 3), backend: str = "auto", scene_id: int = 0, progress=None,
              backgrounds_dir=None, min_visib_fract: float = 0.1, center_margin: float = 0.05,
-             split: str = "train") -> dict:
+             split: str = "train", poses: str = "uniform") -> dict:
     """Render n_images synthetic BOP images of the objects obj_ids (BOP ids, models_dir/obj_XXXXXX.ply).
 
     K: (3,3) intrinsics (default LM-O), image width x height px. dist_range_mm: (min, max) depth of
@@ -253,6 +320,8 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
     (done, total) or None. backgrounds_dir: optional folder of photos used for half the backgrounds.
     min_visib_fract: resample a scene (up to 10 times) while some target is less visible than this.
     center_margin: object centres project into [margin, 1 - margin] x image size.
+    poses: 'uniform' (rotations uniform on SO(3), light from anywhere) or 'tabletop'
+    (TabletopPoses: resting on a table seen from above, light from above).
 
     Writes out_dir/camera.json and out_dir/train/{scene_id:06d}/ (BOP layout; depth uint16 mm,
     depth_scale 1). scene_gt_info: bbox_obj from the full silhouette (may extend past the image),
@@ -268,6 +337,8 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
     dlo, dhi = (int(x) for x in n_distractors)
     if not (1 <= lo <= hi) or not (0 <= dlo <= dhi):
         raise SixdError(f"bad count ranges objects_per_image={objects_per_image}, n_distractors={n_distractors}")
+    if poses not in POSES:
+        raise SixdError(f"unknown poses {poses!r}; use one of {', '.join(POSES)}")
     zmin, zmax = (float(x) for x in dist_range_mm)
     if not (0 < zmin <= zmax):
         raise SixdError(f"bad dist_range_mm {dist_range_mm}; give (min, max) in mm, min > 0")
@@ -275,6 +346,7 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
     W, H = int(width), int(height)
     models_dir = Path(models_dir)
     meshes = {o: load_mesh(models_dir / f"obj_{o:06d}.ply") for o in sorted(set(obj_ids))}
+    prior = TabletopPoses(meshes) if poses == "tabletop" else None
 
     out_dir = Path(out_dir)
     scene_dir = out_dir / split / f"{scene_id:06d}"
@@ -299,9 +371,11 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
         for im_id in range(n_images):
             rng = np.random.default_rng([seed, scene_id, im_id])
             for _attempt in range(10):
-                targets = _sample_targets(rng, meshes, obj_ids, lo, hi, K, W, H, zmin, zmax, center_margin)
+                cam = prior.camera(rng) if prior is not None else None
+                targets = _sample_targets(rng, meshes, obj_ids, lo, hi, K, W, H, zmin, zmax, center_margin,
+                                          prior, cam)
                 distractors = _sample_distractors(rng, library, targets, dlo, dhi, K, W, H, zmin, zmax)
-                light = _sample_light(rng)
+                light = _sample_light(rng, None if cam is None else cam[:, 2])
                 objs = [(meshes[o], R, t, m) for o, R, t, m in targets] + distractors
                 out = renderer.render(objs, K, light)
                 infos = []
@@ -347,15 +421,16 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
             "images_per_s": n_images / max(dt, 1e-9)}
 
 
-def _sample_targets(rng, meshes, obj_ids, lo, hi, K, W, H, zmin, zmax, margin):
-    """[(obj_id, R (3,3), t (3,) mm, Material)]; centres kept apart to limit interpenetration."""
+def _sample_targets(rng, meshes, obj_ids, lo, hi, K, W, H, zmin, zmax, margin, poses=None, cam=None):
+    """[(obj_id, R (3,3), t (3,) mm, Material)]; centres kept apart to limit interpenetration.
+    poses: a TabletopPoses and cam its (3,3) camera rotation for this image, or None (uniform)."""
     k = int(rng.integers(lo, hi + 1))
     out, centres = [], []
     for _ in range(k):
         o = int(obj_ids[int(rng.integers(len(obj_ids)))])
         mesh = meshes[o]
         for _try in range(30):
-            R = random_rotation(rng)
+            R = random_rotation(rng) if poses is None else poses.rotation(rng, o, cam)
             t = _translation_for(rng, K, W, H, rng.uniform(zmin, zmax), margin, mesh, R)
             c = R @ mesh.center + t
             if all(np.linalg.norm(c - c2) > 0.8 * (mesh.radius + r2) for c2, r2 in centres):

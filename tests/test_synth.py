@@ -162,3 +162,46 @@ def test_background_extraction_keeps_only_sample_photos(tmp_path):
         z.writestr("skimage/io/logo.png", b"not data")
     got = extract(whl, tmp_path / "bg")
     assert [p.name for p in got] == ["coffee.png"] and (tmp_path / "bg" / "coffee.png").read_bytes() == b"png"
+
+
+def test_camera_from_table_maps_the_table_normal_to_the_view():
+    """Looking level, the table normal is image-up (-y); looking straight down, it points at the camera."""
+    from sixd_models.synth import camera_from_table
+    for e, up in ((0.0, [0, -1, 0]), (np.pi / 2, [0, 0, -1]), (np.pi / 6, [0, -np.cos(np.pi / 6), -0.5])):
+        R = camera_from_table(e, 0.0)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+        np.testing.assert_allclose(R[:, 2], up, atol=1e-12)
+    # a roll turns the image about the optical axis: level view, 90 deg roll puts table-up on +-x
+    assert abs(camera_from_table(0.0, np.pi / 2)[0, 2]) == pytest.approx(1.0)
+
+
+def test_tabletop_poses_rest_on_the_table():
+    """Upright draws keep model z along the table normal; stable-pose draws put a face of a box on
+    the table (one box axis along the normal); uniform draws do not."""
+    import trimesh
+    from sixd_models.render import mesh_from_trimesh
+    from sixd_models.synth import TabletopPoses
+    box = mesh_from_trimesh(trimesh.creation.box((30.0, 50.0, 80.0)), color=(0.5, 0.5, 0.5))
+    rng = np.random.default_rng(0)
+    upright = TabletopPoses({1: box}, p_upright=1.0, p_uniform=0.0)
+    resting = TabletopPoses({1: box}, p_upright=0.0, p_uniform=0.0)
+    anywhere = TabletopPoses({1: box}, p_upright=0.0, p_uniform=1.0)
+    for _ in range(20):
+        cam = upright.camera(rng)
+        up = cam[:, 2]
+        assert up[2] < 0 and up[1] < 0     # camera above the table, table-up is image-up
+        np.testing.assert_allclose(upright.rotation(rng, 1, cam) @ [0, 0, 1], up, atol=1e-9)
+        R = resting.rotation(rng, 1, cam)
+        assert np.abs(R.T @ up).max() == pytest.approx(1.0, abs=1e-6)
+    off = [np.abs(anywhere.rotation(rng, 1, cam).T @ cam[:, 2]).max() for _ in range(50)]
+    assert min(off) < 0.9
+
+
+def test_tabletop_scenes_and_bad_pose_mode(tmp_path):
+    res = generate(MODELS, [9, 1], 2, tmp_path, seed=4, objects_per_image=(2, 2), n_distractors=(0, 1),
+                   poses="tabletop")
+    gt = load(tmp_path / "train/000000/scene_gt.json")
+    assert res["n_instances"] == 4 and all(len(v) == 2 for v in gt.values())
+    with pytest.raises(SixdError, match="unknown poses"):
+        generate(MODELS, [9], 1, tmp_path / "o", poses="sideways")
