@@ -49,8 +49,25 @@ class Roi:
         return self.roi_to_image((np.asarray(n, dtype=np.float64) + 1.0) / 2.0 * self.size - 0.5)
 
     def crop(self, image: np.ndarray) -> np.ndarray:
-        """(H,W,C) uint8 image -> (R,R,C) ROI, bilinear, zeros outside the image."""
-        return cv2.warpAffine(image, self.affine(), (self.size, self.size), flags=cv2.INTER_LINEAR,
+        """(H,W,C) uint8 image -> (R,R,C) ROI, bilinear, zeros outside the image. When the window
+        shrinks (S > R), the window's pixels are first low-pass filtered with a Gaussian of
+        sigma = (S / R - 1) / 2 image px (scikit-image's anti-aliasing rule), so that detail finer
+        than an ROI pixel does not alias; the geometry is exactly that of `affine`."""
+        A = self.affine()
+        shrink = self.side / self.size
+        if shrink > 1.0:
+            sigma = (shrink - 1.0) / 2.0
+            m = int(np.ceil(3 * sigma)) + 2                     # kernel reach + bilinear support
+            H, W = image.shape[:2]
+            h = self.side / 2
+            x0, y0 = max(int(np.floor(self.cx - h)) - m, 0), max(int(np.floor(self.cy - h)) - m, 0)
+            x1, y1 = min(int(np.ceil(self.cx + h)) + m + 1, W), min(int(np.ceil(self.cy + h)) + m + 1, H)
+            if x1 <= x0 or y1 <= y0:                            # window entirely outside the image
+                return np.zeros((self.size, self.size) + image.shape[2:], image.dtype)
+            image = cv2.GaussianBlur(image[y0:y1, x0:x1], (0, 0), sigma)
+            A = A.copy()
+            A[:, 2] += A[:, :2] @ (x0, y0)                      # region px -> ROI px
+        return cv2.warpAffine(image, A, (self.size, self.size), flags=cv2.INTER_LINEAR,
                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 

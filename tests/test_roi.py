@@ -1,4 +1,5 @@
 """ROI crop, dynamic zoom-in and the exact inverse map."""
+import cv2
 import numpy as np
 
 from sixd_infer.roi import Roi, roi_from_bbox
@@ -46,3 +47,30 @@ def test_dynamic_zoom_in_bounds():
         r = dynamic_zoom_in(bb, 128, rng, 1.5, scale=0.25, shift=0.25)
         assert 0.75 * base.side - 1e-9 <= r.side <= 1.25 * base.side + 1e-9
         assert abs(r.cx - base.cx) <= 10 + 1e-9 and abs(r.cy - base.cy) <= 20 + 1e-9
+
+
+def test_shrinking_crop_is_antialiased_and_keeps_its_geometry():
+    """A 3.9x shrink of 1-px stripes gives their mean grey (not aliased bands); a smooth blob lands
+    where the affine map says, to a hundredth of an ROI pixel; enlarging crops are untouched."""
+    H, W = 480, 640
+    stripes = np.zeros((H, W, 3), np.uint8)
+    stripes[:, ::2] = 255
+    roi = roi_from_bbox([100, 100, 250, 250], 64, 1.0)                     # 250 px -> 64 px
+    out = roi.crop(stripes).astype(float)
+    assert abs(out.mean() - 127.5) < 3 and out.std() < 3
+    aliased = cv2.warpAffine(stripes, roi.affine(), (64, 64), flags=cv2.INTER_LINEAR).astype(float)
+    assert aliased.std() > 50                                               # what the blur prevents
+
+    yy, xx = np.mgrid[0:H, 0:W]
+    blob = (255 * np.exp(-((xx - 301.3) ** 2 + (yy - 207.8) ** 2) / (2 * 12.0 ** 2))).astype(np.float32)
+    crop = roi.crop(blob[..., None].repeat(3, -1))[..., 0]
+    ys, xs = np.mgrid[0:64, 0:64]
+    centre = np.array([(crop * xs).sum(), (crop * ys).sum()]) / crop.sum()
+    np.testing.assert_allclose(centre, roi.image_to_roi([301.3, 207.8]), atol=0.01)
+
+    big = roi_from_bbox([300, 200, 40, 40], 64, 1.5)                        # 60 px -> 64 px
+    np.testing.assert_array_equal(big.crop(stripes), cv2.warpAffine(
+        stripes, big.affine(), (64, 64), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0))
+    edge = roi_from_bbox([-200, -200, 300, 300], 64, 1.0)                   # partly outside: zeros there
+    assert (edge.crop(np.full((H, W, 3), 200, np.uint8))[:30, :30] == 0).all()
+    assert (roi_from_bbox([2000, 2000, 300, 300], 64, 1.0).crop(stripes) == 0).all()
