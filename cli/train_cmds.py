@@ -83,8 +83,11 @@ def train(
     seed: int = typer.Option(0, "--seed"),
     init_from: Optional[Path] = typer.Option(None, "--init-from",
                                              help="Start stage 1 from the matching weights of another run's checkpoint."),
+    resume: bool = typer.Option(False, "--resume",
+                                help="Continue the run in --out from its last checkpoint (same objects and config)."),
 ):
-    """Train the initializer (stage 1) and the denoiser (stage 2); resumes from the run folder."""
+    """Train the initializer (stage 1) and the denoiser (stage 2). A run folder that already holds a
+    checkpoint of a stage to train is continued with --resume and refused without it."""
     def go():
         _need_train_extra()
         from sixd_infer.objects import resolve_obj
@@ -98,6 +101,19 @@ def train(
             raise SixdError(f"--stage {stage!r}: use 1, 2 or all")
         if init_from is not None and not init_from.is_file():
             raise SixdError(f"--init-from {init_from} not found: give a stage1.pt or stage2.pt")
+        stages = {"1": ["stage1"], "2": ["stage2"], "all": ["stage1", "stage2"]}[stage]
+        found = [out / f"{s}.pt" for s in stages if (out / f"{s}.pt").exists()]
+        if found and not resume:
+            raise SixdError(f"{out} already holds {found[0].name}: pass --resume to continue that run, "
+                            "or choose another --out")
+        if resume and not found:
+            raise SixdError(f"--resume: {out} holds no {' or '.join(s + '.pt' for s in stages)} to continue; "
+                            "drop --resume to start the run")
+        if resume and init_from is not None:
+            raise SixdError("--resume continues a run from its own checkpoint; --init-from starts a new one: "
+                            "give one of them")
+        if resume and (out / "stage1.pt").exists():
+            tr.check_resumable(tr.load_checkpoint(out / "stage1.pt"), ids, cfg, out / "stage1.pt")
         tc = TrainConfig(threads=threads, seed=seed)
         kw = {k: v for k, v in dict(stage1_iters=stage1_iters, stage2_iters=stage2_iters, batch_size=batch, lr=lr).items()
               if v is not None}
@@ -110,7 +126,7 @@ def train(
         if isinstance(saved, list):                      # one-object runs of the first format
             saved = {str(ids[0]): saved}
         for o, m in zip(ids, metas):
-            if str(o) not in saved:
+            if len(saved.get(str(o), [])) != cfg.n_keypoints:
                 mesh = load_mesh(Path(m["model_path"]))
                 saved[str(o)] = surface_keypoints(mesh.vertices, mesh.faces, cfg.n_keypoints, seed=seed).round(5).tolist()
         kp_path.write_text(json.dumps(saved))

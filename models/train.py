@@ -157,6 +157,19 @@ def _warm_start(init, path: Path) -> None:
     init.load_state_dict(own)
 
 
+def check_resumable(ck: dict, ids: list[int], cfg: ModelConfig, path: Path) -> None:
+    """Refuse to continue a checkpoint made for other objects (BOP ids, in order) or another config."""
+    cfg = replace(cfg, n_objects=len(ids))
+    if [int(o) for o in ck.get("obj_ids", [ck.get("obj_id")])] != ids:
+        raise SixdError(f"{path} was trained for objects {ck.get('obj_ids', [ck.get('obj_id')])}, not {ids}: "
+                        "give the same --obj list in the same order, or another --out")
+    theirs = config_from_dict(ck["model_cfg"])
+    if theirs != cfg:
+        diff = [k for k, v in asdict(cfg).items() if asdict(theirs).get(k) != v]
+        raise SixdError(f"{path} was trained with config {theirs.name!r}, which differs from {cfg.name!r} in "
+                        f"{', '.join(diff)}: give the run's own --config, or another --out")
+
+
 def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: ModelConfig,
            tcfg: TrainConfig, metas, progress: Progress | None = None, recipe: dict | None = None,
            init_from: Path | None = None) -> Path:
@@ -188,6 +201,7 @@ def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: Mo
     opt = torch.optim.AdamW([p for p in init.parameters() if p.requires_grad], lr=tcfg.lr,
                             weight_decay=tcfg.weight_decay)
     if ck is not None:
+        check_resumable(ck, ids, cfg, ck_path)
         init.load_state_dict(ck["initializer"])
         opt.load_state_dict(ck["opt"])
         it0, wall0 = ck["iteration"], ck.get("wall_s", 0.0)

@@ -243,3 +243,27 @@ def test_checkpoint_that_would_run_code_is_refused(tmp_path):
     torch.save({"w": torch.ones(2), "kp": np.zeros((3, 3)), "n": np.int64(4), "name": "duck"}, ok)
     ck = load_checkpoint(ok)
     assert ck["kp"].shape == (3, 3) and ck["name"] == "duck"
+
+
+def test_cli_resume_continues_and_refuses_what_it_cannot_continue(tiny_data, lmo_root, tmp_path):
+    """`sixd train` refuses a run folder that holds a checkpoint unless --resume; --resume goes on
+    from the checkpoint's iteration and refuses other objects, another config or an empty folder."""
+    from typer.testing import CliRunner
+    from sixd_cli.main import app
+    run = tmp_path / "run"
+    base = ["train", str(tiny_data), "--models-dir", str(lmo_root / "models"), "--out", str(run),
+            "--config", "tiny", "--stage", "1", "--batch", "2"]
+    invoke = lambda *a: CliRunner().invoke(app, base + [str(x) for x in a])   # noqa: E731
+    r = invoke("--obj", "duck", "--resume", "--stage1-iters", "2")
+    assert r.exit_code != 0 and "holds no stage1.pt" in r.output
+    assert invoke("--obj", "duck", "--stage1-iters", "2").exit_code == 0
+    first = (run / "stage1.pt").stat().st_mtime_ns
+    r = invoke("--obj", "duck", "--stage1-iters", "3")
+    assert r.exit_code != 0 and "pass --resume" in r.output
+    r = invoke("--obj", "ape", "--resume", "--stage1-iters", "3")
+    assert r.exit_code != 0 and "trained for objects [9]" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(app, [a if a != "tiny" else "small" for a in base] + ["--obj", "duck", "--resume"])
+    assert r.exit_code != 0 and "config 'tiny'" in r.output
+    assert invoke("--obj", "duck", "--resume", "--stage1-iters", "3").exit_code == 0
+    from sixd_models.train import load_checkpoint
+    assert load_checkpoint(run / "stage1.pt")["iteration"] == 3 and (run / "stage1.pt").stat().st_mtime_ns > first
