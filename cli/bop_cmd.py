@@ -5,6 +5,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -51,12 +52,13 @@ def bop(
                         samples=samples, seed=seed, threads=threads, device=device,
                         precision="int8" if int8 else None, translation=translation, progress=cb)
         for m in s.messages:
-            err_console.print(f"[yellow]note:[/] {m}", highlight=False)
-        t = Table(title=f"sixd bop -> {out}")
-        for c in ("images", "resumed", "targets", "estimates", "no detection", "failed poses"):
+            err_console.print(f"[yellow]note:[/] {escape(m)}", highlight=False, soft_wrap=True)
+        t = Table(title=escape(f"sixd bop -> {out}"))
+        for c in ("images", "resumed", "skipped", "targets", "estimates", "no detection", "failed poses"):
             t.add_column(c, justify="right")
-        t.add_row(*map(str, (s.n_images, s.n_images_resumed, s.n_targets, s.n_estimates, s.n_no_detection,
-                             s.n_failed)))
+        # skipped: unreadable, or not of camera.json's size (each named in a note above; redone by --resume)
+        t.add_row(*map(str, (s.n_images, s.n_images_resumed, s.n_unreadable + s.n_wrong_size, s.n_targets,
+                             s.n_estimates, s.n_no_detection, s.n_failed)))
         console.print(t)
         tt = Table(title="per-stage time, ms (median / p90)")
         tt.add_column("object")

@@ -42,7 +42,7 @@ def intrinsics(K_text: Optional[str], camera: Optional[Path], image_path: Path) 
 
 def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, seed, diffusion, steps,
              samples, device, threads, int8, translation=None):
-    from sixd_infer.estimator import PoseEstimator
+    from sixd_infer.estimator import PoseEstimator, check_inputs, check_options
     from sixd_infer.images import read_rgb
     from sixd_infer.objects import resolve_obj
     from sixd_infer.overlay import draw_pose
@@ -63,6 +63,8 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
         if size is not None and size != (img.shape[1], img.shape[0]):
             raise SixdError(f"image {image} is {img.shape[1]}x{img.shape[0]} px but {camera} is for "
                             f"{size[0]}x{size[1]}: give the camera of this image (or scale K with the image)")
+    check_inputs(img, K, bb)                  # bad input fails before any model is loaded
+    check_options(steps, samples, seed)
     est = PoseEstimator.from_bundle(Path(model) if model else oid, model_dir, threads=threads, device=device,
                                     precision="int8" if int8 else None)
     if oid is not None and oid not in est.objects:

@@ -63,17 +63,21 @@ def check_inputs(image: np.ndarray, K: np.ndarray, bbox) -> tuple[np.ndarray, np
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise SixdError(f"image must be an (H, W, 3) uint8 RGB array, got {image.shape} {image.dtype}")
-    K = np.asarray(K, dtype=np.float64)
+    try:
+        K = np.asarray(K, dtype=np.float64)
+        bb = np.asarray(bbox, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise SixdError("K and bbox must be numbers: K a 3x3 matrix, bbox x,y,w,h in px") from None
     if K.shape != (3, 3) or not np.all(np.isfinite(K)):
         raise SixdError("K must be a finite 3x3 intrinsics matrix")
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise SixdError(f"K has a zero or negative focal length (fx={K[0, 0]}, fy={K[1, 1]}): check --K / --camera")
-    bb = np.asarray(bbox, dtype=np.float64).reshape(-1)
     if bb.shape != (4,) or not np.all(np.isfinite(bb)):
-        raise SixdError("bbox must be 4 numbers x,y,w,h in px")
+        raise SixdError(f"bbox must be 4 finite numbers x,y,w,h in px, got {bb.tolist()}")
     h, w = image.shape[:2]
     if bb[2] < 2 or bb[3] < 2:
-        raise SixdError(f"bbox {bb.tolist()} has zero size: give --bbox x,y,w,h with w, h >= 2 px")
+        raise SixdError(f"bbox {bb.tolist()} has {'negative' if min(bb[2], bb[3]) < 0 else 'zero'} size: "
+                        "give --bbox x,y,w,h with w, h >= 2 px")
     if bb[0] >= w or bb[1] >= h or bb[0] + bb[2] <= 0 or bb[1] + bb[3] <= 0:
         raise SixdError(f"bbox {bb.tolist()} lies outside the {w}x{h} image: give --bbox x,y,w,h in image px")
     return image, K, bb

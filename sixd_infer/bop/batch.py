@@ -29,6 +29,7 @@ class BatchSummary:
     n_no_detection: int = 0           # targets without any detection of their object
     n_failed: int = 0                 # detections whose pose failed (no row)
     n_unreadable: int = 0             # images that could not be read (skipped, not marked done)
+    n_wrong_size: int = 0             # images whose size differs from camera.json's (skipped, not marked done)
     messages: list[str] = field(default_factory=list)
     timings_ms: dict = field(default_factory=lambda: defaultdict(lambda: defaultdict(list)))  # obj -> stage -> [ms]
     complete: bool = False
@@ -72,6 +73,7 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
     if translation is not None and translation not in TRANSLATIONS:
         raise SixdError(f"--translation {translation!r}: use one of {', '.join(TRANSLATIONS)}")
     ds = BopDataset(dataset_root)
+    dets = load_detections(detections_path)      # bad input fails before any model is loaded
     ids = select_objects(objects, model_dir, precision)
     estimators = object_estimators(ids, model_dir, precision, threads, device)
     all_targets = ds.targets(targets_path)
@@ -83,7 +85,6 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
     targets = [t for t in targets if (t.scene_id, t.im_id) not in missing_imgs]
     if not targets:
         raise SixdError(f"no targets of objects {ids} with images under {dataset_root}")
-    dets = load_detections(detections_path)
     chk = check_detections(dets, targets, known_obj_ids=ds.models_info.keys(), source=str(detections_path))
     summary.messages += chk.messages()
     by_image: dict[tuple[int, int], list] = defaultdict(list)
@@ -101,6 +102,7 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
                 "diffusion": diffusion, "steps": steps, "samples": samples, "seed": seed,
                 "precision": precision, "translation": translation,
                 "targets": str(targets_path) if targets_path else None}
+    size = ds.image_size                  # (width, height) of camera.json, read before any row is written
     writer = ResultsWriter(out_csv, resume=resume, settings=settings)
     if writer.repaired:
         summary.messages.append(f"resume: {writer.repaired}")
@@ -114,6 +116,11 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
             except SixdError as e:                       # an unreadable image: skipped, never the whole run
                 summary.n_unreadable += 1
                 summary.messages.append(f"skipped: {e}")
+                continue
+            if size is not None and (rgb.shape[1], rgb.shape[0]) != size:   # K would not fit its pixels
+                summary.n_wrong_size += 1
+                summary.messages.append(f"skipped: image {ds.image_path(scene, im)} is {rgb.shape[1]}x{rgb.shape[0]} "
+                                        f"px but {ds.root / 'camera.json'} is for {size[0]}x{size[1]}")
                 continue
             K = ds.K(scene, im)
             rows, vis, det_time = [], (cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR) if vis_dir else None), 0.0

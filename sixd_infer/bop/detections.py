@@ -21,6 +21,8 @@ def _parse_detection(d, where: str, obj_key: str, bbox_keys: Sequence[str]) -> D
     if bbox is None:
         raise SixdError(f"{where}: needs a box ({' or '.join(bbox_keys)}, [x, y, w, h] px)")
     box = _floats(bbox, 4, where, "bbox [x, y, w, h]")
+    if box[2] < 0 or box[3] < 0:
+        raise SixdError(f"{where}: bbox [x, y, w, h] has a negative width or height, got {bbox!r}")
     try:
         score = float(d["score"])
         time = None if d.get("time") is None else float(d["time"])

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -392,6 +393,12 @@ class BopDataset:
         if self._camera_K is None and (self.root / "camera.json").is_file():
             self._camera_K = load_camera(self.root / "camera.json")
         return self._camera_K
+
+    @cached_property
+    def image_size(self) -> tuple[int, int] | None:
+        """(width, height) px that the root's camera.json states, or None when it gives none."""
+        p = self.root / "camera.json"
+        return camera_size(p) if p.is_file() else None
 
     def K(self, scene_id: int, im_id: int) -> np.ndarray:
         """K (3, 3) of one image: its scene_camera.json entry, else the root's camera.json."""

@@ -5,7 +5,6 @@ image by image (ResultsWriter), so a batch run never loses finished results.
 from __future__ import annotations
 
 import json
-import math
 import os
 from pathlib import Path
 from typing import Sequence
@@ -34,21 +33,20 @@ def _parse_row(line: str, where: str) -> Estimate:
     if len(parts) != 7:
         raise SixdError(f"{where}: malformed results row: expected 7 comma-separated fields "
                         f"({RESULTS_HEADER}), got {len(parts)}: {line.strip()[:80]!r}")
-    try:
-        scene_id, im_id, obj_id = (int(p) for p in parts[:3])
-        score = float(parts[3])
-        R = np.array(parts[4].split(), dtype=np.float64)
-        t = np.array(parts[5].split(), dtype=np.float64)
-        time = float(parts[6])
-    except ValueError:
-        raise SixdError(f"{where}: malformed results row: non-numeric field in "
-                        f"{line.strip()[:80]!r}") from None
+    vec = lambda p: np.array(p.split(), dtype=np.float64)
+    vals = []
+    for name, p, conv in zip(RESULTS_HEADER.split(","), parts, (int, int, int, float, vec, vec, float)):
+        try:
+            vals.append(conv(p))
+        except ValueError:
+            raise SixdError(f"{where}: malformed results row: non-numeric field {name}, "
+                            f"got {p.strip()[:60]!r}") from None
+        if not np.all(np.isfinite(vals[-1])):
+            raise SixdError(f"{where}: malformed results row: non-finite {name}, got {p.strip()[:60]!r}")
+    scene_id, im_id, obj_id, score, R, t, time = vals
     if R.size != 9 or t.size != 3:
         raise SixdError(f"{where}: malformed results row: R needs 9 values and t 3, "
                         f"got {R.size} and {t.size}")
-    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and math.isfinite(score)
-            and math.isfinite(time)):
-        raise SixdError(f"{where}: malformed results row: non-finite value")
     return Estimate(scene_id, im_id, obj_id, score, R.reshape(3, 3), t, time)
 
 
