@@ -149,6 +149,13 @@ def prefetch(sampler: RoiSampler, batch: int, rng: np.random.Generator):
             yield b
 
 
+def source_recipe(ck: dict) -> dict:
+    """What a warm start came from: the source checkpoint's recipe (its own lineage included),
+    iterations and data, so that a bundle's manifest says how every weight was trained."""
+    return {**(ck.get("recipe") or {}), "iteration": int(ck["iteration"]),
+            "stage1_iters_total": int(ck.get("train_cfg", {}).get("stage1_iters", ck["iteration"]))}
+
+
 def _warm_start(init, path: Path) -> None:
     """Copy every same-named, same-shaped initializer tensor from another run's checkpoint."""
     src = load_checkpoint(Path(path))["initializer"]
@@ -191,6 +198,7 @@ def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: Mo
     ck = load_checkpoint(ck_path) if ck_path.exists() else None
     if ck is None and init_from is not None:
         _warm_start(init, init_from)
+        recipe["init_from_recipe"] = source_recipe(load_checkpoint(Path(init_from)))
     elif ck is None and init.load_pretrained():
         recipe["pretrained"] = f"{cfg.backbone} ImageNet ({cfg.backbone.replace('_', '-')}-pytorch-model)"
     frozen = _freeze_early(init, tcfg.freeze_blocks)

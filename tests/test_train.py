@@ -267,3 +267,19 @@ def test_cli_resume_continues_and_refuses_what_it_cannot_continue(tiny_data, lmo
     assert invoke("--obj", "duck", "--resume", "--stage1-iters", "3").exit_code == 0
     from sixd_models.train import load_checkpoint
     assert load_checkpoint(run / "stage1.pt")["iteration"] == 3 and (run / "stage1.pt").stat().st_mtime_ns > first
+
+
+def test_init_from_starts_from_the_source_weights_and_records_its_lineage(tiny_run, tiny_data, tmp_path):
+    """--init-from copies the source initializer (with lr 0 the weights stay the source's) and the
+    new checkpoint's recipe names the source's recipe and iteration."""
+    from sixd_models import train as tr
+    src = tr.load_checkpoint(tiny_run / "stage1.pt")
+    tc = replace(TrainConfig(**src["train_cfg"]), stage1_iters=1, lr=0.0)
+    tr.stage1(tmp_path, [tiny_data], 9, src["keypoints_3d"], PRESETS["tiny"], tc, src["metas"],
+              init_from=tiny_run / "stage1.pt")
+    ck = tr.load_checkpoint(tmp_path / "stage1.pt")
+    lineage = ck["recipe"]["init_from_recipe"]
+    assert lineage["iteration"] == src["iteration"] == 4 and ck["init_from"] == str(tiny_run / "stage1.pt")
+    for k, v in src["initializer"].items():
+        if v.dtype.is_floating_point and "running" not in k:
+            assert torch.equal(ck["initializer"][k], v), k
