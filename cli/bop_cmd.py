@@ -1,9 +1,11 @@
-"""`sixd bop DATASET_ROOT --detections FILE --out RESULTS.csv`: batch over a BOP test split."""
+"""`sixd bop DATASET_ROOT [--detections FILE] --out RESULTS.csv`: batch over a BOP test split (boxes
+from the detections file, else from the installed detector)."""
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import typer
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -15,7 +17,9 @@ from .main import app, console, err_console, run_guarded
 @app.command()
 def bop(
     dataset: Path = typer.Argument(..., help="BOP dataset root (camera.json, models/, test/)."),
-    detections: Path = typer.Option(..., "--detections", help="Detections: BOP'22 list or CDPN/GDR dict JSON."),
+    detections: Optional[Path] = typer.Option(None, "--detections",
+                                              help="Detections: BOP'22 list or CDPN/GDR dict JSON (default: run "
+                                                   "the installed detector on each image)."),
     out: Path = typer.Option(..., "--out", help="Results CSV (BOP format)."),
     targets: Optional[Path] = typer.Option(None, "--targets", help="Default: the root's test_targets_bop19.json."),
     objects: Optional[str] = typer.Option(None, "--objects", help="Names or ids, comma separated (default: all with a bundle)."),
@@ -35,7 +39,8 @@ def bop(
     translation: Optional[str] = typer.Option(None, "--translation",
                                               help="pnp, size_head or fused (default: the bundle's choice)."),
 ):
-    """Estimate every target of a BOP split from detections; rows are flushed image by image."""
+    """Estimate every target of a BOP split from detections (a file, or the installed detector run per
+    image, its time in the BOP time column); rows are flushed image by image."""
     from sixd_infer.bop.batch import run_bop
     from sixd_infer.objects import obj_name
 
@@ -70,4 +75,7 @@ def bop(
         for o, v in sorted(table.items()):
             tt.add_row(obj_name(o), *(f"{v[st][0]:.1f} / {v[st][1]:.1f}" if st in v else "-" for st in present))
         console.print(tt)
+        if s.detector_ms:
+            console.print(f"detector: {np.median(s.detector_ms):.1f} / {np.percentile(s.detector_ms, 90):.1f} ms "
+                          "per image (median / p90)", highlight=False)
     run_guarded(go)

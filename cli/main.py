@@ -7,7 +7,7 @@ from rich.console import Console
 from sixd_infer.errors import SixdError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="6D-Diff keypoint-diffusion 6D object pose: predict, batch over BOP, evaluate, train, export.")
+                  help="6D-Diff keypoint-diffusion 6D object pose: predict, detect, batch over BOP, evaluate, train, export.")
 console = Console()
 err_console = Console(stderr=True)
 
@@ -39,6 +39,7 @@ app.command("eval", help="ADD(-S) recall at 0.1 d and AUC of a BOP results CSV."
 
 from . import bop_cmd as _bop  # noqa: E402,F401
 from . import bench_cmd as _bench  # noqa: E402,F401
+from . import detect_cmd as _detect  # noqa: E402,F401
 
 
 def main() -> None:  # pragma: no cover

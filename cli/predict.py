@@ -1,4 +1,5 @@
-"""`sixd predict IMAGE --obj NAME --bbox x,y,w,h --camera FILE | --K fx,fy,cx,cy`."""
+"""`sixd predict IMAGE --obj NAME [--bbox x,y,w,h] --camera FILE | --K fx,fy,cx,cy`; without --bbox the
+box is the best box of that object from the installed detector (sixd_infer.detector)."""
 from __future__ import annotations
 
 import json
@@ -45,14 +46,12 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
     from sixd_infer.estimator import PoseEstimator, check_inputs, check_options
     from sixd_infer.images import read_rgb
     from sixd_infer.objects import resolve_obj
-    from sixd_infer.overlay import draw_pose
+    from sixd_infer.overlay import draw_box, draw_pose
 
     oid = resolve_obj(obj) if obj is not None else None
     if oid is None and model is None:
         raise SixdError("give --obj NAME (e.g. duck) or --model BUNDLE_DIR")
-    if bbox is None:
-        raise SixdError("no box: give --bbox x,y,w,h in px (this command has no detector yet)")
-    bb = parse_floats(bbox, 4, "--bbox")
+    bb = parse_floats(bbox, 4, "--bbox") if bbox is not None else None
     img, note = read_rgb(image, with_note=True)
     if note:
         err_console.print(f"note: {escape(str(image))}: {note}", highlight=False)
@@ -63,11 +62,23 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
         if size is not None and size != (img.shape[1], img.shape[0]):
             raise SixdError(f"image {image} is {img.shape[1]}x{img.shape[0]} px but {camera} is for "
                             f"{size[0]}x{size[1]}: give the camera of this image (or scale K with the image)")
-    check_inputs(img, K, bb)                  # bad input fails before any model is loaded
+    if bb is not None:
+        check_inputs(img, K, bb)              # bad input fails before any model is loaded
     check_options(steps, samples, seed)
-    est = PoseEstimator.from_bundle(Path(model) if model else oid, model_dir, threads=threads, device=device,
-                                    precision="int8" if int8 else None)
-    if oid is not None and oid not in est.objects:
+    est = None
+    if oid is None:                           # --model without --obj: the bundle's own object
+        est = PoseEstimator.from_bundle(Path(model), model_dir, threads=threads, device=device,
+                                        precision="int8" if int8 else None)
+        oid = est.obj_id
+    detection = {"bbox": bb, "score": None, "source": "given"}
+    if bb is None:
+        detection = detect_box(img, image, oid, model_dir, threads, device)
+        bb = detection["bbox"]
+        check_inputs(img, K, bb)
+    if est is None:
+        est = PoseEstimator.from_bundle(Path(model) if model else oid, model_dir, threads=threads, device=device,
+                                        precision="int8" if int8 else None)
+    if oid not in est.objects:
         raise SixdError(f"bundle {est.bundle.path} serves objects {sorted(est.objects)}, not {oid}")
     pose = est.predict(img, K, bb, obj=oid, diffusion=diffusion, steps=steps, samples=samples, seed=seed,
                        translation=translation)
@@ -76,6 +87,7 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
     d = pose.to_dict()
     d["image"] = str(image)
     d["model"] = str(est.bundle.path)
+    d["detection"] = detection
     if out:
         try:
             out.parent.mkdir(parents=True, exist_ok=True)
@@ -87,8 +99,8 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
     if overlay:
         vis = draw_pose(cv2.cvtColor(img, cv2.COLOR_RGB2BGR), pose.R, pose.t, K, spec.bbox_3d,
                         0.5 * spec.diameter, keypoints_2d=pose.keypoints_2d, label=f"{pose.obj_name} {pose.score:.2f}")
-        x, y, w, h = (int(round(v)) for v in bb)
-        cv2.rectangle(vis, (x, y), (x + w - 1, y + h - 1), (200, 200, 200), 1)
+        label = "given box" if detection["score"] is None else f"detector {detection['score']:.2f}"
+        vis = draw_box(vis, bb, color=(200, 200, 200), label=label)
         try:
             overlay.parent.mkdir(parents=True, exist_ok=True)
             ok = not overlay.is_dir() and cv2.imwrite(str(overlay), vis)
@@ -99,6 +111,30 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
         console.print(f"overlay written to {escape(str(overlay))}", highlight=False)
     if not pose.success:
         raise SixdError(f"no pose: {pose.reason}")
+
+
+def detect_box(img, image: Path, oid: int, model_dir, threads: int, device: str) -> dict:
+    """{bbox, score, source: "detector"} of the best box of object oid in img from the first detector
+    bundle that finds it; a one-line SixdError when none is installed or it finds no such object."""
+    from sixd_infer.bundle import find_detector, model_dirs
+    from sixd_infer.detector import Detector
+    from sixd_infer.objects import obj_name
+
+    try:
+        path = find_detector(model_dir, oid)
+    except SixdError:
+        raise SixdError(f"no box: no detector is installed for {obj_name(oid)} (no detector bundle in "
+                        f"{[str(d) for d in model_dirs(model_dir)]}); give --bbox x,y,w,h in px, or a detector "
+                        "bundle from `sixd export-detector` with --model-dir / SIXD_MODEL_DIR") from None
+    det = Detector.from_bundle(path, threads=threads, device=device)
+    found = det.detect(img, obj_ids=[oid], max_per_obj=1)
+    if not found:
+        raise SixdError(f"no {obj_name(oid)} found in {image}: the detector {path} has no box of it scoring >= "
+                        f"{det.score_threshold}; give --bbox x,y,w,h in px")
+    best = found[0]
+    console.print(f"box from the detector: {', '.join(f'{v:.1f}' for v in best.bbox)} (score {best.score:.3f}, "
+                  f"{best.time * 1e3:.1f} ms)", highlight=False)
+    return {"bbox": [float(v) for v in best.bbox], "score": float(best.score), "source": "detector"}
 
 
 def show(pose) -> None:
@@ -120,7 +156,7 @@ def show(pose) -> None:
 def predict(
     image: Path = typer.Argument(..., help="RGB image (png/jpg)."),
     obj: Optional[str] = typer.Option(None, "--obj", help="Object: name (duck), id (9) or obj_000009."),
-    bbox: Optional[str] = typer.Option(None, "--bbox", help="Box x,y,w,h in px."),
+    bbox: Optional[str] = typer.Option(None, "--bbox", help="Box x,y,w,h in px (default: the detector's best box)."),
     K: Optional[str] = typer.Option(None, "--K", help="Intrinsics fx,fy,cx,cy in px."),
     camera: Optional[Path] = typer.Option(None, "--camera", help="BOP camera.json or scene_camera entry."),
     model: Optional[str] = typer.Option(None, "--model", help="Bundle folder (default: found by --obj)."),
@@ -139,7 +175,8 @@ def predict(
     translation: Optional[str] = typer.Option(None, "--translation",
                                               help="pnp, size_head or fused (default: the bundle's choice)."),
 ):
-    """6D pose of one known object in a photo, given its box and the camera intrinsics."""
+    """6D pose of one known object in a photo, from its box (--bbox, else the installed detector's best
+    box of the object) and the camera intrinsics."""
     run_guarded(_predict, image, obj, bbox, K, camera, model, model_dir, out, overlay, seed, diffusion, steps,
                 samples, device, threads, int8, translation)
 
@@ -154,10 +191,11 @@ def accuracy_summary(manifest, obj_name: str) -> str:
 
 @app.command("models")
 def models_cmd(model_dir: Optional[Path] = typer.Option(None, "--model-dir", help="Extra folder of bundles.")):
-    """List the objects that have a model bundle (shipped, $SIXD_MODEL_DIR, --model-dir), one row per object."""
+    """List the objects that have a model bundle (shipped, $SIXD_MODEL_DIR, --model-dir), one row per
+    object, and the detector bundles found there."""
     from rich.markup import escape
 
-    from sixd_infer.bundle import list_bundles, model_dirs, dir_index, read_manifest
+    from sixd_infer.bundle import dir_index, list_bundles, list_detectors, model_dirs, read_detector_manifest, read_manifest
 
     def go():
         t = Table(title="model bundles")
@@ -177,6 +215,19 @@ def models_cmd(model_dir: Optional[Path] = typer.Option(None, "--model-dir", hel
             t.add_row(escape(name), str(oid), escape(str(m.model_config.get("name", "?"))), prec, m.default_mode,
                       m.translation, accuracy_summary(m, name), escape(str(path)))
         console.print(t)
+        dets = list_detectors(model_dir)
+        if dets:
+            td = Table(title="detector bundles (the first finds the boxes)")
+            for c in ("objects", "input px", "score threshold", "top-1 recall % at IoU 0.5 (real)", "path"):
+                td.add_column(c)
+            for e in dets:
+                m = read_detector_manifest(e.path)
+                rec = [(m.accuracy.get(o.obj_name) or {}).get("real_lmo", {}).get("recall_top1_iou50")
+                       for o in m.objects]
+                rec = [r for r in rec if isinstance(r, (int, float))]
+                td.add_row(escape(", ".join(o.obj_name for o in m.objects)), f"{m.input_width}x{m.input_height}",
+                           f"{m.score_threshold:g}", f"{sum(rec) / len(rec):.1f}" if rec else "-", escape(str(e.path)))
+            console.print(td)
         for d in model_dirs(model_dir):
             for note in dir_index(d)[1]:
                 err_console.print(f"note: skipped {escape(note)}", highlight=False)

@@ -1,4 +1,5 @@
-"""Torch-side commands: `sixd synth`, `sixd train`, `sixd export` (need the [train] extra)."""
+"""Torch-side commands: `sixd synth`, `sixd train`, `sixd export`, `sixd train-detector`,
+`sixd export-detector` (need the [train] extra)."""
 from __future__ import annotations
 
 import json
@@ -172,6 +173,88 @@ def export_cmd(
         worst = max(v for r in m.parity.values() for v in r.values())
         names = ", ".join(o.obj_name for o in m.objects)
         console.print(f"bundle for {names} written to {out} (parity max abs diff {worst:.1e})")
+    run_guarded(go)
+
+
+@app.command("train-detector")
+def train_detector_cmd(
+    data: List[Path] = typer.Argument(..., help="Dataset roots with BOP scenes (from `sixd synth ... --per-image 6 "
+                                                "--poses tabletop`)."),
+    obj: List[str] = typer.Option(..., "--obj", help="Object(s) to detect; repeat for several (one heatmap each)."),
+    models_dir: Path = typer.Option(..., "--models-dir", help="BOP models folder (models_info.json: the objects)."),
+    out: Path = typer.Option(..., "--out", help="Run folder: detector.pt, log.jsonl."),
+    config: str = typer.Option("lite", "--config", help="lite, tiny or a JSON file."),
+    iters: Optional[int] = typer.Option(None, "--iters", help="Training iterations (default 8000)."),
+    batch: Optional[int] = typer.Option(None, "--batch", help="Images per batch (default 16)."),
+    lr: Optional[float] = typer.Option(None, "--lr"),
+    box: str = typer.Option("visib", "--box", help="Training boxes: visib (visible part) or obj (whole object)."),
+    checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every"),
+    threads: int = typer.Option(2, "--threads"),
+    seed: int = typer.Option(0, "--seed"),
+    resume: bool = typer.Option(False, "--resume",
+                                help="Continue the run in --out from its detector.pt (same objects and config)."),
+):
+    """Train the CenterNet detector (EfficientNet-Lite0, ImageNet) on synthetic scenes; checkpoints to
+    RUN/detector.pt. A run folder that already holds detector.pt is continued with --resume and
+    refused without it."""
+    def go():
+        _need_train_extra()
+        from sixd_infer.objects import resolve_obj
+        from sixd_models.detector import get_detector_config
+        from sixd_models.detector_train import CHECKPOINT, DetectorTrainConfig, check_resumable_detector, train_detector
+        from sixd_models.train import load_checkpoint
+        ids = list(dict.fromkeys(resolve_obj(o) for o in obj))
+        cfg = get_detector_config(config)
+        if box not in ("visib", "obj"):
+            raise SixdError(f"--box {box!r}: use visib (the visible part) or obj (the whole object)")
+        for o in ids:
+            object_meta(models_dir, o)                   # every object is in models_info.json
+        ck = out / CHECKPOINT
+        if ck.exists() and not resume:
+            raise SixdError(f"{out} already holds {CHECKPOINT}: pass --resume to continue that run, or choose another --out")
+        if resume and not ck.exists():
+            raise SixdError(f"--resume: {out} holds no {CHECKPOINT} to continue; drop --resume to start the run")
+        if resume:
+            check_resumable_detector(load_checkpoint(ck), ids, cfg, ck)
+        kw = {k: v for k, v in dict(iters=iters, batch_size=batch, lr=lr, checkpoint_every=checkpoint_every).items()
+              if v is not None}
+        for k, v in kw.items():
+            if v <= 0:
+                raise SixdError(f"--{k.replace('_size', '').replace('_', '-')} must be > 0, got {v}")
+        tc = replace(DetectorTrainConfig(threads=threads, seed=seed, box=box), **kw)
+        recipe = {"config": cfg.name, "data": [str(d) for d in data], "hardware": _hardware()}
+        with _progress() as pg:
+            tasks = {}
+
+            def cb(st, i, total, loss):
+                if st not in tasks:
+                    tasks[st] = pg.add_task(st, total=total, info="")
+                pg.update(tasks[st], completed=i, info=f"loss {loss:.4f}")
+            train_detector(out, data, ids, cfg, tc, progress=cb, recipe=recipe)
+        console.print(f"detector checkpoint in {out / CHECKPOINT}")
+    run_guarded(go)
+
+
+@app.command("export-detector")
+def export_detector_cmd(
+    checkpoint: Path = typer.Argument(..., help="detector.pt from `sixd train-detector`."),
+    out: Path = typer.Option(..., "--out", help="Detector bundle folder to write."),
+    accuracy: Optional[Path] = typer.Option(None, "--accuracy",
+                                            help="JSON of measured accuracy for the manifest, keyed by object name."),
+    score_threshold: float = typer.Option(0.1, "--score-threshold", help="Lowest score the runtime reports."),
+    nms_iou: float = typer.Option(0.5, "--nms-iou", help="Overlap above which NMS drops the lower box."),
+    max_per_object: int = typer.Option(10, "--max-per-object", help="Boxes per object and image."),
+):
+    """Export detector.onnx + manifest (a detector bundle); fails if onnxruntime does not reproduce torch (1e-4)."""
+    def go():
+        _need_train_extra()
+        from sixd_export.detector_export import export_detector
+        acc = json.loads(accuracy.read_text()) if accuracy else None
+        m = export_detector(checkpoint, out, accuracy=acc, score_threshold=score_threshold, nms_iou=nms_iou,
+                            max_per_object=max_per_object)
+        worst = max(v for r in m.parity.values() for k, v in r.items() if k != "peak_mismatch")
+        names = ", ".join(o.obj_name for o in m.objects)
+        console.print(f"detector for {names} written to {out} (parity max abs diff {worst:.1e})")
     run_guarded(go)
 
 

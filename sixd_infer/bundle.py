@@ -10,6 +10,12 @@ once; a bundle is untrusted input, so every file it names must be a plain name i
 One bundle may serve several objects: its graphs then take `obj` (B,) int64, each ROI's index
 into `Manifest.objects`. Bundles of manifest version 1 are converted once, explicitly, by
 `sixd upgrade BUNDLE` (`upgrade_v1`).
+
+A detector bundle (`DetectorManifest`, format "sixd-detector") is a folder with one graph,
+detector.onnx (whole image -> centre heatmaps, peak mask, box sizes, offsets), and its own
+manifest; it lives in the same lookup folders as the pose bundles, is never taken for one
+(`dir_index` lists pose bundles only, `detector_index` the detectors) and is found with no path
+given by `find_detector`.
 """
 from __future__ import annotations
 
@@ -39,32 +45,37 @@ _FILE_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,120}$")
 LIMITS = {"roi_size": 1024, "n_keypoints": 1024, "n_samples": 64, "ddim_steps": 1000, "K": 10000,
           "n_kernels": 64, "n_iter": 200, "objects": 1000}
 _MAX_MANIFEST_BYTES = 64 << 20
+DETECTOR_FORMAT = "sixd-detector"
+DETECTOR_VERSION = 1
+DETECTOR_STRIDES = (4, 8, 16)
+_SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
 
 
-def _bad(where: str, field_: str, what: str) -> SixdError:
-    return SixdError(f"bundle {where}: manifest field {field_!r} {what}; re-export it with `sixd export`")
+def _bad(where: str, field_: str, what: str, export: str = "sixd export") -> SixdError:
+    return SixdError(f"bundle {where}: manifest field {field_!r} {what}; re-export it with `{export}`")
 
 
-def _num(d: dict, key: str, where: str, lo: float, hi: float, integer: bool = False, prefix: str = ""):
+def _num(d: dict, key: str, where: str, lo: float, hi: float, integer: bool = False, prefix: str = "",
+         export: str = "sixd export"):
     v = d.get(key)
     ok_type = isinstance(v, int) if integer else isinstance(v, (int, float))
     if isinstance(v, bool) or not ok_type or not np.isfinite(v) or not (lo <= v <= hi):
         raise _bad(where, prefix + key, f"must be {'an integer' if integer else 'a number'} in [{lo}, {hi}], "
-                                        f"got {str(v)[:40]!r}")
+                                        f"got {str(v)[:40]!r}", export)
     return int(v) if integer else float(v)
 
 
-def _dict(d, key: str, where: str) -> dict:
+def _dict(d, key: str, where: str, export: str = "sixd export") -> dict:
     v = d.get(key)
     if not isinstance(v, dict):
-        raise _bad(where, key, f"must be an object, got {type(v).__name__}")
+        raise _bad(where, key, f"must be an object, got {type(v).__name__}", export)
     return v
 
 
-def _choice(d: dict, key: str, where: str, choices) -> str:
+def _choice(d: dict, key: str, where: str, choices, export: str = "sixd export") -> str:
     v = d.get(key)
     if v not in choices:
-        raise _bad(where, key, f"must be one of {', '.join(choices)}, got {str(v)[:40]!r}")
+        raise _bad(where, key, f"must be one of {', '.join(choices)}, got {str(v)[:40]!r}", export)
     return v
 
 
@@ -175,6 +186,9 @@ class Manifest:
             d = json.loads(text)
         except (json.JSONDecodeError, RecursionError, ValueError) as e:
             raise SixdError(f"bundle {where}: {MANIFEST} is not valid JSON ({e.__class__.__name__})")
+        if isinstance(d, dict) and d.get("format") == DETECTOR_FORMAT:
+            raise SixdError(f"bundle {where}: a detector bundle ({DETECTOR_FORMAT}), not a pose bundle; "
+                            "give a pose bundle folder from `sixd export`")
         if not isinstance(d, dict) or d.get("format") != BUNDLE_FORMAT:
             raise SixdError(f"bundle {where}: {MANIFEST} is not a sixd bundle manifest")
         if d.get("version") == 1:
@@ -230,6 +244,104 @@ class Manifest:
                    precision={str(k): str(v) for k, v in precision.items()}, units="mm", **extra)
 
 
+@dataclass(frozen=True)
+class DetectorObject:
+    """One object a detector finds: BOP id and name; its index in the manifest is its channel."""
+
+    obj_id: int
+    obj_name: str
+
+
+@dataclass
+class DetectorManifest:
+    """The detector bundle contract, version 1. Graph interface (CenterNet, Zhou et al. 2019):
+
+    detector: image (B,3,H,W) float32 RGB [0,1], H x W = input_height x input_width (the photo
+              letterboxed: scaled to fit, keeping its aspect, padded with zeros right and bottom)
+              -> heatmap (B,O,h,w) centre scores after the sigmoid, h = H / stride, w = W / stride;
+                 peak (B,O,h,w) bool, the heatmap equals its 3x3 max-pool (a local maximum);
+                 size (B,2,h,w) box (w, h) in cells (stride px); offset (B,2,h,w) the centre's
+                 sub-cell position (x, y) in cells. A box centre is ((j + dx) stride, (i + dy) stride)
+                 input px, edges at pixel boundaries (pixel u spans [u, u + 1)).
+    score_threshold: the lowest score the runtime reports; nms_iou: per-object NMS overlap;
+    max_per_object: boxes per object and image kept by default.
+    """
+
+    objects: list[DetectorObject]
+    input_width: int
+    input_height: int
+    stride: int
+    score_threshold: float
+    nms_iou: float
+    max_per_object: int
+    graph: dict                     # {"file", "sha256"}
+    precision: str = "fp32"
+    model_config: dict = field(default_factory=dict)
+    recipe: dict = field(default_factory=dict)
+    accuracy: dict = field(default_factory=dict)     # obj_name -> measured figures, commands
+    parity: dict = field(default_factory=dict)
+
+    @property
+    def obj_ids(self) -> list[int]:
+        return [o.obj_id for o in self.objects]
+
+    def to_json(self) -> str:
+        d = {"format": DETECTOR_FORMAT, "version": DETECTOR_VERSION, **asdict(self)}
+        return json.dumps(d, indent=1)
+
+    @classmethod
+    def from_json(cls, text: str, where: str = "?") -> "DetectorManifest":
+        """Parse and validate; a SixdError names the bundle and the first bad field."""
+        ex = "sixd export-detector"
+        try:
+            d = json.loads(text)
+        except (json.JSONDecodeError, RecursionError, ValueError) as e:
+            raise SixdError(f"bundle {where}: {MANIFEST} is not valid JSON ({e.__class__.__name__})")
+        if not isinstance(d, dict) or d.get("format") != DETECTOR_FORMAT:
+            raise SixdError(f"bundle {where}: {MANIFEST} is not a sixd detector manifest")
+        if d.get("version") != DETECTOR_VERSION:
+            raise SixdError(f"bundle {where}: detector manifest version {str(d.get('version'))[:20]!r} is not "
+                            f"supported (this runtime reads {DETECTOR_VERSION})")
+        stride = _num(d, "stride", where, 1, 64, integer=True, export=ex)
+        if stride not in DETECTOR_STRIDES:
+            raise _bad(where, "stride", f"must be one of {DETECTOR_STRIDES}, got {stride}", ex)
+        size = {}
+        for k in ("input_width", "input_height"):
+            size[k] = _num(d, k, where, 32, 4096, integer=True, export=ex)
+            if size[k] % 16:
+                raise _bad(where, k, f"must be a multiple of 16, got {size[k]}", ex)
+        objs = d.get("objects")
+        if not isinstance(objs, list) or not 1 <= len(objs) <= LIMITS["objects"]:
+            raise _bad(where, "objects", f"must be a list of 1 to {LIMITS['objects']} objects", ex)
+        objects = []
+        for o in objs:
+            if not isinstance(o, dict):
+                raise _bad(where, "objects", "must be a list of objects", ex)
+            oid = _num(o, "obj_id", where, 1, 10 ** 6, integer=True, prefix="objects.", export=ex)
+            name = o.get("obj_name")
+            if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", name):
+                raise _bad(where, "objects.obj_name", "must be a plain name (letters, digits, _ . -)", ex)
+            objects.append(DetectorObject(oid, name))
+        if len({o.obj_id for o in objects}) != len(objects):
+            raise _bad(where, "objects", "lists an object twice", ex)
+        g = d.get("graph")
+        if not isinstance(g, dict) or not isinstance(g.get("file"), str) or not _FILE_RE.match(g["file"]) \
+                or not isinstance(g.get("sha256"), str) or not _SHA256_RE.match(g["sha256"]):
+            raise _bad(where, "graph", "must give a plain file name inside the bundle and its sha256 (64 hex digits)", ex)
+        extra = {}
+        for k in ("model_config", "recipe", "accuracy", "parity"):
+            v = d.get(k, {})
+            if not isinstance(v, dict):
+                raise _bad(where, k, "must be an object", ex)
+            extra[k] = v
+        return cls(objects=objects, input_width=size["input_width"], input_height=size["input_height"],
+                   stride=stride, score_threshold=_num(d, "score_threshold", where, 0.0, 1.0, export=ex),
+                   nms_iou=_num(d, "nms_iou", where, 0.0, 1.0, export=ex),
+                   max_per_object=_num(d, "max_per_object", where, 1, 1000, integer=True, export=ex),
+                   graph={"file": g["file"], "sha256": g["sha256"]},
+                   precision=_choice(d, "precision", where, PRECISIONS, ex), **extra)
+
+
 def upgrade_v1(d: dict) -> dict:
     """A version-1 manifest dict (one object, defaults implied) -> the version-2 dict, every default
     written out (pad_ratio 1.5, cosine_s 0.008, default_mode diffusion, condition none, PnP translation)."""
@@ -278,18 +390,36 @@ def _inside(path: Path, root: Path) -> bool:
         return False
 
 
-def read_manifest(path: Path) -> Manifest:
-    """The validated Manifest of the bundle folder `path` (no graph is opened)."""
+def _manifest_text(path: Path) -> str:
+    """The text of a bundle folder's manifest.json: a plain file inside the folder, of bounded size."""
     mf = Path(path) / MANIFEST
     if not mf.is_file() or mf.is_symlink() or not _inside(mf, Path(path)):
         raise SixdError(f"bundle {path}: no {MANIFEST} in it (give a bundle folder from `sixd export`)")
     try:
         if mf.stat().st_size > _MAX_MANIFEST_BYTES:
             raise SixdError(f"bundle {path}: {MANIFEST} is larger than {_MAX_MANIFEST_BYTES >> 20} MB")
-        text = mf.read_text()
+        return mf.read_text()
     except (OSError, UnicodeDecodeError) as e:
         raise SixdError(f"bundle {path}: cannot read {MANIFEST} ({e.__class__.__name__})")
-    return Manifest.from_json(text, str(path))
+
+
+def read_manifest(path: Path) -> Manifest:
+    """The validated Manifest of the bundle folder `path` (no graph is opened)."""
+    return Manifest.from_json(_manifest_text(path), str(path))
+
+
+def read_detector_manifest(path: Path) -> DetectorManifest:
+    """The validated DetectorManifest of the detector bundle folder `path` (no graph is opened)."""
+    return DetectorManifest.from_json(_manifest_text(path), str(path))
+
+
+def _is_detector(text: str) -> bool:
+    """Whether a manifest's text declares the detector format (anything unparsable is not)."""
+    try:
+        d = json.loads(text)
+    except (json.JSONDecodeError, RecursionError, ValueError):
+        return False
+    return isinstance(d, dict) and d.get("format") == DETECTOR_FORMAT
 
 
 def load_bundle(path: Path | str, verify: bool = True) -> Bundle:
@@ -306,6 +436,38 @@ def load_bundle(path: Path | str, verify: bool = True) -> Bundle:
         if verify and hashlib.sha256(f.read_bytes()).hexdigest() != m.graphs[g]["sha256"]:
             raise SixdError(f"bundle {path}: {f.name} does not match the manifest (sha256); re-export the bundle")
     return Bundle(path, m)
+
+
+@dataclass
+class DetectorBundle:
+    """A validated detector bundle folder: its path and DetectorManifest."""
+
+    path: Path
+    manifest: DetectorManifest
+
+    @property
+    def obj_ids(self) -> list[int]:
+        return self.manifest.obj_ids
+
+    @property
+    def graph(self) -> Path:
+        return self.path / self.manifest.graph["file"]
+
+
+def load_detector_bundle(path: Path | str, verify: bool = True) -> DetectorBundle:
+    """Read and check a detector bundle folder: the manifest, and its graph a regular file inside
+    the folder whose sha256 matches the manifest (verify)."""
+    path = Path(path)
+    if not path.is_dir():
+        raise SixdError(f"detector bundle {path} not found: give a folder from `sixd export-detector`")
+    m = read_detector_manifest(path)
+    f = path / m.graph["file"]
+    if f.is_symlink() or not f.is_file() or not _inside(f, path):
+        raise SixdError(f"bundle {path}: the detector graph is not a file inside the bundle; "
+                        "re-export it with `sixd export-detector`")
+    if verify and hashlib.sha256(f.read_bytes()).hexdigest() != m.graph["sha256"]:
+        raise SixdError(f"bundle {path}: {f.name} does not match the manifest (sha256); re-export the bundle")
+    return DetectorBundle(path, m)
 
 
 # ------------------------------------------------------------------------------------------ lookup
@@ -325,26 +487,44 @@ class IndexEntry:
     precision: str
 
 
-_INDEX: dict[Path, tuple[list[IndexEntry], list[str]]] = {}
+_INDEX: dict[Path, tuple[list[IndexEntry], list[str], list[IndexEntry]]] = {}
 
 
-def dir_index(d: Path) -> tuple[list[IndexEntry], list[str]]:
-    """(the readable bundles directly under folder d, notes on the unreadable ones), read once per
-    process and folder; a broken bundle is skipped with a note, never breaks the others."""
+def _scan(d: Path) -> tuple[list[IndexEntry], list[str], list[IndexEntry]]:
+    """(pose bundles, notes on unreadable bundles, detector bundles) directly under folder d, read
+    once per process and folder; a broken bundle is skipped with a note, never breaks the others."""
     key = Path(d).absolute()
     if key not in _INDEX:
-        out, notes = [], []
+        out, notes, dets = [], [], []
         if key.is_dir():
             for p in sorted(key.iterdir()):
                 if p.is_dir() and (p / MANIFEST).exists():
                     try:
-                        m = read_manifest(p)
+                        text = _manifest_text(p)
+                        if _is_detector(text):
+                            dm = DetectorManifest.from_json(text, str(p))
+                            dets.append(IndexEntry(p, tuple(dm.obj_ids), dm.precision))
+                            continue
+                        m = Manifest.from_json(text, str(p))
                     except SixdError as e:
                         notes.append(str(e))
                         continue
                     out.append(IndexEntry(p, tuple(m.obj_ids), m.precision_kind))
-        _INDEX[key] = (out, notes)
+        _INDEX[key] = (out, notes, dets)
     return _INDEX[key]
+
+
+def dir_index(d: Path) -> tuple[list[IndexEntry], list[str]]:
+    """(the readable pose bundles directly under folder d, notes on the unreadable ones), read once
+    per process and folder; a broken bundle is skipped with a note, never breaks the others.
+    Detector bundles are not pose bundles: they are listed by `detector_index`."""
+    out, notes, _ = _scan(d)
+    return out, notes
+
+
+def detector_index(d: Path) -> list[IndexEntry]:
+    """The readable detector bundles directly under folder d (broken ones are in dir_index's notes)."""
+    return _scan(d)[2]
 
 
 def clear_index() -> None:
@@ -385,6 +565,23 @@ def find_bundle(obj_id: int, precision: str | None = None, model_dir: Path | str
         else "pass a bundle folder (--model / --model-dir) or set SIXD_MODEL_DIR"
     raise SixdError(f"no {'int8 ' if int8 else ''}model bundle for object {obj_name(obj_id)} ({obj_id}) in "
                     f"{[str(d) for d in model_dirs(model_dir)]}: {hint}")
+
+
+def list_detectors(model_dir: Path | str | None = None) -> list[IndexEntry]:
+    """Every readable detector bundle in the lookup dirs, in lookup order."""
+    return [e for d in model_dirs(model_dir) for e in detector_index(d)]
+
+
+def find_detector(model_dir: Path | str | None = None, obj_id: int | None = None) -> Path:
+    """The detector bundle folder found with no path given: the first in the lookup dirs (the given
+    dir, $SIXD_MODEL_DIR, the shipped dir) [that finds object obj_id]."""
+    for e in list_detectors(model_dir):
+        if obj_id is None or obj_id in e.obj_ids:
+            return e.path
+    what = "" if obj_id is None else f" for object {obj_name(obj_id)} ({obj_id})"
+    raise SixdError(f"no detector is installed{what} (no detector bundle in "
+                    f"{[str(d) for d in model_dirs(model_dir)]}): pass --model-dir with one from "
+                    "`sixd export-detector`, or set SIXD_MODEL_DIR")
 
 
 def resolve_bundle(spec: str | int | Path, precision: str | None = None,

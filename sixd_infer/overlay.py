@@ -1,4 +1,4 @@
-"""Overlays: projected 3D bounding box, axes and keypoints of a pose, drawn with OpenCV."""
+"""Overlays: projected 3D bounding box, axes and keypoints of a pose, and 2D detection boxes, drawn with OpenCV."""
 from __future__ import annotations
 
 import cv2
@@ -40,4 +40,16 @@ def draw_pose(image_bgr: np.ndarray, R, t, K, bbox_3d: dict, axis_len: float, co
     if label:
         cv2.putText(img, label, (int(c[:, 0].min()), max(12, int(c[:, 1].min()) - 5)), cv2.FONT_HERSHEY_SIMPLEX,
                     0.45, color, 1, cv2.LINE_AA)
+    return img
+
+
+def draw_box(image_bgr: np.ndarray, bbox, color=(0, 200, 255), label: str | None = None) -> np.ndarray:
+    """Draw a 2D box [x, y, w, h] px (edges at pixel boundaries) [and a label above it] on a BGR image copy."""
+    img = image_bgr.copy()
+    x, y, w, h = (float(v) for v in bbox)
+    p0 = (int(round(x)), int(round(y)))
+    p1 = (int(round(x + w)) - 1, int(round(y + h)) - 1)
+    cv2.rectangle(img, p0, p1, color, 2, cv2.LINE_AA)
+    if label:
+        cv2.putText(img, label, (p0[0], max(12, p0[1] - 5)), cv2.FONT_HERSHEY_SIMPLEX, 0.45, color, 1, cv2.LINE_AA)
     return img

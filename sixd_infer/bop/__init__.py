@@ -3,7 +3,7 @@
 (`results`), batch runs over a split (`batch`), evaluation (`evaluate`) and error budgets
 (`diagnose`). The file-format names are re-exported here: ``from sixd_infer.bop import load_camera``.
 """
-from .detections import DetectionCheck, check_detections, load_detections, top_detections
+from .detections import DetectionCheck, check_detections, load_detections, top_detections, write_detections
 from .inout import (IMAGE_EXTS, RESULTS_HEADER, BopDataset, Detection, Estimate, GtPose, ImageKey, ObjectInfo,
                     Target, camera_from_dict, camera_size, load_camera, load_model_points, load_models_info, load_scene_camera,
                     load_scene_gt, load_targets, read_json, subsample_points)

@@ -1,4 +1,7 @@
-"""Batch over a BOP test split with a detector's boxes, writing a BOP results CSV image by image."""
+"""Batch over a BOP test split with a detector's boxes, writing a BOP results CSV image by image.
+
+The boxes come from a detections file, or (no file) from the project's detector, run on each image
+inside the image's timed work, so that the BOP `time` column includes detection as BOP asks."""
 from __future__ import annotations
 
 import hashlib
@@ -32,6 +35,7 @@ class BatchSummary:
     n_wrong_size: int = 0             # images whose size differs from camera.json's (skipped, not marked done)
     messages: list[str] = field(default_factory=list)
     timings_ms: dict = field(default_factory=lambda: defaultdict(lambda: defaultdict(list)))  # obj -> stage -> [ms]
+    detector_ms: list = field(default_factory=list)    # per image, when the project's detector gives the boxes
     complete: bool = False
 
     def timing_table(self) -> dict:
@@ -65,7 +69,10 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
             steps: int | None = None, samples: int | None = None, seed: int = 0, threads: int = 2,
             device: str = "cpu", precision: str | None = None, translation: str | None = None,
             progress: Callable[[int, int, BatchSummary], None] | None = None) -> BatchSummary:
-    """Run every target of a BOP split; returns a summary. Rows are flushed image by image."""
+    """Run every target of a BOP split; returns a summary. Rows are flushed image by image.
+    detections_path None: the boxes come from the detector bundle found in the lookup dirs
+    (bundle.find_detector), run per image."""
+    from ..detector import Detector
     from ..estimator import check_inputs, check_options
     from ..overlay import draw_pose
 
@@ -73,8 +80,9 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
     if translation is not None and translation not in TRANSLATIONS:
         raise SixdError(f"--translation {translation!r}: use one of {', '.join(TRANSLATIONS)}")
     ds = BopDataset(dataset_root)
-    dets = load_detections(detections_path)      # bad input fails before any model is loaded
+    dets = load_detections(detections_path) if detections_path is not None else None   # bad input fails first
     ids = select_objects(objects, model_dir, precision)
+    detector = Detector.from_bundle(None, model_dir, threads=threads, device=device) if dets is None else None
     estimators = object_estimators(ids, model_dir, precision, threads, device)
     all_targets = ds.targets(targets_path)
     targets = [t for t in all_targets if t.obj_id in estimators]
@@ -85,8 +93,14 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
     targets = [t for t in targets if (t.scene_id, t.im_id) not in missing_imgs]
     if not targets:
         raise SixdError(f"no targets of objects {ids} with images under {dataset_root}")
-    chk = check_detections(dets, targets, known_obj_ids=ds.models_info.keys(), source=str(detections_path))
-    summary.messages += chk.messages()
+    if dets is not None:
+        chk = check_detections(dets, targets, known_obj_ids=ds.models_info.keys(), source=str(detections_path))
+        summary.messages += chk.messages()
+    else:
+        unseen = sorted({t.obj_id for t in targets} - set(detector.obj_ids))
+        if unseen:
+            summary.messages.append(f"the detector {detector.bundle.path} does not find objects "
+                                    f"{', '.join(obj_name(o) for o in unseen)}: their targets have no detection")
     by_image: dict[tuple[int, int], list] = defaultdict(list)
     for t in targets:
         by_image[(t.scene_id, t.im_id)].append(t)
@@ -96,8 +110,9 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
     if vis_dir:
         Path(vis_dir).mkdir(parents=True, exist_ok=True)
     bundles = sorted({str(e.bundle.path) for e in estimators.values()})
-    settings = {"detections_sha256": hashlib.sha256(Path(detections_path).read_bytes()).hexdigest(),
-                "objects": sorted(estimators), "bundles": bundles,
+    source = {"detections_sha256": hashlib.sha256(Path(detections_path).read_bytes()).hexdigest()} if dets is not None \
+        else {"detector": str(detector.bundle.path), "detector_sha256": detector.bundle.manifest.graph["sha256"]}
+    settings = {**source, "objects": sorted(estimators), "bundles": bundles,
                 "graphs_sha256": sorted({e.bundle.manifest.graphs["initializer"]["sha256"] for e in estimators.values()}),
                 "diffusion": diffusion, "steps": steps, "samples": samples, "seed": seed,
                 "precision": precision, "translation": translation,
@@ -124,10 +139,18 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
                 continue
             K = ds.K(scene, im)
             rows, vis, det_time = [], (cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR) if vis_dir else None), 0.0
+            image_dets = dets
+            if detector is not None:                     # timed with the image (t_img), not added again
+                wanted = sorted({tg.obj_id for tg in by_image[(scene, im)]} & set(detector.obj_ids))
+                n_max = max(tg.inst_count for tg in by_image[(scene, im)])
+                t_det = time.perf_counter()
+                found = detector.detect(rgb, obj_ids=wanted, max_per_obj=max(n_max, 1)) if wanted else []
+                summary.detector_ms.append((time.perf_counter() - t_det) * 1e3)
+                image_dets = {(scene, im): found}
             jobs: dict[int, list] = defaultdict(list)          # id(estimator) -> [(obj_id, detection)]
             for tg in by_image[(scene, im)]:
                 summary.n_targets += 1
-                top = top_detections(dets, scene, im, tg.obj_id, tg.inst_count)
+                top = top_detections(image_dets, scene, im, tg.obj_id, tg.inst_count)
                 if not top:
                     summary.n_no_detection += 1
                     continue
@@ -137,7 +160,8 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
                     for g in ds.gt(scene, im, tg.obj_id):
                         vis = draw_pose(vis, g.R, g.t, K, spec.bbox_3d, 0.5 * spec.diameter, color=(255, 128, 0))
                 for d in top:
-                    det_time = max(det_time, d.time or 0.0)
+                    if detector is None:                 # a file's detector time, spent elsewhere
+                        det_time = max(det_time, d.time or 0.0)
                     try:
                         check_inputs(rgb, K, d.bbox)
                     except SixdError:

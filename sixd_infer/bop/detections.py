@@ -68,6 +68,41 @@ def load_detections(path: str | Path) -> dict[ImageKey, list[Detection]]:
     return out
 
 
+def detections_to_bop22(detections: Mapping[ImageKey, Sequence[Detection]]) -> list[dict]:
+    """{(scene_id, im_id): [Detection]} -> the BOP'22 list [{scene_id, image_id, category_id, score,
+    bbox [x, y, w, h] px, time s}], images in key order, detections in their order; an image's
+    time is the largest of its detections' (BOP: one time per image, for all its detections)."""
+    out = []
+    for (scene, im) in sorted(detections):
+        dets = detections[(scene, im)]
+        t = max((d.time for d in dets if d.time is not None), default=None)
+        for d in dets:
+            out.append({"scene_id": int(scene), "image_id": int(im), "category_id": int(d.obj_id),
+                        "score": float(d.score), "bbox": [float(v) for v in d.bbox],
+                        "time": -1.0 if t is None else float(t)})
+    return out
+
+
+def write_detections(path: str | Path, detections: Mapping[ImageKey, Sequence[Detection]]) -> int:
+    """Write detections as a BOP'22 detections file (what :func:`load_detections` reads back);
+    -> the number written. SixdError when the path cannot be written."""
+    import json
+    import os
+    path = Path(path)
+    rows = detections_to_bop22(detections)
+    if path.is_dir():
+        raise SixdError(f"--out {path} is a folder: give a detections file path (dets.json)")
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(json.dumps(rows))
+        os.replace(tmp, path)
+    except OSError as e:
+        raise SixdError(f"cannot write detections {path} ({e.strerror or e.__class__.__name__}): give a file path "
+                        "in a writable folder") from None
+    return len(rows)
+
+
 def top_detections(detections: Mapping[ImageKey, list[Detection]], scene_id: int, im_id: int,
                    obj_id: int, n: int) -> list[Detection]:
     """The ``n`` highest-scoring detections of ``obj_id`` in image (scene, im) (maybe fewer)."""
