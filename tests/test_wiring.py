@@ -23,7 +23,7 @@ from sixd_infer.objects import LMO_K as K
 from sixd_infer.pnp import project, rotation_error_deg
 from sixd_infer.roi import roi_from_bbox
 
-DUCK = Path(__file__).resolve().parents[1] / "sixd_infer" / "bundles" / "duck" / "manifest.json"
+DUCK = Path(__file__).resolve().parent / "data" / "duck_manifest.json"   # a single-object v2 manifest
 R_GT = cv2.Rodrigues(np.array([0.4, -0.7, 0.25]))[0]
 T_GT = np.array([30.0, -20.0, 400.0])
 
@@ -72,7 +72,8 @@ class StubGraphs:
 
 @pytest.fixture(scope="module")
 def stub_bundle(tmp_path_factory) -> Path:
-    """The shipped duck's manifest over placeholder graph files (PnP translation)."""
+    """A single-object duck manifest (from the per-object bundles shipped before lmo8) over
+    placeholder graph files (PnP translation)."""
     b = tmp_path_factory.mktemp("models") / "duck_stub"
     b.mkdir()
     m = json.loads(DUCK.read_text())
