@@ -13,7 +13,7 @@ from sixd_cli.main import app
 
 REPO = Path(__file__).resolve().parents[1]
 EX = REPO / "examples" / "eggbox"
-BOX = "333,121,128,122"
+BOX = "10,282,138,144"
 DUCK = REPO / "tests" / "data" / "duck_manifest.json"             # a single-object v2 manifest
 CAM = {"fx": 572.4114, "fy": 573.57043, "cx": 325.2611, "cy": 242.04899, "width": 640, "height": 480}
 EYE = "1 0 0 0 1 0 0 0 1"

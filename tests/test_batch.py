@@ -67,23 +67,23 @@ def test_bad_switch_is_an_error_not_a_run_of_failed_poses(tiny_bundle, lmo_root,
 
 
 def test_shipped_bundle_through_sixd_bop_gives_poses_that_match_the_ground_truth(lmo_root, dets, tmp_path):
-    """The public path end to end on real photographs: the shipped duck bundle (ADD: asymmetric, so
-    a transposed R cannot pass) through run_bop, rows checked against the GT poses by sixd eval; a
-    dropped --diffusion changes no row."""
+    """The public path end to end on real photographs: the shipped bundle's holepuncher (ADD:
+    asymmetric, so a transposed R cannot pass) through run_bop, rows checked against the GT poses by
+    sixd eval; a dropped --diffusion changes no row."""
     from sixd_infer.bop.evaluate import evaluate
     out_h, out_d = tmp_path / "h.csv", tmp_path / "d.csv"
     from sixd_infer.bop import BopDataset
     from sixd_infer.pnp import rotation_error_deg
-    run_bop(lmo_root, dets, out_h, objects="duck", diffusion=False)
-    rep = evaluate(out_h, lmo_root, objects="duck")["objects"]["9"]
-    assert rep["n_correct"] >= 8, rep              # measured 10 of 92 (a transposed R: 6)
+    run_bop(lmo_root, dets, out_h, objects="holepuncher", diffusion=False)
+    rep = evaluate(out_h, lmo_root, objects="holepuncher")["objects"]["12"]
+    assert rep["n_correct"] >= 6, rep              # measured 9 of 100 (a transposed R: 1)
     ds = BopDataset(lmo_root)
     err = []
     for r in read_results(out_h):
-        g = min(ds.gt(r.scene_id, r.im_id, 9), key=lambda g: np.linalg.norm(g.t - r.t))
+        g = min(ds.gt(r.scene_id, r.im_id, 12), key=lambda g: np.linalg.norm(g.t - r.t))
         err.append(rotation_error_deg(r.R, g.R))
-    assert np.median(err) < 45.0, np.median(err)   # the rotation itself against the GT poses
-    run_bop(lmo_root, dets, out_d, objects="duck", limit=3, diffusion=True, samples=2, steps=2)
+    assert np.median(err) < 45.0, np.median(err)   # measured 26.3 deg (a transposed R: 75.4)
+    run_bop(lmo_root, dets, out_d, objects="holepuncher", limit=3, diffusion=True, samples=2, steps=2)
     rows_h = {(r.scene_id, r.im_id): r for r in read_results(out_h)}
     rows_d = read_results(out_d)
     assert rows_d and any(abs(rows_h[(r.scene_id, r.im_id)].t - r.t).max() > 1e-3 for r in rows_d)

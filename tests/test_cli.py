@@ -109,7 +109,7 @@ def test_bad_output_paths_and_markup_are_one_line_errors(tmp_path):
     from sixd_cli.main import app
     ex = Path(__file__).resolve().parents[1] / "examples" / "eggbox"
     base = ["predict", str(ex / "000000.png"), "--obj", "eggbox", "--camera", str(ex / "camera.json"),
-            "--bbox", "333,121,128,122", "--no-diffusion"]
+            "--bbox", "10,282,138,144", "--no-diffusion"]
     for extra, words in (([ "--out", str(tmp_path)], "cannot write --out"),
                          (["--overlay", str(tmp_path / "o.xyz")], "cannot write overlay"),
                          (["--seed", "-1"], "--seed")):

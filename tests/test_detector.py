@@ -24,7 +24,7 @@ from sixd_infer.detector import Detector, decode, letterbox
 from sixd_infer.errors import SixdError
 
 REPO = Path(__file__).resolve().parents[1]
-DUCK = REPO / "sixd_infer" / "bundles" / "duck" / "manifest.json"
+DUCK = REPO / "tests" / "data" / "duck_manifest.json"             # a single-object v2 pose manifest
 EXAMPLE = REPO / "examples" / "eggbox"
 W, H, S = 320, 240, 8                      # graph input px and stride: 40 x 30 cells
 runner = CliRunner()
@@ -297,11 +297,11 @@ def test_sixd_detect_on_images_and_on_a_bop_root(scene_bundle, tmp_path, monkeyp
 
 @pytest.fixture(scope="module")
 def eggbox_detector(tmp_path_factory) -> Path:
-    """The eggbox of the shipped example at its GT box [333, 121, 128, 122] px = input [166.5, 60.5,
-    64, 61]: centre (198.5, 91) = cell (j 24, i 11) + offset (0.8125, 0.375), size (8, 7.625)
-    cells; the duck channel is empty."""
+    """The eggbox of the shipped example at its GT box [10, 282, 138, 144] px = input [5, 141, 69,
+    72]: centre (39.5, 177) = cell (j 4, i 22) + offset (0.9375, 0.125), size (8.625, 9) cells; the
+    duck channel is empty."""
     heat, size, off = maps()
-    put(heat, size, off, 1, 11, 24, 0.8, (8, 7.625), (0.8125, 0.375))
+    put(heat, size, off, 1, 22, 4, 0.8, (8.625, 9), (0.9375, 0.125))
     return write_detector_bundle(tmp_path_factory.mktemp("egg") / "detector", heat, size, off)
 
 
@@ -313,16 +313,16 @@ def test_predict_without_bbox_uses_the_detector_and_bbox_overrides_it(eggbox_det
     r = runner.invoke(app, base + ["--out", str(tmp_path / "det.json"), "--overlay", str(tmp_path / "o.png")])
     assert r.exit_code == 0, r.output
     a = json.loads((tmp_path / "det.json").read_text())
-    assert a["detection"]["source"] == "detector" and a["detection"]["bbox"] == [333.0, 121.0, 128.0, 122.0]
+    assert a["detection"]["source"] == "detector" and a["detection"]["bbox"] == [10.0, 282.0, 138.0, 144.0]
     assert a["detection"]["score"] == pytest.approx(0.8) and a["bbox"] == a["detection"]["bbox"]
     assert cv2.imread(str(tmp_path / "o.png")).shape == (480, 640, 3)
-    r = runner.invoke(app, base + ["--bbox", "333,121,128,122", "--out", str(tmp_path / "given.json")])
+    r = runner.invoke(app, base + ["--bbox", "10,282,138,144", "--out", str(tmp_path / "given.json")])
     assert r.exit_code == 0, r.output
     b = json.loads((tmp_path / "given.json").read_text())
-    assert b["detection"] == {"bbox": [333.0, 121.0, 128.0, 122.0], "score": None, "source": "given"}
+    assert b["detection"] == {"bbox": [10.0, 282.0, 138.0, 144.0], "score": None, "source": "given"}
     assert a["R"] == b["R"] and a["t"] == b["t"]              # the same box gives the same pose
-    r = runner.invoke(app, base + ["--bbox", "300,100,150,150", "--out", str(tmp_path / "other.json")])
-    assert json.loads((tmp_path / "other.json").read_text())["detection"]["bbox"] == [300.0, 100.0, 150.0, 150.0]
+    r = runner.invoke(app, base + ["--bbox", "12,280,136,146", "--out", str(tmp_path / "other.json")])
+    assert json.loads((tmp_path / "other.json").read_text())["detection"]["bbox"] == [12.0, 280.0, 136.0, 146.0]
 
 
 def _one_line_error(r, *needles):

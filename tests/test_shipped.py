@@ -1,5 +1,6 @@
-"""The shipped bundles: one per LM-O object, found by name, within the size budget; the README's
-first command names a shipped example and gives a correct pose on it."""
+"""The shipped bundles: one 8-object network (`lmo8`, fp32) and its int8 variant (`lmo8-int8`), every
+LM-O object found by name, within the size budget; the README's first command names a shipped
+example and gives a correct pose on it."""
 import json
 import re
 from pathlib import Path
@@ -12,6 +13,7 @@ from sixd_infer.bundle import SHIPPED_DIR as BUNDLES       # the installed packa
 
 REPO = Path(__file__).resolve().parents[1]
 LMO_NAMES = ["ape", "can", "cat", "driller", "duck", "eggbox", "glue", "holepuncher"]
+SHIPPED = "lmo8"
 
 
 def readme_example():
@@ -30,12 +32,15 @@ def test_every_lmo_object_has_a_shipped_bundle(name, monkeypatch):
     monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
     clear_index()
     path = bundle_path(name)
-    assert path == BUNDLES / name
+    assert path == BUNDLES / SHIPPED
     b = load_bundle(path)
-    assert b.obj_ids == [resolve_obj(name)]
+    assert resolve_obj(name) in b.obj_ids and len(b.obj_ids) == len(LMO_NAMES)
     acc = b.manifest.accuracy[name]
     assert {"synthetic", "real_lmo"} <= set(acc), "manifest must record the measured accuracy"
-    assert b.manifest.recipe.get("upgraded_from") == 1     # converted by `sixd upgrade`, graphs as trained
+    for split in ("synthetic", "real_lmo"):
+        assert "sixd bop" in acc[split]["command"] and "sixd eval" in acc[split]["command"]
+    r = b.manifest.recipe                                   # how to rebuild it: data, config, lineage
+    assert r["config"] == "lite" and r["data"] and r["init_from_recipe"]["pretrained"].startswith("efficientnet")
 
 
 @pytest.mark.parametrize("name", LMO_NAMES)
@@ -45,17 +50,19 @@ def test_every_lmo_object_has_a_shipped_int8_variant(name, monkeypatch):
     monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
     b8 = load_bundle(bundle_path(name, precision="int8"))
     b32 = load_bundle(bundle_path(name))
-    assert b8.path == BUNDLES / f"{name}-int8" and b32.path == BUNDLES / name
+    assert b8.path == BUNDLES / f"{SHIPPED}-int8" and b32.path == BUNDLES / SHIPPED
     assert b8.precision == "int8" and b32.precision == "fp32" and b8.obj_ids == b32.obj_ids
     assert b8.manifest.default_mode == b32.manifest.default_mode
-    assert np.allclose(b8.manifest.objects[0].keypoints_3d, b32.manifest.objects[0].keypoints_3d)
+    for o8, o32 in zip(b8.manifest.objects, b32.manifest.objects):
+        assert o8.obj_id == o32.obj_id and np.allclose(o8.keypoints_3d, o32.keypoints_3d)
     for ds in ("synthetic", "real_lmo"):
         assert "--int8" in b8.manifest.accuracy[name][ds]["command"]
 
 
 def test_shipped_weights_fit_the_budget():
+    """At most a third of the 92 MB that the 16 per-object bundles took."""
     total = sum(p.stat().st_size for p in BUNDLES.rglob("*") if p.is_file())
-    assert total <= 150e6, f"{total / 1e6:.1f} MB"
+    assert total <= 92e6 / 3, f"{total / 1e6:.1f} MB"
 
 
 @pytest.mark.parametrize("precision", ["fp32", "int8"])
@@ -84,7 +91,7 @@ def test_models_command_lists_every_shipped_object_with_its_accuracy(monkeypatch
     from sixd_cli.predict import accuracy_summary
     from sixd_infer.bundle import read_manifest
     monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
-    m = read_manifest(BUNDLES / "eggbox")
+    m = read_manifest(BUNDLES / SHIPPED)
     real = m.accuracy["eggbox"]["real_lmo"][m.default_mode]["add_s_01d"]
     assert accuracy_summary(m, "eggbox").startswith(f"{real:.1f} / ")
     assert accuracy_summary(m, "no_such_object") == "-"
