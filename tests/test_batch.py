@@ -53,7 +53,10 @@ def test_cli_bop_then_eval(tiny_bundle, lmo_root, dets, tmp_path):
     assert r2.exit_code == 0, r2.output
     import json
     e = json.loads((tmp_path / "e.json").read_text())
-    assert e["objects"]["9"]["n_targets"] > 0 and 0 <= e["objects"]["9"]["add_s_01d"] <= 100
+    d = e["objects"]["9"]
+    from sixd_infer.bop import BopDataset
+    assert d["n_targets"] == sum(t.inst_count for t in BopDataset(lmo_root).targets() if t.obj_id == 9) == 92
+    assert d["add_s_01d"] == pytest.approx(100.0 * d["n_correct"] / d["n_targets"])
 
 
 def test_bad_switch_is_an_error_not_a_run_of_failed_poses(tiny_bundle, lmo_root, dets, tmp_path):

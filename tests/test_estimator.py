@@ -32,8 +32,7 @@ def test_predict_shapes_and_determinism(tiny_bundle, sample):
     assert np.array_equal(p1.keypoints_2d, p2.keypoints_2d)
     for k in ("roi", "initializer", "moc", "encoder", "ddim", "pnp", "total"):
         assert k in p1.timings_ms
-    if p1.success:
-        assert np.allclose(p1.R @ p1.R.T, np.eye(3), atol=1e-6)
+    assert np.allclose(p1.R @ p1.R.T, np.eye(3), atol=1e-6) and np.linalg.det(p1.R) > 0   # a rotation, pose or not
     nd = est.predict(img, K, bb, diffusion=False)
     assert nd.samples_2d is None and nd.keypoints_2d.shape == (8, 2)
 
