@@ -179,6 +179,7 @@ def test_camera_from_table_maps_the_table_normal_to_the_view():
 def test_tabletop_poses_rest_on_the_table():
     """Upright draws keep model z along the table normal; stable-pose draws put a face of a box on
     the table (one box axis along the normal); uniform draws do not."""
+    pytest.importorskip("networkx")            # trimesh's stable poses: a training extra
     import trimesh
     from sixd_models.render import mesh_from_trimesh
     from sixd_models.synth import TabletopPoses
@@ -199,6 +200,7 @@ def test_tabletop_poses_rest_on_the_table():
 
 
 def test_tabletop_scenes_and_bad_pose_mode(tmp_path):
+    pytest.importorskip("networkx")
     res = generate(MODELS, [9, 1], 2, tmp_path, seed=4, objects_per_image=(2, 2), n_distractors=(0, 1),
                    poses="tabletop")
     gt = load(tmp_path / "train/000000/scene_gt.json")
