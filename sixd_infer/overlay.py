@@ -14,6 +14,14 @@ def box_corners(bbox_3d: dict) -> np.ndarray:
     return np.array([lo + sz * np.array([i, j, k]) for i in (0, 1) for j in (0, 1) for k in (0, 1)])
 
 
+def put_label(img: np.ndarray, text: str, x: int, y: int, color) -> None:
+    """Text whose baseline-left corner is (x, y) px, moved so that all of it lies inside the image."""
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
+    x = int(min(max(x, 0), max(img.shape[1] - tw, 0)))
+    y = int(min(max(y, th), max(img.shape[0] - base, th)))
+    cv2.putText(img, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, color, 1, cv2.LINE_AA)
+
+
 _EDGES = [(0, 1), (0, 2), (1, 3), (2, 3), (4, 5), (4, 6), (5, 7), (6, 7), (0, 4), (1, 5), (2, 6), (3, 7)]
 
 
@@ -38,8 +46,7 @@ def draw_pose(image_bgr: np.ndarray, R, t, K, bbox_3d: dict, axis_len: float, co
             if np.all(np.isfinite(p)):
                 cv2.circle(img, tuple(np.round(p).astype(int)), 2, (0, 255, 255), -1, cv2.LINE_AA)
     if label:
-        cv2.putText(img, label, (int(c[:, 0].min()), max(12, int(c[:, 1].min()) - 5)), cv2.FONT_HERSHEY_SIMPLEX,
-                    0.45, color, 1, cv2.LINE_AA)
+        put_label(img, label, int(c[:, 0].min()), int(c[:, 1].min()) - 5, color)
     return img
 
 
@@ -51,5 +58,5 @@ def draw_box(image_bgr: np.ndarray, bbox, color=(0, 200, 255), label: str | None
     p1 = (int(round(x + w)) - 1, int(round(y + h)) - 1)
     cv2.rectangle(img, p0, p1, color, 2, cv2.LINE_AA)
     if label:
-        cv2.putText(img, label, (p0[0], max(12, p0[1] - 5)), cv2.FONT_HERSHEY_SIMPLEX, 0.45, color, 1, cv2.LINE_AA)
+        put_label(img, label, p0[0], p0[1] - 5, color)
     return img
