@@ -29,14 +29,15 @@ def results_table(report: dict, title: str = "") -> Table:
     table.add_column("ADD(-S) 0.1d %", justify="right")
     table.add_column("AUC ADD-S %", justify="right")
     table.add_column("AUC ADD(-S) %", justify="right")
+    table.add_column("rot < 30° %", justify="right")
     for obj_id, o in report["objects"].items():
         table.add_row(o["name"], obj_id, o["metric"], str(o["n_targets"]), str(o["n_missing"]),
-                      _fmt(o["add_s_01d"]), _fmt(o["auc_adds"]), _fmt(o["auc_add_s"]))
+                      _fmt(o["add_s_01d"]), _fmt(o["auc_adds"]), _fmt(o["auc_add_s"]), _fmt(o["rot_lt30"]))
     m = report["mean"]
     table.add_section()
     table.add_row(f"[bold]mean of {m['n_objects']}[/bold]", "", "", str(m["n_targets"]), "",
                   f"[bold]{_fmt(m['add_s_01d'])}[/bold]", f"[bold]{_fmt(m['auc_adds'])}[/bold]",
-                  f"[bold]{_fmt(m['auc_add_s'])}[/bold]")
+                  f"[bold]{_fmt(m['auc_add_s'])}[/bold]", f"[bold]{_fmt(m['rot_lt30'])}[/bold]")
     return table
 
 

@@ -27,6 +27,16 @@ def add(R_e, t_e, R_g, t_g, pts) -> float:
     return float(np.linalg.norm(d, axis=1).mean())
 
 
+def re_sym(R_e, R_g, symmetries=()) -> float:
+    """Rotation error (Hodan et al., ECCVW 2016, BOP's ``re``) up to discrete symmetries, degrees:
+    min over S in {I} + symmetries of the geodesic angle between R_e and R_g S_R. symmetries: (4,4)
+    model -> model transforms (models_info ``symmetries_discrete``); only their rotations count."""
+    from .pnp import rotation_error_deg
+    Rg = np.asarray(R_g, np.float64)
+    return min([rotation_error_deg(R_e, Rg)] +
+               [rotation_error_deg(R_e, Rg @ np.asarray(S, np.float64).reshape(4, 4)[:3, :3]) for S in symmetries])
+
+
 def build_tree(pts: np.ndarray):
     """A nearest-neighbour index over model points (N, 3), reusable by :func:`adi`."""
     pts = np.asarray(pts, np.float64)

@@ -111,6 +111,9 @@ def test_synthetic_by_hand(root, tmp_path):
     assert o2["auc_adds"] == pytest.approx(50) and o2["auc_add_s"] == pytest.approx(50)
     assert rep["mean"]["add_s_01d"] == pytest.approx((200 / 3 + 50) / 2)
     assert rep["mean"]["n_targets"] == 5 and rep["mean"]["n_objects"] == 2
+    # rotations: obj 1 all exact; obj 2 exact up to its symmetry in image 0, missing in image 1
+    assert o1["rot_lt30"] == 100 and o1["rot_err_median_deg"] == pytest.approx(0, abs=1e-9)
+    assert o2["rot_lt30"] == 50 and o2["rot_err_median_deg"] is None
     meta = rep["meta"]
     assert meta["skipped_no_image"] == 1 and meta["skipped_no_gt"] == 1
     notes = " | ".join(meta["notes"])
@@ -390,3 +393,23 @@ def test_non_rotations_cannot_game_add_s(tmp_path):
     assert rep["meta"]["n_estimates_not_rotation"] == len(rows) > 100
     assert all(o["add_s_01d"] == 0.0 for o in rep["objects"].values())
     assert any("not a rotation" in n for n in rep["meta"]["notes"])
+
+
+def test_rotation_error_figures(root, tmp_path):
+    """rot_lt30 / rot_err_median_deg: the top estimate's angle to its GT, up to discrete symmetries."""
+    from sixd_infer.metrics import re_sym
+    Rx40 = cv2.Rodrigues(np.array([np.radians(40.0), 0, 0]))[0]
+    Rx20 = cv2.Rodrigues(np.array([np.radians(20.0), 0, 0]))[0]
+    assert re_sym(Rx40, I3) == pytest.approx(40.0)
+    assert re_sym(ROT_Z180, I3) == pytest.approx(180.0)
+    sym = np.eye(4)
+    sym[:3, :3] = ROT_Z180
+    assert re_sym(ROT_Z180, I3, [sym.reshape(-1)]) == pytest.approx(0.0, abs=1e-9)
+    csv_path = tmp_path / "r.csv"
+    write_results(csv_path, [est(0, 1, 0.9, [0, 0, 500], Rx40), est(1, 1, 0.9, [0, 0, 500], Rx20),
+                             est(1, 1, 0.8, [200, 0, 500], Rx40), est(0, 2, 0.9, [0, 0, 700], ROT_Z180 @ Rx20)])
+    rep = evaluate(csv_path, root)
+    o1, o2 = rep["objects"]["1"], rep["objects"]["2"]
+    assert o1["rot_lt30"] == pytest.approx(100 / 3) and o1["rot_err_median_deg"] == pytest.approx(40.0)
+    assert o2["rot_lt30"] == pytest.approx(50.0)         # 20 deg after the symmetry; image 1 missing
+    assert rep["mean"]["rot_lt30"] == pytest.approx((100 / 3 + 50) / 2)

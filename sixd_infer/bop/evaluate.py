@@ -72,8 +72,11 @@ def evaluate(results: str | Path | Sequence[Estimate], dataset_root: str | Path,
     objects: names / ids to restrict to (``"duck,glue"`` or a list); default all in the targets.
     progress(done, total) is called after each target.
     Returns ``{"objects": {"9": {"name", "metric", "diameter", "n_targets", "n_correct",
-    "n_missing", "add_s_01d", "auc_adds", "auc_add_s"}}, "mean": {"add_s_01d", "auc_adds",
-    "auc_add_s", "n_objects", "n_targets"}, "meta": {...counts and notes...}}``, in percent.
+    "n_missing", "add_s_01d", "auc_adds", "auc_add_s", "rot_lt30", "rot_err_median_deg"}},
+    "mean": {"add_s_01d", "auc_adds", "auc_add_s", "rot_lt30", "n_objects", "n_targets"},
+    "meta": {...counts and notes...}}``, in percent. rot_lt30: targets whose top estimate's
+    rotation error (metrics.re_sym, up to the discrete symmetries) is under 30 deg; a missing
+    estimate counts as a miss; rot_err_median_deg: the median of those errors (None: over half missing).
     """
     ds = BopDataset(dataset_root)
     info = ds.models_info
@@ -171,7 +174,9 @@ def evaluate(results: str | Path | Sequence[Estimate], dataset_root: str | Path,
             for j, g in enumerate(gts):
                 e_adds[i, j] = metrics.adi(e.R, e.t, g.R, g.t, pts, trees[t.obj_id])
                 e_used[i, j] = e_adds[i, j] if oi.symmetric else metrics.add(e.R, e.t, g.R, g.t, pts)
-        acc = per_obj.setdefault(t.obj_id, {"used": [], "adds": [], "correct": [], "missing": []})
+        acc = per_obj.setdefault(t.obj_id, {"used": [], "adds": [], "correct": [], "missing": [], "rot": []})
+        rot = [min(metrics.re_sym(e.R, g.R, oi.symmetries_discrete) for g in gts) if gts else np.inf for e in top]
+        acc["rot"].extend(rot + [np.inf] * (t.inst_count - len(rot)))
         acc["used"].extend(match_errors(e_used, t.inst_count))
         acc["adds"].extend(match_errors(e_adds, t.inst_count))
         acc["correct"].append(int(np.isfinite(
@@ -196,8 +201,10 @@ def evaluate(results: str | Path | Sequence[Estimate], dataset_root: str | Path,
             "add_s_01d": 100.0 * sum(acc["correct"]) / n,
             "auc_adds": 100.0 * metrics.auc(acc["adds"]),
             "auc_add_s": 100.0 * metrics.auc(acc["used"]),
+            "rot_lt30": 100.0 * float(np.mean(np.array(acc["rot"]) < 30.0)),
+            "rot_err_median_deg": float(np.median(acc["rot"])) if np.isfinite(np.median(acc["rot"])) else None,
         }
-    keys = ("add_s_01d", "auc_adds", "auc_add_s")
+    keys = ("add_s_01d", "auc_adds", "auc_add_s", "rot_lt30")
     mean = {k: float(np.mean([o[k] for o in objects_out.values()])) for k in keys}
     mean["n_objects"] = len(objects_out)
     mean["n_targets"] = int(sum(o["n_targets"] for o in objects_out.values()))
