@@ -24,6 +24,26 @@ def _need_train_extra():
         raise SixdError("this command needs the training extra: pip install 'sixd[train]'")
 
 
+def _check_run_folder(out: Path, found: list[Path], names: list[str], resume: bool) -> None:
+    """A run folder holding a checkpoint (found) is continued only with --resume; --resume needs one."""
+    if found and not resume:
+        raise SixdError(f"{out} already holds {found[0].name}: pass --resume to continue that run, "
+                        "or choose another --out")
+    if resume and not found:
+        raise SixdError(f"--resume: {out} holds no {' or '.join(names)} to continue; drop --resume to start the run")
+
+
+def _loss_callback(pg: Progress):
+    """progress(stage, iteration, total, loss) for the training loops: one bar per stage."""
+    tasks = {}
+
+    def cb(st, i, total, loss):
+        if st not in tasks:
+            tasks[st] = pg.add_task(st, total=total, info="")
+        pg.update(tasks[st], completed=i, info=f"loss {loss:.4f}")
+    return cb
+
+
 def _progress() -> Progress:
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                     TimeElapsedColumn(), TimeRemainingColumn(), console=console)
@@ -104,12 +124,7 @@ def train(
             raise SixdError(f"--init-from {init_from} not found: give a stage1.pt or stage2.pt")
         stages = {"1": ["stage1"], "2": ["stage2"], "all": ["stage1", "stage2"]}[stage]
         found = [out / f"{s}.pt" for s in stages if (out / f"{s}.pt").exists()]
-        if found and not resume:
-            raise SixdError(f"{out} already holds {found[0].name}: pass --resume to continue that run, "
-                            "or choose another --out")
-        if resume and not found:
-            raise SixdError(f"--resume: {out} holds no {' or '.join(s + '.pt' for s in stages)} to continue; "
-                            "drop --resume to start the run")
+        _check_run_folder(out, found, [s + ".pt" for s in stages], resume)
         if resume and init_from is not None:
             raise SixdError("--resume continues a run from its own checkpoint; --init-from starts a new one: "
                             "give one of them")
@@ -133,12 +148,7 @@ def train(
         kp_path.write_text(json.dumps(saved))
         kp = np.array([saved[str(o)] for o in ids])
         with _progress() as pg:
-            tasks = {}
-
-            def cb(st, i, total, loss):
-                if st not in tasks:
-                    tasks[st] = pg.add_task(st, total=total, info="")
-                pg.update(tasks[st], completed=i, info=f"loss {loss:.4f}")
+            cb = _loss_callback(pg)
             if stage in ("1", "all"):
                 tr.stage1(out, data, ids, kp, cfg, tc, metas, progress=cb, recipe=recipe, init_from=init_from)
             if stage in ("2", "all"):
@@ -210,10 +220,7 @@ def train_detector_cmd(
         for o in ids:
             object_meta(models_dir, o)                   # every object is in models_info.json
         ck = out / CHECKPOINT
-        if ck.exists() and not resume:
-            raise SixdError(f"{out} already holds {CHECKPOINT}: pass --resume to continue that run, or choose another --out")
-        if resume and not ck.exists():
-            raise SixdError(f"--resume: {out} holds no {CHECKPOINT} to continue; drop --resume to start the run")
+        _check_run_folder(out, [ck] if ck.exists() else [], [CHECKPOINT], resume)
         if resume:
             check_resumable_detector(load_checkpoint(ck), ids, cfg, ck)
         kw = {k: v for k, v in dict(iters=iters, batch_size=batch, lr=lr, checkpoint_every=checkpoint_every).items()
@@ -224,12 +231,7 @@ def train_detector_cmd(
         tc = replace(DetectorTrainConfig(threads=threads, seed=seed, box=box), **kw)
         recipe = {"config": cfg.name, "data": [str(d) for d in data], "hardware": _hardware()}
         with _progress() as pg:
-            tasks = {}
-
-            def cb(st, i, total, loss):
-                if st not in tasks:
-                    tasks[st] = pg.add_task(st, total=total, info="")
-                pg.update(tasks[st], completed=i, info=f"loss {loss:.4f}")
+            cb = _loss_callback(pg)
             train_detector(out, data, ids, cfg, tc, progress=cb, recipe=recipe)
         console.print(f"detector checkpoint in {out / CHECKPOINT}")
     run_guarded(go)

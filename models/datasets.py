@@ -172,6 +172,21 @@ def log_size(K: np.ndarray, t: np.ndarray, diameter: float, roi_side: float) -> 
     return float(np.log(np.sqrt(K[0, 0] * K[1, 1]) * diameter / (t[2] * roi_side)))
 
 
+class ImageReader:
+    """read_rgb(path) -> (H,W,3) uint8 RGB, kept in memory after the first read when `cache`."""
+
+    def __init__(self, cache: bool = True):
+        self.cache: dict[Path, np.ndarray] | None = {} if cache else None
+
+    def __call__(self, path: Path) -> np.ndarray:
+        img = self.cache.get(path) if self.cache is not None else None
+        if img is None:
+            img = read_rgb(path)
+            if self.cache is not None:
+                self.cache[path] = img
+        return img
+
+
 class RoiSampler:
     """Random training batches: ROI (B,3,R,R) in [0,1], heatmaps (B,N,h,h), keypoints (B,N,2)
     normalised, obj (B,) int64 object index. Objects are drawn uniformly, then an instance of it.
@@ -188,16 +203,7 @@ class RoiSampler:
         self.kp3d = np.asarray(keypoints_3d, np.float64).reshape(-1, cfg.n_keypoints, 3)
         objs = np.array([i.obj for i in instances])
         self.by_obj = [np.flatnonzero(objs == o) for o in range(len(self.kp3d))]
-        self.cache: dict[Path, np.ndarray] = {}
-        self.cache_images = cache_images
-
-    def image(self, path: Path) -> np.ndarray:
-        img = self.cache.get(path)
-        if img is None:
-            img = read_rgb(path)
-            if self.cache_images:
-                self.cache[path] = img
-        return img
+        self.image = ImageReader(cache_images)
 
     def sample(self, batch: int, rng: np.random.Generator, augment: bool = True) -> dict:
         cfg, R = self.cfg, self.cfg.roi_size

@@ -24,12 +24,11 @@ import torch
 
 from sixd_infer.detector import resize_into
 from sixd_infer.errors import SixdError
-from sixd_infer.images import read_rgb
 from sixd_infer.objects import obj_name
 
-from .datasets import photometric_augment, scene_dirs
+from .datasets import ImageReader, photometric_augment, scene_dirs
 from .detector import CenterNet, DetectorConfig, centernet_targets, detector_config_from_dict, detector_loss
-from .train import _autocast, _freeze_early, _log, _lr, _optimise, _train_mode, load_checkpoint, prefetch, save_checkpoint
+from .train import _autocast, _log, _lr, _optimise, _train_mode, load_checkpoint, prefetch, prepare_training, save_checkpoint
 
 CHECKPOINT = "detector.pt"
 Progress = Callable[[str, int, int, float], None]   # (stage, iteration, total, loss)
@@ -128,16 +127,7 @@ class DetectionSampler:
     def __init__(self, images: list[ImageBoxes], cfg: DetectorConfig, tcfg: DetectorTrainConfig,
                  cache_images: bool = False):
         self.images, self.cfg, self.tcfg = images, cfg, tcfg
-        self.cache: dict[Path, np.ndarray] = {}
-        self.cache_images = cache_images
-
-    def image(self, path: Path) -> np.ndarray:
-        img = self.cache.get(path)
-        if img is None:
-            img = read_rgb(path)
-            if self.cache_images:
-                self.cache[path] = img
-        return img
+        self.image = ImageReader(cache_images)
 
     def view(self, it: ImageBoxes, rng: np.random.Generator, augment: bool = True):
         """One photo in the input: ((H,W,3) uint8, boxes (K,4) input px, labels (K,))."""
@@ -215,13 +205,7 @@ def train_detector(run_dir: Path, data_roots, obj_ids, cfg: DetectorConfig, tcfg
     if ck is None:
         net.load_pretrained()
         recipe["pretrained"] = f"{cfg.backbone} ImageNet ({cfg.backbone.replace('_', '-')}-pytorch-model)"
-    frozen = _freeze_early(net, tcfg.freeze_blocks)
-    if frozen:
-        recipe["frozen"] = f"stem + blocks 0-{tcfg.freeze_blocks - 1}"
-    if tcfg.bf16:
-        net = net.to(memory_format=torch.channels_last)
-    opt = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=tcfg.lr,
-                            weight_decay=tcfg.weight_decay)
+    net, frozen, opt = prepare_training(net, tcfg, recipe)
     it0, wall0 = 0, 0.0
     if ck is not None:
         net.load_state_dict(ck["detector"])

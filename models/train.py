@@ -127,6 +127,19 @@ def _freeze_early(init, n_blocks: int) -> list:
     return frozen
 
 
+def prepare_training(net, tcfg, recipe: dict):
+    """Freeze the pretrained backbone's first tcfg.freeze_blocks blocks (noted in recipe), go
+    channels-last under bf16, and build AdamW over the trainable parameters -> (net, frozen, opt)."""
+    frozen = _freeze_early(net, tcfg.freeze_blocks)
+    if frozen:
+        recipe["frozen"] = f"stem + blocks 0-{tcfg.freeze_blocks - 1}"
+    if tcfg.bf16:
+        net = net.to(memory_format=torch.channels_last)
+    opt = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=tcfg.lr,
+                            weight_decay=tcfg.weight_decay)
+    return net, frozen, opt
+
+
 def _train_mode(init, frozen: list) -> None:
     init.train()
     for m in frozen:
@@ -201,13 +214,7 @@ def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: Mo
         recipe["init_from_recipe"] = source_recipe(load_checkpoint(Path(init_from)))
     elif ck is None and init.load_pretrained():
         recipe["pretrained"] = f"{cfg.backbone} ImageNet ({cfg.backbone.replace('_', '-')}-pytorch-model)"
-    frozen = _freeze_early(init, tcfg.freeze_blocks)
-    if frozen:
-        recipe["frozen"] = f"stem + blocks 0-{tcfg.freeze_blocks - 1}"
-    if tcfg.bf16:
-        init = init.to(memory_format=torch.channels_last)
-    opt = torch.optim.AdamW([p for p in init.parameters() if p.requires_grad], lr=tcfg.lr,
-                            weight_decay=tcfg.weight_decay)
+    init, frozen, opt = prepare_training(init, tcfg, recipe)
     if ck is not None:
         check_resumable(ck, ids, cfg, ck_path)
         init.load_state_dict(ck["initializer"])

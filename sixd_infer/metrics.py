@@ -9,6 +9,8 @@ from typing import Sequence
 
 import numpy as np
 
+from .pnp import rotation_error_deg
+
 try:  # scipy gives exact nearest neighbours fast; without it a chunked brute force is used
     from scipy.spatial import cKDTree as _KDTree
 except ImportError:  # pragma: no cover - scipy is installed wherever the tests run
@@ -31,7 +33,6 @@ def re_sym(R_e, R_g, symmetries=()) -> float:
     """Rotation error (Hodan et al., ECCVW 2016, BOP's ``re``) up to discrete symmetries, degrees:
     min over S in {I} + symmetries of the geodesic angle between R_e and R_g S_R. symmetries: (4,4)
     model -> model transforms (models_info ``symmetries_discrete``); only their rotations count."""
-    from .pnp import rotation_error_deg
     Rg = np.asarray(R_g, np.float64)
     return min([rotation_error_deg(R_e, Rg)] +
                [rotation_error_deg(R_e, Rg @ np.asarray(S, np.float64).reshape(4, 4)[:3, :3]) for S in symmetries])
