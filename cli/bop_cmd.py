@@ -38,6 +38,9 @@ def bop(
     int8: bool = typer.Option(False, "--int8", help="Use the objects' int8 bundles (sixd quantize variants)."),
     translation: Optional[str] = typer.Option(None, "--translation",
                                               help="pnp, size_head or fused (default: the bundle's choice)."),
+    drop_failed: bool = typer.Option(False, "--drop-failed",
+                                     help="Write no row for a pose that fails PnP's checks (default: write its "
+                                          "best-effort pose with a near-zero score; BOP counts a missing one as wrong)."),
 ):
     """Estimate every target of a BOP split from detections (a file, or the installed detector run per
     image, its time in the BOP time column); rows are flushed image by image."""
@@ -55,7 +58,8 @@ def bop(
             s = run_bop(dataset, detections, out, targets_path=targets, objects=objects, model_dir=model_dir,
                         limit=limit, resume=resume, vis_dir=vis, diffusion=diffusion, steps=steps,
                         samples=samples, seed=seed, threads=threads, device=device,
-                        precision="int8" if int8 else None, translation=translation, progress=cb)
+                        precision="int8" if int8 else None, translation=translation, drop_failed=drop_failed,
+                        progress=cb)
         for m in s.messages:
             err_console.print(f"[yellow]note:[/] {escape(m)}", highlight=False, soft_wrap=True)
         t = Table(title=escape(f"sixd bop -> {out}"))
@@ -63,7 +67,9 @@ def bop(
             t.add_column(c, justify="right")
         # skipped: unreadable, or not of camera.json's size (each named in a note above; redone by --resume)
         t.add_row(*map(str, (s.n_images, s.n_images_resumed, s.n_unreadable + s.n_wrong_size, s.n_targets,
-                             s.n_estimates, s.n_no_detection, s.n_failed)))
+                             s.n_estimates, s.n_no_detection,
+                             f"{s.n_failed} ({s.n_failed_written} written, low score)" if s.n_failed_written
+                             else s.n_failed)))
         console.print(t)
         tt = Table(title="per-stage time, ms (median / p90)")
         tt.add_column("object")

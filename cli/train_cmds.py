@@ -65,6 +65,8 @@ def synth(
                                                help="Folder of photos/textures used for half the backgrounds."),
     poses: str = typer.Option("uniform", "--poses",
                               help="uniform (any rotation) or tabletop (resting on a table, camera above)."),
+    cluster: float = typer.Option(0.0, "--cluster", help="Probability (0-1) that a target is placed overlapping "
+                                  "another, in front or behind: occlusion between targets, as in LM-O."),
 ):
     """Render synthetic training images in BOP format (rgb, depth, mask_visib, scene_gt*, camera)."""
     def go():
@@ -78,6 +80,7 @@ def synth(
             task = pg.add_task("synth", total=n, info="")
             generate(models_dir, ids, n, out, seed=seed, scene_id=scene_id, objects_per_image=(1, per_image),
                      n_distractors=(0, distractors), backend=backend, split=split, backgrounds_dir=backgrounds, poses=poses,
+                     cluster=cluster,
                      progress=lambda i, tot: pg.update(task, completed=i))
         console.print(f"{n} images written under {out}")
         if split == "test":

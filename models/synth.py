@@ -290,6 +290,20 @@ def _translation_for(rng, K, W, H, z, margin, mesh: Mesh, R):
     return c - R @ mesh.center
 
 
+def _translation_near(rng, K, W, H, zmin, zmax, margin, mesh: Mesh, R, c_a, r_a):
+    """t (3,) mm placing the mesh bbox centre in front of or behind the centre c_a (3,) mm of an
+    object of radius r_a mm: depth c_a z +- 0.5-1.5 (r_a + r), image offset 0.2-0.8 (r_a + r)
+    projected, so that the two overlap in the image (an occluder and its occludee)."""
+    rr = r_a + mesh.radius
+    z = float(np.clip(c_a[2] + rng.choice([-1.0, 1.0]) * rng.uniform(0.5, 1.5) * rr, zmin, zmax))
+    p = K @ c_a
+    ang = rng.uniform(0, 2 * np.pi)
+    rho = rng.uniform(0.2, 0.8) * rr * K[0, 0] / z
+    u = np.clip(p[0] / p[2] + rho * np.cos(ang), margin * W, (1 - margin) * W - 1)
+    v = np.clip(p[1] / p[2] + rho * np.sin(ang), margin * H, (1 - margin) * H - 1)
+    return np.linalg.solve(K, np.array([u, v, 1.0])) * z - R @ mesh.center
+
+
 def _postprocess(rng, img: np.ndarray, noise_bank: np.ndarray) -> np.ndarray:
     """Blur, brightness / contrast / white balance (one LUT) and Gaussian noise on (H,W,3) uint8."""
     H, W = img.shape[:2]
@@ -311,7 +325,7 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
              width: int = 640, height: int = 480, dist_range_mm=(500.0, 1300.0), objects_per_image=(1, 1),
              n_distractors=(0, 3), backend: str = "auto", scene_id: int = 0, progress=None,
              backgrounds_dir=None, min_visib_fract: float = 0.1, center_margin: float = 0.05,
-             split: str = "train", poses: str = "uniform") -> dict:
+             split: str = "train", poses: str = "uniform", cluster: float = 0.0) -> dict:
     """Render n_images synthetic BOP images of the objects obj_ids (BOP ids, models_dir/obj_XXXXXX.ply).
 
     K: (3,3) intrinsics (default LM-O), image width x height px. dist_range_mm: (min, max) depth of
@@ -322,6 +336,9 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
     center_margin: object centres project into [margin, 1 - margin] x image size.
     poses: 'uniform' (rotations uniform on SO(3), light from anywhere) or 'tabletop'
     (TabletopPoses: resting on a table seen from above, light from above).
+    cluster: probability that each target after the first is placed overlapping one placed before
+    it, nearer or farther by 0.5-1.5 times their radii, so that targets occlude each other as in
+    LM-O (0: targets anywhere in the image; the output is then as before, byte for byte).
 
     Writes out_dir/camera.json and out_dir/train/{scene_id:06d}/ (BOP layout; depth uint16 mm,
     depth_scale 1). scene_gt_info: bbox_obj from the full silhouette (may extend past the image),
@@ -339,6 +356,8 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
         raise SixdError(f"bad count ranges objects_per_image={objects_per_image}, n_distractors={n_distractors}")
     if poses not in POSES:
         raise SixdError(f"unknown poses {poses!r}; use one of {', '.join(POSES)}")
+    if not 0.0 <= float(cluster) <= 1.0:
+        raise SixdError(f"cluster must be a probability in [0, 1], got {cluster}")
     zmin, zmax = (float(x) for x in dist_range_mm)
     if not (0 < zmin <= zmax):
         raise SixdError(f"bad dist_range_mm {dist_range_mm}; give (min, max) in mm, min > 0")
@@ -373,7 +392,7 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
             for _attempt in range(10):
                 cam = prior.camera(rng) if prior is not None else None
                 targets = _sample_targets(rng, meshes, obj_ids, lo, hi, K, W, H, zmin, zmax, center_margin,
-                                          prior, cam)
+                                          prior, cam, cluster)
                 distractors = _sample_distractors(rng, library, targets, dlo, dhi, K, W, H, zmin, zmax)
                 light = _sample_light(rng, None if cam is None else cam[:, 2])
                 objs = [(meshes[o], R, t, m) for o, R, t, m in targets] + distractors
@@ -421,17 +440,24 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
             "images_per_s": n_images / max(dt, 1e-9)}
 
 
-def _sample_targets(rng, meshes, obj_ids, lo, hi, K, W, H, zmin, zmax, margin, poses=None, cam=None):
+def _sample_targets(rng, meshes, obj_ids, lo, hi, K, W, H, zmin, zmax, margin, poses=None, cam=None,
+                    cluster: float = 0.0):
     """[(obj_id, R (3,3), t (3,) mm, Material)]; centres kept apart to limit interpenetration.
-    poses: a TabletopPoses and cam its (3,3) camera rotation for this image, or None (uniform)."""
+    poses: a TabletopPoses and cam its (3,3) camera rotation for this image, or None (uniform).
+    cluster: probability of placing a target so that it overlaps an earlier one in the image."""
     k = int(rng.integers(lo, hi + 1))
     out, centres = [], []
     for _ in range(k):
         o = int(obj_ids[int(rng.integers(len(obj_ids)))])
         mesh = meshes[o]
+        anchor = centres[int(rng.integers(len(centres)))] if cluster > 0 and centres and rng.random() < cluster \
+            else None
         for _try in range(30):
             R = random_rotation(rng) if poses is None else poses.rotation(rng, o, cam)
-            t = _translation_for(rng, K, W, H, rng.uniform(zmin, zmax), margin, mesh, R)
+            if anchor is None:
+                t = _translation_for(rng, K, W, H, rng.uniform(zmin, zmax), margin, mesh, R)
+            else:
+                t = _translation_near(rng, K, W, H, zmin, zmax, margin, mesh, R, *anchor)
             c = R @ mesh.center + t
             if all(np.linalg.norm(c - c2) > 0.8 * (mesh.radius + r2) for c2, r2 in centres):
                 break

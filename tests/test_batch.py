@@ -79,13 +79,13 @@ def test_shipped_bundle_through_sixd_bop_gives_poses_that_match_the_ground_truth
     from sixd_infer.pnp import rotation_error_deg
     run_bop(lmo_root, dets, out_h, objects="holepuncher", diffusion=False)
     rep = evaluate(out_h, lmo_root, objects="holepuncher")["objects"]["12"]
-    assert rep["n_correct"] >= 6, rep              # measured 9 of 100 (a transposed R: 1)
+    assert rep["n_correct"] >= 6, rep              # measured 10 of 100 (a transposed R: 1)
     ds = BopDataset(lmo_root)
     err = []
     for r in read_results(out_h):
         g = min(ds.gt(r.scene_id, r.im_id, 12), key=lambda g: np.linalg.norm(g.t - r.t))
         err.append(rotation_error_deg(r.R, g.R))
-    assert np.median(err) < 45.0, np.median(err)   # measured 26.3 deg (a transposed R: 75.4)
+    assert np.median(err) < 45.0, np.median(err)   # measured 29.9 deg over every row (a transposed R: 78.1)
     run_bop(lmo_root, dets, out_d, objects="holepuncher", limit=3, diffusion=True, samples=2, steps=2)
     rows_h = {(r.scene_id, r.im_id): r for r in read_results(out_h)}
     rows_d = read_results(out_d)
@@ -128,3 +128,22 @@ def test_resume_with_other_settings_is_refused_and_a_second_writer_is_locked_out
         ResultsWriter(tmp_path / "x.csv", resume=True)
     w1.close()
     ResultsWriter(tmp_path / "x.csv", resume=True).close()  # free again once the first run closed
+
+
+def test_a_pose_failing_pnp_checks_is_written_last_with_a_near_zero_score_unless_dropped(lmo_root, dets, tmp_path):
+    """BOP counts a missing estimate as wrong, so a failed pose is written (scored below every checked
+    one); --drop-failed writes only the checked ones, and those rows are the same in both files."""
+    keep, drop = tmp_path / "k.csv", tmp_path / "d.csv"
+    kw = dict(objects="can,driller,holepuncher", limit=10, diffusion=False)      # the shipped bundle
+    s = run_bop(lmo_root, dets, keep, **kw)
+    s_d = run_bop(lmo_root, dets, drop, drop_failed=True, **kw)
+    assert s.n_failed == s_d.n_failed > 0 and s.n_failed_written > 0 and s_d.n_failed_written == 0
+    rows_k, rows_d = read_results(keep), read_results(drop)
+    assert len(rows_k) == s.n_estimates == len(rows_d) + s.n_failed_written
+    kept = {(r.scene_id, r.im_id, r.obj_id): r for r in rows_k}
+    assert all(np.allclose(kept[(r.scene_id, r.im_id, r.obj_id)].t, r.t) for r in rows_d)
+    failed = [r for k, r in kept.items() if k not in {(r.scene_id, r.im_id, r.obj_id) for r in rows_d}]
+    assert len(failed) == s.n_failed_written
+    assert rows_d and max(r.score for r in failed) < min(r.score for r in rows_d)
+    for r in failed:                                   # a real estimate: a rotation, in front of the camera
+        assert r.score <= 1e-6 and r.t[2] > 0 and np.allclose(r.R @ r.R.T, np.eye(3), atol=1e-5)

@@ -30,7 +30,8 @@ class BatchSummary:
     n_targets: int = 0                # targets (object, image) covered by this run's images
     n_estimates: int = 0              # rows written
     n_no_detection: int = 0           # targets without any detection of their object
-    n_failed: int = 0                 # detections whose pose failed (no row)
+    n_failed: int = 0                 # detections whose pose failed PnP's checks (or had a bad box)
+    n_failed_written: int = 0         # of those, written anyway with a near-zero score (a best-effort pose)
     n_unreadable: int = 0             # images that could not be read (skipped, not marked done)
     n_wrong_size: int = 0             # images whose size differs from camera.json's (skipped, not marked done)
     messages: list[str] = field(default_factory=list)
@@ -68,12 +69,16 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
             model_dir=None, limit: int | None = None, resume: bool = False, vis_dir=None, diffusion: bool | None = None,
             steps: int | None = None, samples: int | None = None, seed: int = 0, threads: int = 2,
             device: str = "cpu", precision: str | None = None, translation: str | None = None,
+            drop_failed: bool = False,
             progress: Callable[[int, int, BatchSummary], None] | None = None) -> BatchSummary:
     """Run every target of a BOP split; returns a summary. Rows are flushed image by image.
+    A detection whose pose fails PnP's checks still gets a row when it has an estimate (R, t in
+    front of the camera), scored detection score x 1e-6, so it ranks below every checked pose:
+    BOP counts a missing estimate as wrong (drop_failed: write no row for it).
     detections_path None: the boxes come from the detector bundle found in the lookup dirs
     (bundle.find_detector), run per image."""
     from ..detector import Detector
-    from ..estimator import check_inputs, check_options
+    from ..estimator import check_inputs, check_options, has_estimate
     from ..overlay import draw_pose
 
     check_options(steps, samples, seed)    # once here: inside the loop a SixdError means a bad detection box
@@ -115,7 +120,7 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
     settings = {**source, "objects": sorted(estimators), "bundles": bundles,
                 "graphs_sha256": sorted({e.bundle.manifest.graphs["initializer"]["sha256"] for e in estimators.values()}),
                 "diffusion": diffusion, "steps": steps, "samples": samples, "seed": seed,
-                "precision": precision, "translation": translation,
+                "precision": precision, "translation": translation, "drop_failed": bool(drop_failed),
                 "targets": str(targets_path) if targets_path else None}
     size = ds.image_size                  # (width, height) of camera.json, read before any row is written
     writer = ResultsWriter(out_csv, resume=resume, settings=settings)
@@ -179,7 +184,9 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
                         summary.timings_ms[oid][s_].append(v / len(job))
                     if not pose.success:
                         summary.n_failed += 1
-                        continue
+                        if drop_failed or not has_estimate(pose):
+                            continue
+                        summary.n_failed_written += 1
                     rows.append(Estimate(scene, im, oid, float(d.score * max(pose.score, 1e-6)), pose.R, pose.t))
                     if vis is not None:
                         spec = est.objects[oid]
