@@ -207,3 +207,29 @@ def test_tabletop_scenes_and_bad_pose_mode(tmp_path):
     assert res["n_instances"] == 4 and all(len(v) == 2 for v in gt.values())
     with pytest.raises(SixdError, match="unknown poses"):
         generate(MODELS, [9], 1, tmp_path / "o", poses="sideways")
+
+
+def _overlaps_an_earlier_target(boxes) -> list[bool]:
+    """For each target after the first: does its full-silhouette box (bbox_obj) meet an earlier one's?"""
+    def meet(a, b):
+        return a[0] < b[0] + b[2] and b[0] < a[0] + a[2] and a[1] < b[1] + b[3] and b[1] < a[1] + a[3]
+    return [any(meet(boxes[i], boxes[j]) for j in range(i)) for i in range(1, len(boxes))]
+
+
+def test_cluster_places_targets_over_each_other_and_zero_changes_nothing(scene, tmp_path):
+    kw = dict(seed=3, objects_per_image=(1, 3), n_distractors=(1, 3))
+    generate(MODELS, [9, 1], 2, tmp_path / "c0", cluster=0.0, **kw)
+    assert (tmp_path / "c0/train/000000/rgb/000001.png").read_bytes() == \
+        (scene[0] / "train/000000/rgb/000001.png").read_bytes()      # cluster 0: the images as before
+    stats = {}
+    for c in (0.0, 1.0):
+        generate(MODELS, [9, 1, 5], 8, tmp_path / f"k{c}", seed=5, objects_per_image=(3, 3), n_distractors=(0, 0),
+                 cluster=c)
+        info = load(tmp_path / f"k{c}/train/000000/scene_gt_info.json")
+        over = [o for im in info.values() for o in _overlaps_an_earlier_target([x["bbox_obj"] for x in im])]
+        visib = [x["visib_fract"] for im in info.values() for x in im]
+        stats[c] = (np.mean(over), np.mean(visib))
+    assert stats[1.0][0] >= 0.8 and stats[1.0][0] > stats[0.0][0] + 0.3, stats    # boxes meet
+    assert stats[1.0][1] < stats[0.0][1] - 0.05, stats                             # and hide each other
+    with pytest.raises(SixdError, match="cluster"):
+        generate(MODELS, [9], 1, tmp_path / "o", cluster=1.5)
