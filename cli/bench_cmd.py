@@ -94,6 +94,16 @@ def render(res: dict, command: str | None = None, out=None) -> None:
     c.print(f"PnP paths - one object: {_paths(s_ort['pnp_paths'])}; batched: {_paths(b_ort['pnp_paths'])}",
             highlight=False)
 
+    if "detector" in res:
+        d = res["detector"]
+        t = Table(title=f"detector {d['path']}: ms per {d['image'][0]}x{d['image'][1]} photograph (input "
+                        f"{d['input'][0]}x{d['input'][1]}, {d['boxes_per_image']:.0f} boxes median), over {n} runs")
+        for col in ("stage", "median", "p90"):
+            t.add_column(col, justify="left" if col == "stage" else "right")
+        for st, label in (("prep", "letterbox"), ("graph", "graph"), ("post", "decode + NMS"), ("total", "total")):
+            o = d["stages"][st]
+            t.add_row(label, f"{o['median']:.1f}", f"{o['p90']:.1f}", style="bold" if st == "total" else None)
+        c.print(t)
     pk = res["matmul"]
     g = Table(title=f"ONNX graphs alone, between samples of a numpy float32 {pk['n']}^2 matmul "
                     f"(peak {pk['gflops']:.0f} GFLOP/s median, {pk['gflops_best']:.0f} best)")
@@ -205,6 +215,8 @@ def bench(
     int8_calib: Optional[Path] = typer.Option(None, "--int8-calib", help="Synthetic BOP data (sixd synth): build "
                                               "the int8 bundle from --bundle/--config with it (needs torch)."),
     n_calib: int = typer.Option(32, "--n-calib", help="Calibration ROIs for --int8-calib."),
+    detector: Optional[str] = typer.Option("auto", "--detector", help="Detector bundle folder to time on the "
+                                           "photographs; auto: the installed one, if any; none: skip."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write all figures as JSON."),
 ):
     """Where each millisecond goes: per-stage median/p90, graph GFLOP/s vs matmul peak, torch baseline, memory."""
@@ -219,7 +231,7 @@ def bench(
                            batch_sizes=parse_batch_sizes(batch_sizes), torch=not no_torch,
                            predict_rss=not no_predict_rss, split=not no_split,
                            int8=str(int8) if int8 else None, int8_calib=str(int8_calib) if int8_calib else None,
-                           n_calib=n_calib)
+                           n_calib=n_calib, detector=None if detector == "none" else detector)
         argv0 = sys.argv[0]
         head = ["python", argv0] if argv0.endswith(".py") else ["sixd"]
         command = shlex.join(head + sys.argv[1:])

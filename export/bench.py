@@ -22,6 +22,8 @@ What is measured, all in one process and one run (so ratios hold on a noisy mach
 * ``int8``: with ``int8`` (a bundle from ``sixd quantize``) or ``int8_calib`` (synthetic BOP data to
   build one from the benchmark's bundle), that bundle runs as a third backend everywhere (taking
   turns with the others; sweep, split and ``sixd predict`` memory too); ratio fp32 / int8 per stage.
+* ``detector``: the detector bundle (the installed one, or ``detector``) on whole photographs:
+  ms per image of prep (letterbox), graph, post (decode + NMS) and total (:func:`detector_timings`).
 * ``graphs``: each ONNX graph alone at B = 1 and the median image batch, its FLOPs
   (:func:`count_flops`) and achieved GFLOP/s, beside a float32 numpy matmul peak (2048^3, numpy's
   BLAS on all cores) timed just before and after it; efficiency = GFLOP/s / peak of the same minutes.
@@ -566,6 +568,7 @@ class BenchOptions:
     int8: str | None = None             # an int8 bundle (sixd quantize) of the same network: folder or name
     int8_calib: str | None = None       # synthetic BOP root: build the int8 bundle (needs the train extras)
     n_calib: int = 32
+    detector: str | None = "auto"       # a detector bundle folder; "auto": the installed one, if any; None: skip
 
 
 def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_side=None) -> dict:
@@ -676,6 +679,12 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
                                                       / q["total"]["median"])
         res["single"]["int8_keypoints_max_diff_px"] = float(max(np.abs(a - b).max()
                                                                 for a, b in zip(kps["ort"], kps["int8"])))
+    say("detector")
+    det = _detector(opt, frames, images)
+    if det is not None:
+        res["detector"] = det
+    elif opt.detector == "auto":
+        res["notes"].append("no detector bundle installed: no detector timings (--detector DIR)")
     flops_ok = _version("onnx") is not None
     if not flops_ok:
         res["notes"].append("onnx is not installed: no FLOP counts (pip install onnx)")
@@ -689,6 +698,42 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
         res["memory"]["bench_with_torch_peak_rss_mb"] = maxrss_mb()
     res["machine"]["loadavg_1m_end"] = round(os.getloadavg()[0], 2)
     return res
+
+
+DETECTOR_STAGES = ("prep", "graph", "post", "total")
+
+
+def detector_timings(det, images: Sequence[np.ndarray], repeats: int) -> dict:
+    """Detector.detect on whole photographs, cycled: ms per image of prep (letterbox to the graph's
+    input), graph, post (decode + NMS) and total, median / p90 over ``repeats`` calls after a warm-up."""
+    det.detect(images[0])
+    runs, n_boxes = [], []
+    for r in range(repeats):
+        tm: dict = {}
+        n_boxes.append(len(det.detect(images[r % len(images)], timings=tm)))
+        runs.append(tm)
+    h, w = images[0].shape[:2]
+    return {"path": str(det.bundle.path), "input": [det.width, det.height], "image": [w, h],
+            "n_images": min(repeats, len(images)), "boxes_per_image": float(np.median(n_boxes)),
+            "provider": det.session.get_providers()[0],
+            "stages": {s: stats([r[s] for r in runs]) for s in DETECTOR_STAGES}}
+
+
+def _detector(opt: BenchOptions, frames, images) -> dict | None:
+    """detector_timings of opt.detector (None: skipped; "auto": the installed detector, if any)."""
+    from sixd_infer.bundle import find_detector
+    from sixd_infer.detector import Detector
+    if opt.detector is None:
+        return None
+    if opt.detector == "auto":
+        try:
+            path = find_detector(opt.model_dir)
+        except SixdError:
+            return None
+    else:
+        path = opt.detector
+    det = Detector.from_bundle(path, threads=opt.threads, device=opt.device)
+    return detector_timings(det, [images[f.path] for f in frames[:max(1, opt.repeats)]], opt.repeats)
 
 
 def write_json(res: dict, path: Path | str) -> None:

@@ -116,18 +116,24 @@ class Detector:
             raise SixdError(f"bundle {self.bundle.path}: {self.bundle.graph.name} does not match the manifest "
                             f"(input {ins}, outputs {outs}); re-export it with `sixd export-detector`")
 
-    def outputs(self, image: np.ndarray) -> tuple[dict, float, float]:
-        """(H,W,3) uint8 RGB -> ({heatmap, peak, size, offset} of the graph for one image, sx, sy)."""
+    def outputs(self, image: np.ndarray, timings: dict | None = None) -> tuple[dict, float, float]:
+        """(H,W,3) uint8 RGB -> ({heatmap, peak, size, offset} of the graph for one image, sx, sy);
+        timings: filled with the ms of prep and graph."""
+        t0 = time.perf_counter()
         canvas, sx, sy = letterbox(image, self.width, self.height)
         x = np.ascontiguousarray(canvas.transpose(2, 0, 1)[None], dtype=np.float32) / 255.0
+        t1 = time.perf_counter()
         res = self.session.run(list(OUTPUTS), {"image": x})
+        if timings is not None:
+            timings["prep"], timings["graph"] = (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
         return {k: v[0] for k, v in zip(OUTPUTS, res)}, sx, sy
 
     def detect(self, image: np.ndarray, obj_ids=None, max_per_obj: int | None = None,
-               score_threshold: float | None = None) -> list[Detection]:
+               score_threshold: float | None = None, timings: dict | None = None) -> list[Detection]:
         """(H,W,3) uint8 RGB photo -> [Detection(obj_id, bbox (x, y, w, h) photo px, score, time s)],
         best first; obj_ids: only these BOP ids (default: every object of the bundle); max_per_obj:
-        boxes kept per object after NMS (default: the manifest's)."""
+        boxes kept per object after NMS (default: the manifest's). timings: filled with the ms of
+        prep (letterbox, scaling), graph, post (decode, NMS) and total."""
         t0 = time.perf_counter()
         image = np.asarray(image)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or min(image.shape[:2]) < 1:
@@ -139,7 +145,8 @@ class Detector:
                             f"not {', '.join(f'{obj_name(o)} ({o})' for o in unknown)}")
         thr = self.score_threshold if score_threshold is None else float(score_threshold)
         keep_n = self.max_per_object if max_per_obj is None else int(max_per_obj)
-        out, sx, sy = self.outputs(image)
+        out, sx, sy = self.outputs(image, timings)
+        t1 = time.perf_counter()
         ch, score, boxes = decode(out["heatmap"], out["peak"], out["size"], out["offset"], self.stride, thr)
         boxes = to_image_boxes(boxes, sx, sy, image.shape[1], image.shape[0])
         found = []
@@ -151,5 +158,8 @@ class Detector:
             idx = np.asarray(idx, np.int64).reshape(-1)[:keep_n]
             found += [(oid, boxes[sel[k]], score[sel[k]]) for k in idx]
         dt = time.perf_counter() - t0
+        if timings is not None:
+            timings["post"] = (time.perf_counter() - t1) * 1e3
+            timings["total"] = dt * 1e3
         found.sort(key=lambda f: -f[2])
         return [Detection(o, tuple(float(v) for v in b), float(s), dt) for o, b, s in found]

@@ -508,3 +508,19 @@ def test_tiny_train_resume_export_and_runtime_parity(multi_data, lmo_root, tmp_p
     assert np.array_equal(got["peak"], ref["peak"][0])
     dets = det.detect(img, score_threshold=0.0)
     assert dets and all(d.obj_id in (9, 10) for d in dets)
+
+
+def test_bench_times_the_detector_per_stage_and_the_timings_add_up(scene_bundle, lmo_root):
+    from sixd_export.bench import BenchOptions, _detector, detector_timings
+    from sixd_infer.images import read_rgb
+    det = Detector.from_bundle(scene_bundle, threads=1)
+    tm: dict = {}
+    assert boxes_of(det.detect(np.zeros((480, 640, 3), np.uint8), timings=tm))[0][0] == 9   # same boxes as untimed
+    assert set(tm) == {"prep", "graph", "post", "total"} and tm["total"] >= tm["prep"] + tm["graph"] + tm["post"] > 0
+    photo = read_rgb(next((lmo_root / "test").glob("*/rgb/*.png")))
+    res = detector_timings(det, [photo], repeats=3)
+    assert res["image"] == [640, 480] and res["input"] == [320, 240] and res["boxes_per_image"] == 4
+    st = res["stages"]
+    assert all(st[s]["n"] == 3 and 0 < st[s]["median"] <= st[s]["p90"] for s in st)
+    assert st["total"]["median"] >= st["graph"]["median"]
+    assert _detector(BenchOptions(detector=None), [], {}) is None              # --detector none: skipped
