@@ -23,7 +23,7 @@ import numpy as np
 from ..errors import SixdError
 from ..metrics import add_or_adds, build_tree
 from ..pnp import project, rotation_error_deg, solve_pnp
-from ..estimator import rescale_depth
+from ..estimator import has_estimate, rescale_depth
 from ..images import read_rgb
 from .detections import load_detections, top_detections
 from .inout import BopDataset
@@ -151,10 +151,11 @@ def diagnose(dataset_root, detections_path, objects: list[int], *, model_dir=Non
                                  translation=translation)
                 err = min(float(np.median(np.linalg.norm(pose.keypoints_2d - uv, axis=1))) for uv in gt_uvs)
                 bud.kp_err[(b, m)].append(err)
-                ok = pose.success and add_or_adds(pose.R, pose.t, g.R, g.t, pts[t.obj_id], info.symmetric,
+                usable = has_estimate(pose)      # as sixd bop writes it: a failed pose's best effort too
+                ok = usable and add_or_adds(pose.R, pose.t, g.R, g.t, pts[t.obj_id], info.symmetric,
                                                   trees[t.obj_id]) < 0.1 * info.diameter
                 bud.correct[(b, m)].append(bool(ok))
-                if pose.success and pose.t[2] > 0:
+                if usable:
                     bud.rot_err[(b, m)].append(min(rotation_error_deg(pose.R, g.R @ S[:3, :3])
                                                    for S in [np.eye(4)] + list(info.symmetries_discrete)))
                     bud.depth_err[(b, m)].append(100.0 * abs(pose.t[2] - g.t[2]) / g.t[2])
