@@ -58,3 +58,38 @@ def test_diagnose_on_real_photos(tiny_bundle, lmo_root, tmp_path):
     r = CliRunner().invoke(app, ["diagnose", str(lmo_root), "--detections", str(tmp_path / "none.json"),
                                  "--objects", "duck", "--model-dir", str(tiny_bundle.parent)])
     assert r.exit_code == 1 and "Traceback" not in r.output
+
+
+def test_true_depth_and_true_rotation_columns_substitute_one_part_of_the_pose(lmo_root, monkeypatch):
+    """A fake estimator answers the GT pose of the duck with one part spoiled: the rotation turned
+    by 40 deg (then only the true-R column is right) or the depth 15 % too far (only true z)."""
+    from types import SimpleNamespace
+    import cv2
+    from sixd_infer.bop import BopDataset
+    from sixd_infer.bop import batch
+    ds = BopDataset(lmo_root)
+    first = sorted({(t.scene_id, t.im_id) for t in ds.targets() if t.obj_id == 9})[:2]
+    gts = [g for k in first for g in ds.gt(*k, 9)]
+    turn = cv2.Rodrigues(np.array([np.deg2rad(40.0), 0.0, 0.0]))[0]
+
+    class Fake:
+        def __init__(self, spoil):
+            self.spoil = spoil
+            self.objects = {9: SimpleNamespace(obj_name="duck", keypoints_3d=np.zeros((8, 3)))}
+
+        def predict(self, img, K, box, obj, diffusion, seed, translation):
+            # the GT instance whose projected centre is nearest the box centre
+            c = np.array([box[0] + box[2] / 2, box[1] + box[3] / 2])
+            g = min(gts, key=lambda g: np.linalg.norm((K @ g.t)[:2] / g.t[2] - c))
+            R, t = (g.R @ turn, g.t) if self.spoil == "R" else (g.R, g.t * 1.15)
+            return SimpleNamespace(R=R, t=t, success=True, keypoints_2d=np.zeros((8, 2)))
+
+    dets = lmo_root / "detections" / "cosypose-maskrcnn-pbr_lmo-test.json"
+    for spoil, right in (("R", "add_true_rot"), ("z", "add_true_depth")):
+        monkeypatch.setattr(batch, "object_estimators", lambda *a, **k: {9: Fake(spoil)})
+        s = diagnose(lmo_root, dets, [9], limit=2)[9]
+        (wrong,) = {"add_true_rot", "add_true_depth"} - {right}
+        for b in ("gt", "det"):
+            for m in ("heatmap", "diffusion"):
+                assert s[f"add_{b}_{m}"] == 0.0 and s[f"{right}_{b}_{m}"] == 100.0, (spoil, b, m, s)
+                assert s[f"{wrong}_{b}_{m}"] == 0.0, (spoil, b, m, s)

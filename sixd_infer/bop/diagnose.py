@@ -78,6 +78,7 @@ class ObjectBudget:
     rot_err: dict = field(default_factory=lambda: {(b, m): [] for b in BOXES for m in MODES})   # deg
     depth_err: dict = field(default_factory=lambda: {(b, m): [] for b in BOXES for m in MODES})  # % of z_gt
     correct_true_depth: dict = field(default_factory=lambda: {(b, m): [] for b in BOXES for m in MODES})
+    correct_true_rot: dict = field(default_factory=lambda: {(b, m): [] for b in BOXES for m in MODES})
 
     def summary(self) -> dict:
         """Percentages and medians; ADD over all targets (a missed detection counts as wrong)."""
@@ -93,6 +94,7 @@ class ObjectBudget:
                 out[f"rot_err_deg_{b}_{m}"] = med(self.rot_err[(b, m)])
                 out[f"depth_err_pct_{b}_{m}"] = med(self.depth_err[(b, m)])
                 out[f"add_true_depth_{b}_{m}"] = pct(self.correct_true_depth[(b, m)], self.n_targets)
+                out[f"add_true_rot_{b}_{m}"] = pct(self.correct_true_rot[(b, m)], self.n_targets)
         for m in MODES:
             out[f"pnp_headroom_{m}"] = pct(self.headroom[m], len(self.headroom[m]))
         return out
@@ -162,8 +164,11 @@ def diagnose(dataset_root, detections_path, objects: list[int], *, model_dir=Non
                     t_true = rescale_depth(pose.t, g.t[2])
                     bud.correct_true_depth[(b, m)].append(bool(add_or_adds(
                         pose.R, t_true, g.R, g.t, pts[t.obj_id], info.symmetric, trees[t.obj_id]) < 0.1 * info.diameter))
+                    bud.correct_true_rot[(b, m)].append(bool(add_or_adds(
+                        g.R, pose.t, g.R, g.t, pts[t.obj_id], info.symmetric, trees[t.obj_id]) < 0.1 * info.diameter))
                 else:
                     bud.correct_true_depth[(b, m)].append(False)
+                    bud.correct_true_rot[(b, m)].append(False)
                 if b == "gt":
                     bud.headroom[m].append(pnp_headroom(kp3d, pts[t.obj_id], g.R, g.t, K, err, rng, info.diameter,
                                                          symmetric=info.symmetric, tree=trees[t.obj_id]))
