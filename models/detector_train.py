@@ -28,7 +28,8 @@ from sixd_infer.objects import obj_name
 
 from .datasets import ImageReader, photometric_augment, scene_dirs
 from .detector import CenterNet, DetectorConfig, centernet_targets, detector_config_from_dict, detector_loss
-from .train import _autocast, _log, _lr, _optimise, _train_mode, load_checkpoint, prefetch, prepare_training, save_checkpoint
+from .train import (_autocast, _log, _lr, _optimise, _train_mode, load_checkpoint, prefetch, prepare_training,
+                    resumed_recipe, save_checkpoint)
 
 CHECKPOINT = "detector.pt"
 Progress = Callable[[str, int, int, float], None]   # (stage, iteration, total, loss)
@@ -211,7 +212,7 @@ def train_detector(run_dir: Path, data_roots, obj_ids, cfg: DetectorConfig, tcfg
         net.load_state_dict(ck["detector"])
         opt.load_state_dict(ck["opt"])
         it0, wall0 = ck["iteration"], ck.get("wall_s", 0.0)
-        recipe = ck.get("recipe", recipe)
+        recipe = resumed_recipe(ck, recipe, tcfg.iters)
     images = load_image_boxes(data_roots, ids, tcfg.min_visib_fract, tcfg.box)
     n_boxes = np.bincount(np.concatenate([i.labels for i in images]), minlength=len(ids)).tolist()
     sampler = DetectionSampler(images, cfg, tcfg)

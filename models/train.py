@@ -162,6 +162,17 @@ def prefetch(sampler: RoiSampler, batch: int, rng: np.random.Generator):
             yield b
 
 
+def resumed_recipe(ck: dict, recipe: dict, total: int) -> dict:
+    """The recipe of a run resumed from checkpoint ck with this invocation's recipe: the run's own,
+    its data roots joined with the new ones, and a "resumed" entry per resume (from which
+    iteration, to which total, on which data and hardware), so the manifest names the whole run."""
+    old = dict(ck.get("recipe") or recipe)
+    data = list(old.get("data", [])) + [d for d in recipe.get("data", []) if d not in old.get("data", [])]
+    seg = {"from_iteration": int(ck["iteration"]), "iterations_total": int(total),
+           "data": list(recipe.get("data", [])), "hardware": recipe.get("hardware")}
+    return {**old, "data": data, "resumed": list(old.get("resumed", [])) + [seg]}
+
+
 def source_recipe(ck: dict) -> dict:
     """What a warm start came from: the source checkpoint's recipe (its own lineage included),
     iterations and data, so that a bundle's manifest says how every weight was trained."""
@@ -220,7 +231,7 @@ def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: Mo
         init.load_state_dict(ck["initializer"])
         opt.load_state_dict(ck["opt"])
         it0, wall0 = ck["iteration"], ck.get("wall_s", 0.0)
-        recipe = ck.get("recipe", recipe)
+        recipe = resumed_recipe(ck, recipe, tcfg.stage1_iters)
     syms = {o: m.get("symmetries_discrete", []) for o, m in zip(ids, metas)}
     sampler = RoiSampler(load_instances(data_roots, ids, tcfg.min_visib_fract, syms), keypoints_3d, cfg, tcfg,
                          diameters=[m["diameter"] for m in metas])

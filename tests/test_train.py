@@ -264,9 +264,17 @@ def test_cli_resume_continues_and_refuses_what_it_cannot_continue(tiny_data, lmo
     assert r.exit_code != 0 and "trained for objects [9]" in r.output and "Traceback" not in r.output
     r = CliRunner().invoke(app, [a if a != "tiny" else "small" for a in base] + ["--obj", "duck", "--resume"])
     assert r.exit_code != 0 and "config 'tiny'" in r.output
-    assert invoke("--obj", "duck", "--resume", "--stage1-iters", "3").exit_code == 0
+    more = tmp_path / "more"                     # a second data root for the resumed part
+    more.symlink_to(tiny_data, target_is_directory=True)
+    r = CliRunner().invoke(app, base[:2] + [str(more)] + base[2:] + ["--obj", "duck", "--resume", "--stage1-iters", "3"])
+    assert r.exit_code == 0, r.output
     from sixd_models.train import load_checkpoint
-    assert load_checkpoint(run / "stage1.pt")["iteration"] == 3 and (run / "stage1.pt").stat().st_mtime_ns > first
+    ck = load_checkpoint(run / "stage1.pt")
+    assert ck["iteration"] == 3 and (run / "stage1.pt").stat().st_mtime_ns > first
+    # the recipe names the whole run: both data roots, and the resumed part
+    assert ck["recipe"]["data"] == [str(tiny_data), str(more)]
+    (seg,) = ck["recipe"]["resumed"]
+    assert (seg["from_iteration"], seg["iterations_total"], seg["data"]) == (2, 3, [str(tiny_data), str(more)])
 
 
 def test_init_from_starts_from_the_source_weights_and_records_its_lineage(tiny_run, tiny_data, tmp_path):
