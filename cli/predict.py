@@ -110,7 +110,12 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
             raise SixdError(f"cannot write overlay {overlay}: use a .png or .jpg path in a writable folder")
         console.print(f"overlay written to {escape(str(overlay))}", highlight=False)
     if not pose.success:
-        raise SixdError(f"no pose: {pose.reason}")
+        from sixd_infer.estimator import has_estimate
+        if not has_estimate(pose):
+            raise SixdError(f"no pose: {pose.reason}")
+        err_console.print(f"[yellow]warning:[/] PnP's checks failed ({escape(pose.reason)}): the pose above is a "
+                          "best effort (success false, score 0 in the JSON); check it on the overlay",
+                          highlight=False, soft_wrap=True)
 
 
 def detect_box(img, image: Path, oid: int, model_dir, threads: int, device: str) -> dict:

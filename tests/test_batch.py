@@ -79,13 +79,13 @@ def test_shipped_bundle_through_sixd_bop_gives_poses_that_match_the_ground_truth
     from sixd_infer.pnp import rotation_error_deg
     run_bop(lmo_root, dets, out_h, objects="holepuncher", diffusion=False)
     rep = evaluate(out_h, lmo_root, objects="holepuncher")["objects"]["12"]
-    assert rep["n_correct"] >= 6, rep              # measured 10 of 100 (a transposed R: 1)
+    assert rep["n_correct"] >= 6, rep              # measured 9 of 100 (a transposed R: 0)
     ds = BopDataset(lmo_root)
     err = []
     for r in read_results(out_h):
         g = min(ds.gt(r.scene_id, r.im_id, 12), key=lambda g: np.linalg.norm(g.t - r.t))
         err.append(rotation_error_deg(r.R, g.R))
-    assert np.median(err) < 45.0, np.median(err)   # measured 29.9 deg over every row (a transposed R: 78.1)
+    assert np.median(err) < 45.0, np.median(err)   # measured 26.6 deg over every row (a transposed R: 78.5)
     run_bop(lmo_root, dets, out_d, objects="holepuncher", limit=3, diffusion=True, samples=2, steps=2)
     rows_h = {(r.scene_id, r.im_id): r for r in read_results(out_h)}
     rows_d = read_results(out_d)

@@ -99,3 +99,29 @@ def test_models_command_lists_every_shipped_object_with_its_accuracy(monkeypatch
     assert r.exit_code == 0, r.output
     for name in LMO_NAMES:
         assert name in r.output
+
+
+def test_readme_first_command_exits_0_and_writes_a_correct_pose_and_an_overlay(lmo_root, tmp_path):
+    """The README's first command as a user runs it (the CLI, the shipped bundle): exit 0, the
+    pose printed and written, and within 0.1 d of the example's ground truth."""
+    import shlex
+    from typer.testing import CliRunner
+    from sixd_cli.main import app
+    from sixd_infer.bop import load_model_points, load_models_info
+    from sixd_infer.metrics import add_or_adds
+    readme = (REPO / "README.md").read_text()
+    line = re.search(r"pip install \. && (sixd predict [^\n`]+)", readme).group(1)
+    args = shlex.split(line)[1:]
+    args[args.index("--out") + 1] = str(tmp_path / "pose.json")
+    args[args.index("--overlay") + 1] = str(tmp_path / "overlay.png")
+    args = [str(REPO / a) if a.startswith("examples/") else a for a in args]
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    assert "t (mm)" in r.output and cv2.imread(str(tmp_path / "overlay.png")) is not None
+    pose = json.loads((tmp_path / "pose.json").read_text())
+    gt = json.loads((REPO / "examples" / args[args.index("--obj") + 1] / "gt.json").read_text())
+    pts = load_model_points(lmo_root / "models" / f"obj_{gt['obj_id']:06d}.ply")
+    info = load_models_info(lmo_root / "models" / "models_info.json")[gt["obj_id"]]
+    err = add_or_adds(np.array(pose["R"]).reshape(3, 3), np.array(pose["t"]), np.array(gt["R"]).reshape(3, 3),
+                      np.array(gt["t"]), pts, info.symmetric)
+    assert err < 0.1 * info.diameter, f"ADD(-S) {err:.1f} mm"
