@@ -354,7 +354,9 @@ def test_bop_without_detections_runs_the_detector(eggbox_detector, lmo_root, tmp
     s = run_bop(lmo_root, None, out, objects="eggbox", model_dir=eggbox_detector.parent, limit=1, threads=1)
     rows = read_results(out)
     assert s.n_images == 1 and len(s.detector_ms) == 1 and s.n_targets == 1 and s.n_no_detection == 0
-    assert len(rows) + s.n_failed == 1 and all(r.obj_id == 10 and r.time >= s.detector_ms[0] / 1e3 for r in rows)
+    # one row: a checked pose, or a failed one's best effort (written with a near-zero score)
+    assert len(rows) == 1 and s.n_failed == s.n_failed_written
+    assert rows[0].obj_id == 10 and rows[0].time >= s.detector_ms[0] / 1e3
     st = json.loads((tmp_path / "r.csv.settings.json").read_text())
     assert st["detector_sha256"] == load_detector_bundle(eggbox_detector).manifest.graph["sha256"]
     assert "detections_sha256" not in st
