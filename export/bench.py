@@ -571,6 +571,16 @@ class BenchOptions:
     detector: str | None = "auto"       # a detector bundle folder; "auto": the installed one, if any; None: skip
 
 
+def bench_estimator(opt: BenchOptions, bdir):
+    """The PoseEstimator of bundle folder bdir, for the object --bundle names when it names one (a
+    multi-object bundle's own default object otherwise), so `--bundle duck` times the duck's ROIs."""
+    from sixd_infer.estimator import PoseEstimator
+    named = not opt.config and not any(c in str(opt.bundle) for c in "/\\") and not Path(opt.bundle).is_dir()
+    if named:
+        return PoseEstimator.from_bundle(opt.bundle, opt.model_dir, threads=opt.threads, device=opt.device)
+    return PoseEstimator.from_bundle(bdir, threads=opt.threads, device=opt.device)
+
+
 def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_side=None) -> dict:
     """Run every measurement of the module docstring; -> a JSON-serialisable dict.
 
@@ -578,7 +588,7 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
     which builds random-weight bundles for ``opt.config`` and the torch eager baseline.
     """
     from sixd_infer.bundle import bundle_path, read_manifest
-    from sixd_infer.estimator import PoseEstimator, check_options
+    from sixd_infer.estimator import check_options
     say = progress or (lambda s: None)
     if opt.repeats < 1:
         raise SixdError("--repeats must be >= 1")
@@ -605,7 +615,7 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
         except SixdError as e:
             raise SixdError(f"{e} (bench: --bundle NAME|DIR, --model-dir DIR, or --config small|paper for an "
                             "untrained bundle)") from None
-    est = PoseEstimator.from_bundle(bdir, threads=opt.threads, device=opt.device)
+    est = bench_estimator(opt, bdir)
     est8 = _int8_estimator(opt, est, torch_side, say)
     m = opt.samples or est.default_samples
     steps = opt.steps or est.default_steps

@@ -148,3 +148,12 @@ def test_int8_option_refuses_an_fp32_bundle(tiny_random, lmo_root):
     opt = bench.BenchOptions(config="tiny", cache=str(cache), dataset=str(lmo_root), int8=str(bdir))
     with pytest.raises(SixdError, match="is an fp32 bundle"):
         bench.run_benchmark(opt, torch_side=torch_baseline)
+
+
+def test_a_named_object_of_a_multi_object_bundle_is_the_one_benchmarked():
+    """`sixd bench --bundle duck` times the duck of the 8-object bundle, not its first object (ape)."""
+    from sixd_infer.bundle import bundle_path
+    for name, oid in (("duck", 9), ("holepuncher", 12)):
+        opt = bench.BenchOptions(bundle=name)
+        est = bench.bench_estimator(opt, bundle_path(name, None, None))
+        assert est.obj_id == oid and est.obj_name == name
