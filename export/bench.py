@@ -575,10 +575,8 @@ def bench_estimator(opt: BenchOptions, bdir):
     """The PoseEstimator of bundle folder bdir, for the object --bundle names when it names one (a
     multi-object bundle's own default object otherwise), so `--bundle duck` times the duck's ROIs."""
     from sixd_infer.estimator import PoseEstimator
-    named = not opt.config and not any(c in str(opt.bundle) for c in "/\\") and not Path(opt.bundle).is_dir()
-    if named:
-        return PoseEstimator.from_bundle(opt.bundle, opt.model_dir, threads=opt.threads, device=opt.device)
-    return PoseEstimator.from_bundle(bdir, threads=opt.threads, device=opt.device)
+    return PoseEstimator.from_bundle(bdir if opt.config else opt.bundle, None if opt.config else opt.model_dir,
+                                     threads=opt.threads, device=opt.device)
 
 
 def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_side=None) -> dict:

@@ -286,8 +286,12 @@ def _translation_for(rng, K, W, H, z, margin, mesh: Mesh, R):
     (uniform in [margin, size - margin] px)."""
     u = rng.uniform(margin * W, (1 - margin) * W - 1)
     v = rng.uniform(margin * H, (1 - margin) * H - 1)
-    c = np.linalg.solve(K, np.array([u, v, 1.0])) * z
-    return c - R @ mesh.center
+    return _translation_at(K, u, v, z, mesh, R)
+
+
+def _translation_at(K, u, v, z, mesh: Mesh, R):
+    """t (3,) mm putting the mesh bbox centre at depth z mm on the ray of pixel (u, v)."""
+    return np.linalg.solve(K, np.array([u, v, 1.0])) * z - R @ mesh.center
 
 
 def _translation_near(rng, K, W, H, zmin, zmax, margin, mesh: Mesh, R, c_a, r_a):
@@ -301,7 +305,7 @@ def _translation_near(rng, K, W, H, zmin, zmax, margin, mesh: Mesh, R, c_a, r_a)
     rho = rng.uniform(0.2, 0.8) * rr * K[0, 0] / z
     u = np.clip(p[0] / p[2] + rho * np.cos(ang), margin * W, (1 - margin) * W - 1)
     v = np.clip(p[1] / p[2] + rho * np.sin(ang), margin * H, (1 - margin) * H - 1)
-    return np.linalg.solve(K, np.array([u, v, 1.0])) * z - R @ mesh.center
+    return _translation_at(K, u, v, z, mesh, R)
 
 
 def _postprocess(rng, img: np.ndarray, noise_bank: np.ndarray) -> np.ndarray:

@@ -305,13 +305,11 @@ class PoseEstimator:
         smp_img = None if samples_norm is None else roi.norm_to_image(samples_norm)
         res = solve_pnp(kp_img, spec.keypoints_3d, K, samples_2d=smp_img, diameter_mm=spec.diameter)
         tvec = np.asarray(res.t, float).reshape(3)
-        if translation != "pnp" and log_size is not None:
+        if translation != "pnp" and tvec[2] > 0:
             z = size_head_depth(log_size, K, spec.diameter, roi.side)
-            if res.success and tvec[2] > 0:
-                # fused: the geometric mean of the two depths (equal weights in log depth)
-                tvec = rescale_depth(tvec, z if translation == "size_head" else float(np.sqrt(z * tvec[2])))
-            elif not res.success:   # best effort: PnP's ray if it has one, else the box centre's, at z
-                tvec = rescale_depth(tvec, z) if tvec[2] > 0 else box_centre_ray(bb, K) * z
+            # fused: the geometric mean of the two depths (equal weights in log depth); a pose that
+            # failed PnP's checks keeps its ray at the size head's depth (its best effort)
+            tvec = rescale_depth(tvec, float(np.sqrt(z * tvec[2])) if translation == "fused" and res.success else z)
         tm["pnp"] = (time.perf_counter() - t) * 1e3
         tm["total"] = (time.perf_counter() - t0) * 1e3
         n = len(spec.keypoints_3d)
@@ -327,12 +325,6 @@ def size_head_depth(log_size: float, K: np.ndarray, diameter: float, roi_side: f
     """Depth z mm from the size head (CDPN's scale-invariant depth, Li et al. ICCV 2019):
     z = f D / (exp(log_size) S), f = sqrt(fx fy) px, D the diameter mm, S the ROI side px."""
     return float(np.sqrt(K[0, 0] * K[1, 1]) * diameter / (np.exp(log_size) * roi_side))
-
-
-def box_centre_ray(bbox, K: np.ndarray) -> np.ndarray:
-    """(3,) the viewing ray through the centre of bbox [x, y, w, h] px, scaled to depth 1."""
-    x, y, w, h = (float(v) for v in bbox)
-    return np.array([(x + w / 2 - K[0, 2]) / K[0, 0], (y + h / 2 - K[1, 2]) / K[1, 1], 1.0])
 
 
 def has_estimate(pose) -> bool:

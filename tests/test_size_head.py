@@ -34,13 +34,10 @@ def test_rescaled_translation_keeps_the_projection():
     assert np.array_equal(rescale_depth(np.array([1.0, 2.0, 0.0]), 500.0), [1.0, 2.0, 0.0])   # no ray: unchanged
 
 
-def test_best_effort_translation_lies_on_the_box_centre_ray_and_placeholders_are_no_estimate():
+def test_placeholders_are_no_estimate():
     from types import SimpleNamespace
-    from sixd_infer.estimator import box_centre_ray, has_estimate
-    K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
-    t = box_centre_ray([300, 200, 90, 70], K) * 910.0
-    assert abs(t[2] - 910.0) < 1e-9
-    assert np.allclose(project(np.zeros((1, 3)), np.eye(3), t, K), [[345.0, 235.0]], atol=1e-9)
+    from sixd_infer.estimator import has_estimate
+    t = np.array([40.0, -25.0, 910.0])
     R = cv2_rotation([0.3, -0.2, 0.9])
     assert has_estimate(SimpleNamespace(R=R, t=t))
     assert not has_estimate(SimpleNamespace(R=np.eye(3), t=np.zeros(3)))        # PnP's "no pose" placeholder
