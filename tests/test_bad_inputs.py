@@ -169,7 +169,6 @@ CASES = [
     ("box three numbers", lambda c: c.predict(None, None, "333,121,128"), "--bbox must be 4 comma-separated", 1),
     ("box NaN", lambda c: c.predict(None, None, "nan,121,128,122"), "bbox must be 4 finite numbers", 1),
     ("box outside the image", lambda c: c.predict(None, None, "5000,121,128,122"), "outside the 640x480 image", 1),
-    ("box missing", lambda c: c.predict(None, None, None), "no box", 1),
     # detections files
     ("detections missing", lambda c: c.bop(c.dir / "none.json"), "detections file not found", 1),
     ("detections not JSON", lambda c: c.dets_file("[{"), "invalid JSON", 1),

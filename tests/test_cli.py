@@ -55,7 +55,6 @@ def test_predict_accepts_scene_camera_entry_and_K(tiny_bundle, example):
     (lambda a: a.__setitem__(a.index("--bbox") + 1, "10,10,0,5"), "zero size"),
     (lambda a: a.__setitem__(a.index("--bbox") + 1, "5000,10,20,20"), "outside"),
     (lambda a: a.__setitem__(a.index("--bbox") + 1, "1,2,3"), "--bbox"),
-    (lambda a: a.__delitem__(slice(a.index("--bbox"), a.index("--bbox") + 2)), "--bbox"),
     (lambda a: a.__setitem__(a.index("--model") + 1, "/nonexistent/bundle"), "not found"),
 ])
 def test_bad_input_one_line_error(tiny_bundle, example, mutate, needle):

@@ -203,6 +203,24 @@ def test_graph_symlink_or_other_file_is_refused(scene_bundle, tmp_path):
 
 
 @pytest.fixture
+def no_shipped_detector(tmp_path, monkeypatch):
+    """The shipped folder seen without its detector bundle (its pose bundles stay): for the paths
+    taken when no detector is installed."""
+    from sixd_infer import bundle
+    d = tmp_path / "shipped_without_detector"
+    d.mkdir()
+    detectors = {e.path for e in detector_index(bundle.SHIPPED_DIR)}
+    assert detectors, "the shipped folder has no detector bundle to hide"
+    for p in bundle.SHIPPED_DIR.iterdir():
+        if p.is_dir() and p not in detectors:
+            os.symlink(p, d / p.name)
+    monkeypatch.setattr(bundle, "SHIPPED_DIR", d)
+    clear_index()
+    yield d
+    clear_index()
+
+
+@pytest.fixture
 def model_dir(scene_bundle, tmp_path, monkeypatch) -> Path:
     """A lookup folder with a pose bundle (the shipped duck's manifest over placeholder graphs) and
     the scene detector."""
@@ -222,7 +240,7 @@ def model_dir(scene_bundle, tmp_path, monkeypatch) -> Path:
     clear_index()
 
 
-def test_lookup_never_takes_a_detector_for_a_pose_bundle(model_dir):
+def test_lookup_never_takes_a_detector_for_a_pose_bundle(model_dir, no_shipped_detector):
     entries, notes = dir_index(model_dir)
     assert [e.path.name for e in entries] == ["duck_pose"] and notes == []
     assert [e.path.name for e in detector_index(model_dir)] == ["a_detector"]
@@ -239,7 +257,7 @@ def test_lookup_never_takes_a_detector_for_a_pose_bundle(model_dir):
     assert "skipped" not in r.output
 
 
-def test_no_detector_installed(tmp_path, monkeypatch):
+def test_no_detector_installed(tmp_path, monkeypatch, no_shipped_detector):
     monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
     clear_index()
     with pytest.raises(SixdError, match="no detector is installed"):
@@ -332,7 +350,7 @@ def _one_line_error(r, *needles):
         assert n in r.output.replace("\n", " "), r.output
 
 
-def test_predict_object_not_found_and_no_detector(eggbox_detector, tmp_path, monkeypatch):
+def test_predict_object_not_found_and_no_detector(eggbox_detector, tmp_path, monkeypatch, no_shipped_detector):
     monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
     clear_index()
     args = ["predict", str(EXAMPLE / "000000.png"), "--camera", str(EXAMPLE / "camera.json")]
@@ -343,7 +361,8 @@ def test_predict_object_not_found_and_no_detector(eggbox_detector, tmp_path, mon
     _one_line_error(r, "no box", "no detector is installed", "--bbox")
 
 
-def test_bop_without_detections_runs_the_detector(eggbox_detector, lmo_root, tmp_path, monkeypatch):
+def test_bop_without_detections_runs_the_detector(eggbox_detector, lmo_root, tmp_path, monkeypatch,
+                                                  no_shipped_detector):
     """One LM-O image, eggbox only: the stub's box gives a row; the settings record the detector's
     graph hash in place of a detections file's, and the image time covers the detector's."""
     from sixd_infer.bop import read_results

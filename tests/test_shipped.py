@@ -17,12 +17,37 @@ SHIPPED = "lmo8"
 
 
 def readme_example():
-    """(image, obj, camera, bbox) of the README's first `sixd predict` command."""
+    """(image, obj, camera, bbox or None) of the README's first `sixd predict` command (None: no
+    --bbox, the shipped detector finds the box)."""
     readme = (REPO / "README.md").read_text()
-    m = re.search(r"sixd predict (examples/(\w+)/000000\.png) --obj (\w+) --camera (\S+) --bbox (\S+)", readme)
+    m = re.search(r"sixd predict (examples/(\w+)/000000\.png) --obj (\w+) --camera (\S+)( --bbox (\S+))?", readme)
     assert m, "README has no `sixd predict examples/...` command"
     assert m.group(2) == m.group(3)
-    return REPO / m.group(1), m.group(3), REPO / m.group(4), [float(v) for v in m.group(5).split(",")]
+    bbox = None if m.group(6) is None else [float(v) for v in m.group(6).split(",")]
+    return REPO / m.group(1), m.group(3), REPO / m.group(4), bbox
+
+
+def box_iou(a, b) -> float:
+    """IoU of two [x, y, w, h] boxes."""
+    ax, ay, aw, ah = a
+    bx, by, bw, bh = b
+    iw = max(0.0, min(ax + aw, bx + bw) - max(ax, bx))
+    ih = max(0.0, min(ay + ah, by + bh) - max(ay, by))
+    return iw * ih / (aw * ah + bw * bh - iw * ih)
+
+
+def test_the_shipped_detector_is_found_for_every_object_with_its_measured_accuracy(monkeypatch):
+    from sixd_infer.bundle import clear_index, find_detector, load_detector_bundle
+    from sixd_infer.objects import resolve_obj
+    monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
+    clear_index()
+    paths = {find_detector(None, resolve_obj(n)) for n in LMO_NAMES}
+    assert paths == {BUNDLES / "lmo-detector"}
+    m = load_detector_bundle(BUNDLES / "lmo-detector").manifest
+    for name in LMO_NAMES:
+        real = m.accuracy[name]["real_lmo"]
+        assert 0 <= real["recall_top1_iou50"] <= 100 and "sixd detect" in real["command"]
+    assert m.recipe["pretrained"].startswith("efficientnet") and m.recipe["data"]
 
 
 @pytest.mark.parametrize("name", LMO_NAMES)
@@ -70,14 +95,21 @@ def test_readme_example_is_correct(lmo_root, precision):
     from sixd_infer import PoseEstimator
     from sixd_infer.bop import load_camera, load_model_points, load_models_info
     from sixd_infer.metrics import add_or_adds
+    from sixd_infer.detector import Detector
     image, obj, camera, bbox = readme_example()
     gt = json.loads((image.parent / "gt.json").read_text())
-    assert bbox == [float(v) for v in gt["bbox"]]
     est = PoseEstimator.from_bundle(obj, precision=precision)
     assert est.bundle.precision == precision
     assert est.obj_id == gt["obj_id"] and gt["obj_id"] in est.bundle.obj_ids
     img = cv2.cvtColor(cv2.imread(str(image)), cv2.COLOR_BGR2RGB)
-    pose = est.predict(img, load_camera(camera), gt["bbox"])
+    if bbox is None:                                        # the box the shipped detector finds
+        found = Detector.from_bundle(None, threads=1).detect(img, obj_ids=[gt["obj_id"]], max_per_obj=1)
+        assert found, "the shipped detector finds no box of the README's object"
+        bbox = list(found[0].bbox)
+        assert box_iou(bbox, gt["bbox"]) >= 0.5, (bbox, gt["bbox"])
+    else:
+        assert bbox == [float(v) for v in gt["bbox"]]
+    pose = est.predict(img, load_camera(camera), bbox)
     pts = load_model_points(lmo_root / "models" / f"obj_{gt['obj_id']:06d}.ply")
     sym = load_models_info(lmo_root / "models" / "models_info.json")[gt["obj_id"]].symmetric
     err = add_or_adds(pose.R, pose.t, np.array(gt["R"]).reshape(3, 3), np.array(gt["t"]), pts, sym)
@@ -120,6 +152,9 @@ def test_readme_first_command_exits_0_and_writes_a_correct_pose_and_an_overlay(l
     assert "t (mm)" in r.output and cv2.imread(str(tmp_path / "overlay.png")) is not None
     pose = json.loads((tmp_path / "pose.json").read_text())
     gt = json.loads((REPO / "examples" / args[args.index("--obj") + 1] / "gt.json").read_text())
+    source = "given" if "--bbox" in args else "detector"
+    assert pose["detection"]["source"] == source
+    assert box_iou(pose["detection"]["bbox"], gt["bbox"]) >= 0.5
     pts = load_model_points(lmo_root / "models" / f"obj_{gt['obj_id']:06d}.ply")
     info = load_models_info(lmo_root / "models" / "models_info.json")[gt["obj_id"]]
     err = add_or_adds(np.array(pose["R"]).reshape(3, 3), np.array(pose["t"]), np.array(gt["R"]).reshape(3, 3),
