@@ -109,6 +109,9 @@ def train(
                                              help="Start stage 1 from the matching weights of another run's checkpoint."),
     resume: bool = typer.Option(False, "--resume",
                                 help="Continue the run in --out from its last checkpoint (same objects and config)."),
+    step_anchor: Optional[bool] = typer.Option(None, "--step-anchor/--no-step-anchor",
+                                               help="Stage 2: the denoiser's d0 prediction starts from the heatmap "
+                                                    "argmax (default: the stage-1 network's config)."),
 ):
     """Train the initializer (stage 1) and the denoiser (stage 2). A run folder that already holds a
     checkpoint of a stage to train is continued with --resume and refused without it."""
@@ -155,7 +158,7 @@ def train(
             if stage in ("1", "all"):
                 tr.stage1(out, data, ids, kp, cfg, tc, metas, progress=cb, recipe=recipe, init_from=init_from)
             if stage in ("2", "all"):
-                tr.stage2(out, data, tc, progress=cb)
+                tr.stage2(out, data, tc, progress=cb, step_anchor=step_anchor)
         console.print(f"checkpoints in {out}")
     run_guarded(go)
 

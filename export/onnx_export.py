@@ -8,7 +8,8 @@ onnxruntime's fused MultiHeadAttention, for speed:
                [, log_size (B,) scale-invariant depth, with a size head]
   encoder:     f_app (B,C,s,s) [, anchor (B,N,2) heatmap argmax], obj -> f_enc (B,T,d),
                cross_kv (B,L,T,2d) (the L decoder layers' cross-attention keys/values, once per ROI)
-  step:        d_k (B,M,N,2), k (B,) float32, [f_enc (B,T,d) when anchored,] cross_kv, obj -> d0_hat (B,M,N,2)
+  step:        d_k (B,M,N,2), k (B,) float32, [f_enc (B,T,d) when anchored,] cross_kv,
+               [anchor (B,N,2) with step_anchor,] obj -> d0_hat (B,M,N,2)
 """
 from __future__ import annotations
 
@@ -76,15 +77,19 @@ class EncoderGraph(torch.nn.Module):
 
 
 class StepGraph(torch.nn.Module):
-    """The step graph: d_k, k, [f_enc,] cross_kv, obj -> d0_hat (f_enc only for the anchor tokens)."""
+    """The step graph: d_k, k, [f_enc,] cross_kv, [anchor,] obj -> d0_hat (f_enc only for the anchor
+    tokens, anchor only when the step starts from the heatmap argmax: cfg.step_anchor)."""
 
     def __init__(self, den, anchored: bool):
         super().__init__()
         self.step, self.anchored = den.step, anchored
 
     def forward(self, d_k, k, *rest):
-        f_enc, kv, obj = rest if self.anchored else (None,) + tuple(rest)
-        return self.step(d_k, k, f_enc, obj, cross_kv=kv)
+        rest = list(rest)
+        f_enc = rest.pop(0) if self.anchored else None
+        anchor = rest.pop(1) if self.step.step_anchor else None
+        kv, obj = rest
+        return self.step(d_k, k, f_enc, obj, cross_kv=kv, anchor=anchor)
 
 
 def example_inputs(cfg, batch: int, m: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -114,7 +119,7 @@ def parity(init, den, out_dir: Path, cfg, batches=(1, 3), m: int | None = None) 
         with torch.no_grad():
             hm, f_app = init(torch.from_numpy(x["roi"]), obj)
             f_enc = den.encoder(f_app, anchor, obj)
-            d0 = den.step(torch.from_numpy(x["d_k"]), torch.from_numpy(x["k"]), f_enc, obj)
+            d0 = den.step(torch.from_numpy(x["d_k"]), torch.from_numpy(x["k"]), f_enc, obj, anchor=anchor)
             kv = den.step.cross_kv(f_enc)
             ls = init.log_size(f_app, obj) if init.size_head is not None else None
         o_init = sess["initializer"].run(None, {"roi": x["roi"], "obj": x["obj"]})
@@ -123,7 +128,8 @@ def parity(init, den, out_dir: Path, cfg, batches=(1, 3), m: int | None = None) 
             enc_feed["anchor"] = x["anchor"]
         enc_names = {i.name for i in sess["encoder"].get_inputs()}     # obj is pruned when unused (no anchors)
         o_enc, o_kv = sess["encoder"].run(None, {k: v for k, v in enc_feed.items() if k in enc_names})
-        feed = {"d_k": x["d_k"], "k": x["k"], "f_enc": f_enc.numpy(), "cross_kv": kv.numpy(), "obj": x["obj"]}
+        feed = {"d_k": x["d_k"], "k": x["k"], "f_enc": f_enc.numpy(), "cross_kv": kv.numpy(), "obj": x["obj"],
+                "anchor": x["anchor"]}
         (o_d0,) = sess["step"].run(None, {i.name: feed[i.name] for i in sess["step"].get_inputs()})
         r = {"heatmaps": float(np.abs(o_init[0] - hm.numpy()).max()),
              "f_app": float(np.abs(o_init[1] - f_app.numpy()).max()),
@@ -152,9 +158,11 @@ def export_graphs(init, den, cfg, out_dir: Path, export_batch: int = 2) -> dict:
     enc_in = ["f_app"] + ([] if anchor is None else ["anchor"]) + ["obj"]
     _export(EncoderGraph(den), (f_app,) + (() if anchor is None else (anchor,)) + (obj,), out_dir / "encoder.onnx",
             enc_in, ["f_enc", "cross_kv"], {n: {0: "B"} for n in enc_in + ["f_enc", "cross_kv"]})
-    step_in = ["d_k", "k"] + ([] if anchor is None else ["f_enc"]) + ["cross_kv", "obj"]
+    step_anchor = anchor is not None and den.step.step_anchor
+    step_in = ["d_k", "k"] + ([] if anchor is None else ["f_enc"]) + ["cross_kv"] + (["anchor"] if step_anchor else []) + ["obj"]
     _export(StepGraph(den, anchor is not None),
-            (torch.from_numpy(x["d_k"]), torch.from_numpy(x["k"])) + (() if anchor is None else (f_enc,)) + (kv, obj),
+            (torch.from_numpy(x["d_k"]), torch.from_numpy(x["k"])) + (() if anchor is None else (f_enc,)) + (kv,)
+            + ((anchor,) if step_anchor else ()) + (obj,),
             out_dir / "step.onnx", step_in, ["d0_hat"],
             {**{n: {0: "B"} for n in step_in}, "d_k": {0: "B", 1: "M"}, "d0_hat": {0: "B", 1: "M"}})
     rep = parity(init, den, out_dir, cfg)

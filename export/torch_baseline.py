@@ -118,7 +118,7 @@ class TorchSession:
             return (f_enc, den.step.cross_kv(f_enc)) if "cross_kv" in encoder_outputs else (f_enc,)
         self.fn = {"initializer": initializer, "encoder": encoder,
                    "step": lambda f: (den.step(f["d_k"], f["k"], f.get("f_enc"), f.get("obj"),
-                                               cross_kv=f.get("cross_kv")),)}[graph]
+                                               cross_kv=f.get("cross_kv"), anchor=f.get("anchor")),)}[graph]
 
     def run(self, _outputs, feeds: dict) -> list[np.ndarray]:
         t = self.torch

@@ -39,6 +39,9 @@ class ModelConfig:
     # "heatmap_argmax": the denoiser also sees each keypoint's heatmap argmax as an encoder token
     # (the paper's "heatmaps as condition" variant); "none": f_app only (the paper's full method).
     condition: str = "heatmap_argmax"
+    # The step's d0 prediction starts from the heatmap argmax: d0_hat = c d_k + (1 - c) anchor +
+    # correction, c = sqrt(abar_k) (networks.Step); needs condition "heatmap_argmax". False: d_k + correction.
+    step_anchor: bool = False
     # Objects served by one network (GDR-Net style): a shared backbone and denoiser, per-object
     # heatmap channels, depth outputs and keypoint embeddings; the export writes one bundle for all.
     n_objects: int = 1

@@ -253,9 +253,11 @@ class Encoder(nn.Module):
 
 class Step(nn.Module):
     """One denoiser evaluation: d_k (B,M,N,2), k (B,) float, f_enc (B,T,d) [, obj (B,) long]
-    -> d0_hat (B,M,N,2).
+    [, anchor (B,N,2)] -> d0_hat (B,M,N,2).
 
-    The prediction is d0_hat = d_k + correction, so the low-noise steps start from the identity.
+    The prediction is d0_hat = base + correction with base = d_k, so the low-noise steps start from
+    the identity; with cfg.step_anchor, base = c d_k + (1 - c) anchor, c = sqrt(abar_k): the
+    heatmap argmax where d_k is mostly MoC noise (k -> K), d_k where it is nearly d_0 (k -> 0).
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -263,6 +265,9 @@ class Step(nn.Module):
         d = cfg.d_model
         self.d = d
         self.n_anchor = cfg.n_keypoints if cfg.condition == "heatmap_argmax" else 0
+        if cfg.step_anchor and not self.n_anchor:
+            raise ValueError('step_anchor needs condition "heatmap_argmax" (the anchor is its heatmap argmax)')
+        self.step_anchor, self.n_steps = cfg.step_anchor, cfg.diffusion_steps
         self.inp = nn.Linear(2, d)
         self.kp_embed = nn.Parameter(torch.randn(cfg.n_objects, cfg.n_keypoints, d) * 0.02)
         self.t_mlp = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, d))
@@ -277,9 +282,16 @@ class Step(nn.Module):
         f_enc (B,T,d) -> (B, dec_layers, T, 2d)."""
         return torch.stack([layer.cross.kv(f_enc) for layer in self.layers], dim=1)
 
-    def forward(self, d_k, k, f_enc, obj=None, cross_kv=None):
+    def sqrt_abar(self, k: torch.Tensor) -> torch.Tensor:
+        """sqrt(abar_k) of the cosine schedule (sixd_infer.diffusion.cosine_alpha_bar, s = 0.008) for
+        k (B,) float -> (B,), as graph arithmetic."""
+        s = 0.008
+        f = torch.cos((k / self.n_steps + s) / (1 + s) * (math.pi / 2))
+        return (f / math.cos(s / (1 + s) * math.pi / 2)).clamp(0.0, 1.0)
+
+    def forward(self, d_k, k, f_enc, obj=None, cross_kv=None, anchor=None):
         """cross_kv: self.cross_kv(f_enc), computed once per ROI; f_enc may then be None unless the
-        step is conditioned on anchor tokens."""
+        step is conditioned on anchor tokens. anchor: (B,N,2) heatmap argmax, needed with step_anchor."""
         b, m, n, _ = d_k.shape
         kp = self.inp(d_k) + object_rows(self.kp_embed, obj).unsqueeze(1)  # (B,M,N,d)
         if self.n_anchor:                                                # keypoint i sees its anchor token
@@ -288,8 +300,12 @@ class Step(nn.Module):
         x = torch.cat([tk, kp], dim=2)                                   # (B,M,N+1,d)
         for i, layer in enumerate(self.layers):
             x = layer(x, f_enc, None if cross_kv is None else cross_kv[:, i])
-        # x0 parameterisation with a residual: d0_hat = d_k + correction (exact at k -> 0).
-        return d_k + self.out(self.norm(x[:, :, 1:]))
+        # x0 parameterisation with a residual: d0_hat = base + correction (base = d_k at k -> 0).
+        base = d_k
+        if self.step_anchor:
+            c = self.sqrt_abar(k).view(b, 1, 1, 1)
+            base = c * d_k + (1 - c) * anchor.unsqueeze(1)
+        return base + self.out(self.norm(x[:, :, 1:]))
 
 
 class Denoiser(nn.Module):
@@ -301,7 +317,7 @@ class Denoiser(nn.Module):
         self.step = Step(cfg)
 
     def forward(self, d_k, k, f_app, anchor=None, obj=None):
-        return self.step(d_k, k, self.encoder(f_app, anchor, obj), obj)
+        return self.step(d_k, k, self.encoder(f_app, anchor, obj), obj, anchor=anchor)
 
 
 def build(cfg: ModelConfig) -> tuple[Initializer, Denoiser]:

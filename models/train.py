@@ -285,18 +285,27 @@ def diffusion_batch(init, sampler: RoiSampler, cfg: ModelConfig, tcfg: TrainConf
             "d0": torch.from_numpy(np.broadcast_to(d0, d_k.shape).astype(np.float32))}
 
 
-def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | None = None) -> Path:
-    """Train the denoiser on the frozen stage-1 initializer; writes run_dir/stage2.pt."""
+def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | None = None,
+           step_anchor: bool | None = None) -> Path:
+    """Train the denoiser on the frozen stage-1 initializer; writes run_dir/stage2.pt.
+    step_anchor: the denoiser's d0 prediction starts from the heatmap argmax (networks.Step);
+    None: as the stage-1 network's config says (a resumed stage 2 keeps its own)."""
     run_dir = Path(run_dir)
     torch.set_num_threads(tcfg.threads)
     torch.manual_seed(tcfg.seed + 1)
     ck_path = run_dir / "stage2.pt"
     s1 = load_checkpoint(run_dir / "stage1.pt")
-    cfg, init, den = models_from_checkpoint(s1)
+    ck = load_checkpoint(ck_path) if ck_path.exists() else None
+    model_cfg = dict((ck or s1)["model_cfg"])
+    if step_anchor is not None:
+        if ck is not None and bool(model_cfg.get("step_anchor", False)) != step_anchor:
+            raise SixdError(f"{ck_path} was trained with step_anchor {not step_anchor}: resume it without "
+                            "--step-anchor/--no-step-anchor, or remove it to start stage 2 again")
+        model_cfg["step_anchor"] = step_anchor
+    cfg, init, den = models_from_checkpoint({**s1, "model_cfg": model_cfg})
     opt = torch.optim.AdamW(den.parameters(), lr=tcfg.lr * 0.5, weight_decay=tcfg.weight_decay)
     it0, wall0 = 0, 0.0
-    if ck_path.exists():
-        ck = load_checkpoint(ck_path)
+    if ck is not None:
         den.load_state_dict(ck["denoiser"])
         opt.load_state_dict(ck["opt"])
         it0, wall0 = ck["iteration"], ck.get("wall_s", 0.0)
@@ -319,7 +328,7 @@ def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | No
         _report(run_dir, 2, it + 1, total, loss.item(), opt, wall0 + time.time() - t0, tcfg, progress)
         if (it + 1) % tcfg.checkpoint_every == 0 or it + 1 == total:
             save_checkpoint(ck_path, initializer=init.state_dict(), denoiser=den.state_dict(), opt=opt.state_dict(),
-                            iteration=it + 1, model_cfg=s1["model_cfg"], train_cfg=asdict(tcfg),
+                            iteration=it + 1, model_cfg=model_cfg, train_cfg=asdict(tcfg),
                             stage1_train_cfg=s1["train_cfg"], stage1_iters=s1["iteration"],
                             stage1_wall_s=s1.get("wall_s", 0.0), obj_ids=[o for o, _, _ in objects],
                             keypoints_3d=np.stack([kp for _, kp, _ in objects]), metas=[m for _, _, m in objects],

@@ -170,7 +170,12 @@ class PoseEstimator:
         step_in = {i.name: i.shape for i in self.sessions["step"].get_inputs()}
         # the step takes d_k, k [, obj] and encoder outputs by name: f_enc and/or cross_kv
         self.encoder_outputs = [o.name for o in self.sessions["encoder"].get_outputs()]
-        self.step_from_encoder = [s for s in step_in if s not in ("d_k", "k", "obj")]
+        # anchor: the heatmap argmax, which a step that starts from it (step_anchor) takes as well
+        self.step_anchor = "anchor" in step_in
+        self.step_from_encoder = [s for s in step_in if s not in ("d_k", "k", "obj", "anchor")]
+        if self.step_anchor and self.condition != "heatmap_argmax":
+            raise SixdError(f"bundle {self.bundle.path}: step.onnx takes the heatmap argmax but the manifest's "
+                            f"condition is {self.condition!r}; re-export the bundle")
         if ({"d_k", "k"} - set(step_in) or not set(self.step_from_encoder) <= set(self.encoder_outputs)
                 or self.encoder_outputs[0] != "f_enc" or step_in["d_k"][2] != n):
             raise SixdError(f"bundle {self.bundle.path}: step.onnx does not match the manifest; re-export the bundle")
@@ -194,10 +199,14 @@ class PoseEstimator:
         return translation
 
     def encode(self, heatmaps: np.ndarray, f_app: np.ndarray, obj_index: np.ndarray) -> dict:
-        """The encoder graph's outputs that the step graph takes, by name (f_enc and/or cross_kv)."""
-        out = dict(zip(self.encoder_outputs, self.sessions["encoder"].run(
-            None, self.encoder_feed(heatmaps, f_app, obj_index))))
-        return {name: out[name] for name in self.step_from_encoder}
+        """The per-ROI inputs of the step graph, by name: the encoder graph's outputs it takes (f_enc
+        and/or cross_kv) [and the heatmap argmax `anchor` (B,N,2) when it starts from it]."""
+        feed = self.encoder_feed(heatmaps, f_app, obj_index)
+        out = dict(zip(self.encoder_outputs, self.sessions["encoder"].run(None, feed)))
+        step = {name: out[name] for name in self.step_from_encoder}
+        if self.step_anchor:
+            step["anchor"] = feed["anchor"]
+        return step
 
     def encoder_feed(self, heatmaps: np.ndarray, f_app: np.ndarray, obj_index: np.ndarray) -> dict:
         """Inputs of the encoder graph: f_app [, the heatmap argmax (B,N,2) when conditioned] [, obj]."""

@@ -285,3 +285,65 @@ def test_quantize_rewrites_the_transposed_convs_of_an_older_bundle(tiny_run, tin
     run = lambda p: ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]).run(None, {"roi": x["roi"]})[0]
     h32, h8 = run(old / "initializer.onnx"), run(tmp_path / "q" / "initializer.onnx")
     assert np.abs(h8 - h32).max() < 0.25 * np.abs(h32).max()
+
+
+def test_step_anchor_starts_from_the_heatmap_argmax_and_exports_with_it(tmp_path, tiny_run):
+    """step_anchor: d0_hat = c d_k + (1 - c) anchor + correction, c = sqrt(abar_k) of the runtime's
+    schedule; with a zero correction the step returns the anchor at k = K and d_k at k = 0. The step
+    graph takes `anchor`, parity holds, and the runtime feeds it the heatmap argmax."""
+    from dataclasses import asdict, replace
+
+    import onnxruntime as ort
+    import torch
+    from sixd_export.onnx_export import PARITY_TOL, export_bundle, parity
+    from sixd_infer import PoseEstimator
+    from sixd_infer.diffusion import cosine_alpha_bar
+    from sixd_infer.moc import heatmap_argmax
+    from sixd_infer.roi import to_network_input
+    from sixd_models.config import PRESETS
+    from sixd_models.networks import build
+    from sixd_models.train import load_checkpoint, save_checkpoint
+    cfg = replace(PRESETS["tiny"], step_anchor=True)
+    with pytest.raises(ValueError, match="step_anchor needs condition"):
+        build(replace(cfg, condition="none"))
+    torch.manual_seed(0)
+    init, den = build(cfg)
+    init, den = init.eval(), den.eval()
+    k = torch.arange(0, cfg.diffusion_steps + 1, dtype=torch.float32)
+    np.testing.assert_allclose(den.step.sqrt_abar(k).numpy(), np.sqrt(cosine_alpha_bar(cfg.diffusion_steps)), atol=1e-6)
+    rois = (np.random.default_rng(0).random((2, cfg.roi_size, cfg.roi_size, 3)) * 255).astype(np.uint8)
+    with torch.no_grad():
+        hm, f_app = init(torch.from_numpy(to_network_input(rois)))
+        anchor = torch.from_numpy(heatmap_argmax(hm.numpy()))
+        f_enc = den.encoder(f_app, anchor)
+        d_k = torch.rand(2, 3, cfg.n_keypoints, 2) * 2 - 1
+        at_K = den.step(d_k, torch.full((2,), float(cfg.diffusion_steps)), f_enc, anchor=anchor)
+        at_0 = den.step(d_k, torch.zeros(2), f_enc, anchor=anchor)
+    np.testing.assert_allclose(at_K.numpy(), anchor.unsqueeze(1).expand_as(d_k).numpy(), atol=1e-6)
+    np.testing.assert_allclose(at_0.numpy(), d_k.numpy(), atol=1e-6)
+
+    ck = load_checkpoint(tiny_run / "stage2.pt")
+
+    def export(name):
+        save_checkpoint(tmp_path / f"{name}.pt", **{**ck, "model_cfg": asdict(cfg), "initializer": init.state_dict(),
+                                                   "denoiser": den.state_dict()})
+        export_bundle(tmp_path / f"{name}.pt", tmp_path / name)
+        return tmp_path / name
+
+    # zero correction (as built): one DDIM step from k = K gives the anchor, so the runtime must feed
+    # the step the heatmap argmax
+    est = PoseEstimator.from_bundle(export("zero"))
+    assert est.step_anchor
+    kp, smp, _ = est.keypoints(rois, diffusion=True, samples=2, steps=1)
+    feed = est.with_obj("initializer", {"roi": to_network_input(rois)}, np.zeros(2, np.int64))
+    want = np.clip(heatmap_argmax(est.sessions["initializer"].run(None, feed)[0]), -cfg.clip, cfg.clip)
+    np.testing.assert_allclose(smp, np.broadcast_to(want[:, None], smp.shape), atol=1e-5)
+    # a non-zero correction: the step graph takes `anchor` and matches torch
+    with torch.no_grad():
+        for p in den.step.out.parameters():
+            p.normal_(0, 0.05)
+    b = export("corr")
+    st = ort.InferenceSession(str(b / "step.onnx"), providers=["CPUExecutionProvider"])
+    assert "anchor" in [i.name for i in st.get_inputs()]
+    rep = parity(init, den, b, cfg, batches=(1, 2), m=2)
+    assert max(v for r in rep.values() for v in r.values()) <= PARITY_TOL

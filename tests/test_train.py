@@ -291,3 +291,26 @@ def test_init_from_starts_from_the_source_weights_and_records_its_lineage(tiny_r
     for k, v in src["initializer"].items():
         if v.dtype.is_floating_point and "running" not in k:
             assert torch.equal(ck["initializer"][k], v), k
+
+
+def test_stage2_with_step_anchor_records_it_and_refuses_to_resume_without_it(tiny_run, tiny_data, tmp_path):
+    """--step-anchor on a stage-1 network without it: stage2.pt's model_cfg says so (the export reads
+    it), the step starts from the anchor, and resuming with the other choice is refused."""
+    import shutil
+    from sixd_infer.errors import SixdError
+    from sixd_models import train as tr
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    (run / "stage2.pt").unlink()
+    assert not tr.load_checkpoint(run / "stage1.pt")["model_cfg"].get("step_anchor", False)
+    tc = replace(TrainConfig(**tr.load_checkpoint(run / "stage1.pt")["train_cfg"]), stage2_iters=2)
+    tr.stage2(run, [tiny_data], tc, step_anchor=True)
+    ck = tr.load_checkpoint(run / "stage2.pt")
+    assert ck["model_cfg"]["step_anchor"] is True and ck["iteration"] == 2
+    _, _, den = tr.models_from_checkpoint(ck)
+    assert den.step.step_anchor
+    with pytest.raises(SixdError, match="trained with step_anchor True"):
+        tr.stage2(run, [tiny_data], replace(tc, stage2_iters=3), step_anchor=False)
+    tr.stage2(run, [tiny_data], replace(tc, stage2_iters=3))          # resumes with its own choice
+    ck = tr.load_checkpoint(run / "stage2.pt")
+    assert ck["iteration"] == 3 and ck["model_cfg"]["step_anchor"] is True
