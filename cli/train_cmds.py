@@ -109,6 +109,8 @@ def train(
                                              help="Start stage 1 from the matching weights of another run's checkpoint."),
     resume: bool = typer.Option(False, "--resume",
                                 help="Continue the run in --out from its last checkpoint (same objects and config)."),
+    stage2_loss: Optional[str] = typer.Option(None, "--stage2-loss",
+                                              help="Stage 2: the denoiser's loss on d0, mse or l1 (default: mse)."),
     step_anchor: Optional[bool] = typer.Option(None, "--step-anchor/--no-step-anchor",
                                                help="Stage 2: the denoiser's d0 prediction starts from the heatmap "
                                                     "argmax (default: the stage-1 network's config)."),
@@ -137,8 +139,10 @@ def train(
         if resume and (out / "stage1.pt").exists():
             tr.check_resumable(tr.load_checkpoint(out / "stage1.pt"), ids, cfg, out / "stage1.pt")
         tc = TrainConfig(threads=threads, seed=seed)
-        kw = {k: v for k, v in dict(stage1_iters=stage1_iters, stage2_iters=stage2_iters, batch_size=batch, lr=lr).items()
-              if v is not None}
+        if stage2_loss not in (None, "mse", "l1"):
+            raise SixdError(f"--stage2-loss {stage2_loss!r}: use mse or l1")
+        kw = {k: v for k, v in dict(stage1_iters=stage1_iters, stage2_iters=stage2_iters, batch_size=batch, lr=lr,
+                                    stage2_loss=stage2_loss).items() if v is not None}
         tc = replace(tc, **kw)
         metas = [object_meta(models_dir, o) for o in ids]
         recipe = {"config": cfg.name, "data": [str(d) for d in data], "hardware": _hardware()}

@@ -71,6 +71,9 @@ class TrainConfig:
     lr: float = 1e-3
     weight_decay: float = 1e-4
     stage2_samples: int = 5             # M samples per ROI in the diffusion loss
+    # The denoiser's loss on d0_hat: "mse" (the posterior mean, as DDPM) or "l1" (the posterior
+    # median: robust to the keypoints that the features cannot place, which MSE pulls towards the mean)
+    stage2_loss: str = "mse"
     checkpoint_every: int = 250
     log_every: int = 25
     min_visib_fract: float = 0.3

@@ -323,7 +323,7 @@ def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | No
         bt = diffusion_batch(init, sampler, cfg, tcfg, abar, rng)
         with _autocast(tcfg):
             pred = den(bt["d_k"], bt["k"], bt["f_app"], bt["anchor"], bt["obj"])
-        loss = F.mse_loss(pred.float(), bt["d0"])
+        loss = (F.l1_loss if tcfg.stage2_loss == "l1" else F.mse_loss)(pred.float(), bt["d0"])
         _optimise(opt, loss, clip_params=den.parameters())
         _report(run_dir, 2, it + 1, total, loss.item(), opt, wall0 + time.time() - t0, tcfg, progress)
         if (it + 1) % tcfg.checkpoint_every == 0 or it + 1 == total:

@@ -303,10 +303,13 @@ def test_stage2_with_step_anchor_records_it_and_refuses_to_resume_without_it(tin
     shutil.copytree(tiny_run, run)
     (run / "stage2.pt").unlink()
     assert not tr.load_checkpoint(run / "stage1.pt")["model_cfg"].get("step_anchor", False)
-    tc = replace(TrainConfig(**tr.load_checkpoint(run / "stage1.pt")["train_cfg"]), stage2_iters=2)
+    tc = replace(TrainConfig(**tr.load_checkpoint(run / "stage1.pt")["train_cfg"]), stage2_iters=2, stage2_loss="l1")
     tr.stage2(run, [tiny_data], tc, step_anchor=True)
     ck = tr.load_checkpoint(run / "stage2.pt")
     assert ck["model_cfg"]["step_anchor"] is True and ck["iteration"] == 2
+    assert ck["train_cfg"]["stage2_loss"] == "l1"          # the L1 loss ran and is recorded
+    log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    assert [r["iter"] for r in log if r["stage"] == 2][-2:] == [1, 2]
     _, _, den = tr.models_from_checkpoint(ck)
     assert den.step.step_anchor
     with pytest.raises(SixdError, match="trained with step_anchor True"):
