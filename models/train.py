@@ -302,6 +302,9 @@ def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | No
             raise SixdError(f"{ck_path} was trained with step_anchor {not step_anchor}: resume it without "
                             "--step-anchor/--no-step-anchor, or remove it to start stage 2 again")
         model_cfg["step_anchor"] = step_anchor
+    if ck is not None and ck["train_cfg"].get("stage2_loss", "mse") != tcfg.stage2_loss:
+        raise SixdError(f"{ck_path} was trained with the {ck['train_cfg'].get('stage2_loss', 'mse')} loss: resume it "
+                        f"with --stage2-loss {ck['train_cfg'].get('stage2_loss', 'mse')}, or remove it to start stage 2 again")
     cfg, init, den = models_from_checkpoint({**s1, "model_cfg": model_cfg})
     opt = torch.optim.AdamW(den.parameters(), lr=tcfg.lr * 0.5, weight_decay=tcfg.weight_decay)
     it0, wall0 = 0, 0.0

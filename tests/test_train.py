@@ -314,6 +314,8 @@ def test_stage2_with_step_anchor_records_it_and_refuses_to_resume_without_it(tin
     assert den.step.step_anchor
     with pytest.raises(SixdError, match="trained with step_anchor True"):
         tr.stage2(run, [tiny_data], replace(tc, stage2_iters=3), step_anchor=False)
+    with pytest.raises(SixdError, match="trained with the l1 loss"):   # never a silent switch of loss
+        tr.stage2(run, [tiny_data], replace(tc, stage2_iters=3, stage2_loss="mse"))
     tr.stage2(run, [tiny_data], replace(tc, stage2_iters=3))          # resumes with its own choice
     ck = tr.load_checkpoint(run / "stage2.pt")
     assert ck["iteration"] == 3 and ck["model_cfg"]["step_anchor"] is True
