@@ -10,9 +10,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
+
+from sixd_infer.diffusion import cosine_alpha_bar
 
 from .config import ModelConfig
 
@@ -267,7 +270,10 @@ class Step(nn.Module):
         self.n_anchor = cfg.n_keypoints if cfg.condition == "heatmap_argmax" else 0
         if cfg.step_anchor and not self.n_anchor:
             raise ValueError('step_anchor needs condition "heatmap_argmax" (the anchor is its heatmap argmax)')
-        self.step_anchor, self.n_steps = cfg.step_anchor, cfg.diffusion_steps
+        self.step_anchor = cfg.step_anchor
+        if self.step_anchor:    # sqrt(abar_k), k = 0..K, from the one statement of the schedule
+            self.register_buffer("sqrt_abar_k", torch.from_numpy(np.sqrt(cosine_alpha_bar(cfg.diffusion_steps))).float(),
+                                 persistent=False)
         self.inp = nn.Linear(2, d)
         self.kp_embed = nn.Parameter(torch.randn(cfg.n_objects, cfg.n_keypoints, d) * 0.02)
         self.t_mlp = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, d))
@@ -283,11 +289,8 @@ class Step(nn.Module):
         return torch.stack([layer.cross.kv(f_enc) for layer in self.layers], dim=1)
 
     def sqrt_abar(self, k: torch.Tensor) -> torch.Tensor:
-        """sqrt(abar_k) of the cosine schedule (sixd_infer.diffusion.cosine_alpha_bar, s = 0.008) for
-        k (B,) float -> (B,), as graph arithmetic."""
-        s = 0.008
-        f = torch.cos((k / self.n_steps + s) / (1 + s) * (math.pi / 2))
-        return (f / math.cos(s / (1 + s) * math.pi / 2)).clamp(0.0, 1.0)
+        """sqrt(abar_k) (sixd_infer.diffusion.cosine_alpha_bar) for integer-valued k (B,) float -> (B,)."""
+        return self.sqrt_abar_k[k.long()]
 
     def forward(self, d_k, k, f_enc, obj=None, cross_kv=None, anchor=None):
         """cross_kv: self.cross_kv(f_enc), computed once per ROI; f_enc may then be None unless the
