@@ -106,7 +106,8 @@ def train(
     threads: int = typer.Option(2, "--threads"),
     seed: int = typer.Option(0, "--seed"),
     init_from: Optional[Path] = typer.Option(None, "--init-from",
-                                             help="Start stage 1 from the matching weights of another run's checkpoint."),
+                                             help="Start stage 1 from the matching weights of another run's checkpoint, "
+                                                  "or from a pose bundle folder (its ONNX graphs mapped back to torch)."),
     resume: bool = typer.Option(False, "--resume",
                                 help="Continue the run in --out from its last checkpoint (same objects and config)."),
     stage2_loss: Optional[str] = typer.Option(None, "--stage2-loss",
@@ -128,8 +129,8 @@ def train(
         cfg = get_config(config)
         if stage not in ("1", "2", "all"):
             raise SixdError(f"--stage {stage!r}: use 1, 2 or all")
-        if init_from is not None and not init_from.is_file():
-            raise SixdError(f"--init-from {init_from} not found: give a stage1.pt or stage2.pt")
+        if init_from is not None and not (init_from.is_file() or (init_from / "manifest.json").is_file()):
+            raise SixdError(f"--init-from {init_from} not found: give a stage1.pt, a stage2.pt or a pose bundle folder")
         stages = {"1": ["stage1"], "2": ["stage2"], "all": ["stage1", "stage2"]}[stage]
         found = [out / f"{s}.pt" for s in stages if (out / f"{s}.pt").exists()]
         _check_run_folder(out, found, [s + ".pt" for s in stages], resume)
@@ -151,6 +152,9 @@ def train(
         saved = json.loads(kp_path.read_text()) if kp_path.exists() else {}
         if isinstance(saved, list):                      # one-object runs of the first format
             saved = {str(ids[0]): saved}
+        if init_from is not None and init_from.is_dir():   # its heatmap head is for its own keypoints
+            from sixd_infer.bundle import read_manifest
+            saved.update({str(o.obj_id): np.asarray(o.keypoints_3d).tolist() for o in read_manifest(init_from).objects})
         for o, m in zip(ids, metas):
             if len(saved.get(str(o), [])) != cfg.n_keypoints:
                 mesh = load_mesh(Path(m["model_path"]))

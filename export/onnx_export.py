@@ -142,8 +142,8 @@ def parity(init, den, out_dir: Path, cfg, batches=(1, 3), m: int | None = None) 
     return report
 
 
-def export_graphs(init, den, cfg, out_dir: Path, export_batch: int = 2) -> dict:
-    """Write the three graphs of (init, den) into out_dir; -> the parity report (ExportError > 1e-4)."""
+def write_graphs(init, den, cfg, out_dir: Path, export_batch: int = 2) -> None:
+    """Write the three graphs of (init, den) into out_dir (no parity check)."""
     x = example_inputs(cfg, export_batch, max(2, cfg.n_samples))
     roi, obj = torch.from_numpy(x["roi"]), torch.from_numpy(x["obj"])
     anchor = torch.from_numpy(x["anchor"]) if cfg.condition != "none" else None
@@ -165,6 +165,11 @@ def export_graphs(init, den, cfg, out_dir: Path, export_batch: int = 2) -> dict:
             + ((anchor,) if step_anchor else ()) + (obj,),
             out_dir / "step.onnx", step_in, ["d0_hat"],
             {**{n: {0: "B"} for n in step_in}, "d_k": {0: "B", 1: "M"}, "d0_hat": {0: "B", 1: "M"}})
+
+
+def export_graphs(init, den, cfg, out_dir: Path, export_batch: int = 2) -> dict:
+    """Write the three graphs of (init, den) into out_dir; -> the parity report (ExportError > 1e-4)."""
+    write_graphs(init, den, cfg, out_dir, export_batch)
     rep = parity(init, den, out_dir, cfg)
     worst = max(v for r in rep.values() for v in r.values())
     if not worst <= PARITY_TOL:

@@ -27,6 +27,8 @@ from .config import ModelConfig, TrainConfig, config_from_dict
 from .datasets import RoiSampler, load_instances
 from .networks import build, upgrade_state
 
+BN_CALIBRATION_BATCHES = 8         # training batches that give a bundle-imported network its BN statistics
+
 Progress = Callable[[str, int, int, float], None]   # (stage, iteration, total, loss)
 
 
@@ -180,12 +182,69 @@ def source_recipe(ck: dict) -> dict:
             "stage1_iters_total": int(ck.get("train_cfg", {}).get("stage1_iters", ck["iteration"]))}
 
 
-def _warm_start(init, path: Path) -> None:
-    """Copy every same-named, same-shaped initializer tensor from another run's checkpoint."""
-    src = load_checkpoint(Path(path))["initializer"]
+def _warm_start(init, path: Path, ids: list[int], cfg: ModelConfig) -> dict:
+    """Copy every same-named, same-shaped initializer tensor from another run's checkpoint, or all of
+    them from a pose bundle folder (its graphs mapped back to torch; same objects in the same order
+    and the same config required) -> the recipe of what it came from."""
+    path = Path(path)
+    if path.is_dir():
+        from sixd_export.onnx_import import import_bundle
+        theirs, src, _, manifest = import_bundle(path)
+        bundle_ids = [o.obj_id for o in manifest.objects]
+        if bundle_ids != ids:
+            raise SixdError(f"bundle {path} serves objects {bundle_ids}, not {ids}: give the same --obj list in "
+                            "the same order to start from it")
+        if replace(theirs, n_objects=cfg.n_objects) != cfg:
+            diff = [k for k, v in asdict(cfg).items() if asdict(theirs).get(k) != v]
+            raise SixdError(f"bundle {path} has config {theirs.name!r}, which differs in {', '.join(diff)}: "
+                            "give its own --config to start from it")
+        init.load_state_dict(src.state_dict())
+        return {**(manifest.recipe or {}), "bundle": str(path), "imported_from": "onnx graphs"}
+    ck = load_checkpoint(path)
     own = init.state_dict()
-    own.update({k: v for k, v in src.items() if k in own and own[k].shape == v.shape})
+    own.update({k: v for k, v in ck["initializer"].items() if k in own and own[k].shape == v.shape})
     init.load_state_dict(own)
+    return source_recipe(ck)
+
+
+@torch.no_grad()
+def recalibrate_batchnorm(module, batches) -> int:
+    """Give every BatchNorm of module the running statistics of its input over batches (an iterable
+    of argument tuples for module.forward), keeping its eval-mode function: with the old per-channel
+    map y -> a*y + c, the new one has mean mu, variance s2, weight a*sqrt(s2 + eps), bias a*mu + c.
+    A module imported from ONNX graphs (BatchNorms at the identity) then trains from where it was.
+    -> how many BatchNorms. module is left in eval mode."""
+    bns = [m for m in module.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    acc = {id(m): [0, 0.0, 0.0] for m in bns}
+
+    def hook(m, inp):
+        x = inp[0].detach().double().transpose(0, 1).flatten(1)         # (C, B*H*W)
+        a = acc[id(m)]
+        a[0] += x.shape[1]
+        a[1] = a[1] + x.sum(1)
+        a[2] = a[2] + (x * x).sum(1)
+
+    handles = [m.register_forward_pre_hook(hook) for m in bns]
+    module.eval()
+    try:
+        for args in batches:
+            module(*args)
+    finally:
+        for h in handles:
+            h.remove()
+    for m in bns:
+        n, s, ss = acc[id(m)]
+        if not n:
+            continue
+        mu = s / n
+        var = (ss / n - mu * mu).clamp_min(1e-8)
+        a = m.weight.double() / torch.sqrt(m.running_var.double() + m.eps)
+        c = m.bias.double() - a * m.running_mean.double()
+        m.running_mean.copy_(mu)
+        m.running_var.copy_(var)
+        m.weight.copy_(a * torch.sqrt(var + m.eps))
+        m.bias.copy_(a * mu + c)
+    return len(bns)
 
 
 def check_resumable(ck: dict, ids: list[int], cfg: ModelConfig, path: Path) -> None:
@@ -221,8 +280,7 @@ def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: Mo
     it0, wall0 = 0, 0.0
     ck = load_checkpoint(ck_path) if ck_path.exists() else None
     if ck is None and init_from is not None:
-        _warm_start(init, init_from)
-        recipe["init_from_recipe"] = source_recipe(load_checkpoint(Path(init_from)))
+        recipe["init_from_recipe"] = _warm_start(init, init_from, ids, cfg)
     elif ck is None and init.load_pretrained():
         recipe["pretrained"] = f"{cfg.backbone} ImageNet ({cfg.backbone.replace('_', '-')}-pytorch-model)"
     init, frozen, opt = prepare_training(init, tcfg, recipe)
@@ -236,6 +294,9 @@ def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: Mo
     sampler = RoiSampler(load_instances(data_roots, ids, tcfg.min_visib_fract, syms), keypoints_3d, cfg, tcfg,
                          diameters=[m["diameter"] for m in metas])
     rng = np.random.default_rng([tcfg.seed, 1, it0])
+    if ck is None and init_from is not None and Path(init_from).is_dir():
+        calib = [sampler.sample(tcfg.batch_size, rng) for _ in range(BN_CALIBRATION_BATCHES)]
+        recalibrate_batchnorm(init, [(torch.from_numpy(b["roi"]), torch.from_numpy(b["obj"])) for b in calib])
     _train_mode(init, frozen)
     t0, total = time.time(), tcfg.stage1_iters
     batches = prefetch(sampler, tcfg.batch_size, rng)

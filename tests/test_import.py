@@ -1,0 +1,134 @@
+"""A pose bundle's ONNX graphs back into torch (export/onnx_import.py) and training from it
+(`sixd train --init-from BUNDLE`): the imported modules compute what the graphs compute and what the
+checkpoint that made the bundle computed."""
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("onnx")
+
+from sixd_export.onnx_export import example_inputs, parity  # noqa: E402
+from sixd_export.onnx_import import import_bundle  # noqa: E402
+from sixd_models import train as tr  # noqa: E402
+from sixd_models.config import PRESETS, TrainConfig  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+LMO8 = REPO / "sixd_infer" / "bundles" / "lmo8"
+
+
+def _worst(rep: dict) -> float:
+    return max(v for r in rep.values() for v in r.values())
+
+
+def test_imported_tiny_bundle_computes_what_its_checkpoint_computed(tiny_bundle, tiny_run):
+    """The from-scratch ResNet (BatchNorms folded by the exporter): the imported initializer and
+    denoiser give the outputs of the stage-2 checkpoint's own torch modules, and the graphs'."""
+    cfg, init, den, manifest = import_bundle(tiny_bundle)
+    assert [o.obj_id for o in manifest.objects] == [9]
+    assert _worst(parity(init, den, tiny_bundle, cfg)) <= 1e-4
+    _, init0, den0 = tr.models_from_checkpoint(tr.load_checkpoint(tiny_run / "stage2.pt"))
+    x = example_inputs(cfg, 3, cfg.n_samples, seed=7)
+    roi, obj = torch.from_numpy(x["roi"]), torch.from_numpy(x["obj"])
+    anchor = torch.from_numpy(x["anchor"])
+    with torch.no_grad():
+        (hm, fa), (hm0, fa0) = init(roi, obj), init0(roi, obj)
+        d, d0 = (m.step(torch.from_numpy(x["d_k"]), torch.from_numpy(x["k"]), m.encoder(fa0, anchor, obj), obj,
+                        anchor=anchor) for m in (den, den0))
+    assert torch.allclose(hm, hm0, atol=1e-4) and torch.allclose(fa, fa0, atol=1e-4)
+    assert torch.allclose(d, d0, atol=1e-5)
+    # the denoiser has no BatchNorm: its tensors come back exactly
+    for k, v in den0.state_dict().items():
+        if v.dtype.is_floating_point and v.numel() > 1:
+            assert torch.allclose(den.state_dict()[k], v, atol=1e-6), k
+
+
+def test_shipped_lmo8_imports_with_parity():
+    """The shipped EfficientNet-Lite bundle (phase-rewritten deconvolutions, per-object head)."""
+    if not LMO8.is_dir():
+        pytest.skip("shipped lmo8 bundle not present")
+    cfg, init, den, manifest = import_bundle(LMO8)
+    assert cfg.backbone == "efficientnet_lite0" and len(manifest.objects) == 8
+    assert _worst(parity(init, den, LMO8, cfg)) <= 1e-4
+
+
+def test_recalibrate_batchnorm_keeps_the_eval_function_and_takes_the_batch_statistics(tiny_bundle):
+    cfg, init, _, _ = import_bundle(tiny_bundle)
+    g = torch.Generator().manual_seed(0)
+    batches = [(torch.rand(4, 3, cfg.roi_size, cfg.roi_size, generator=g), torch.zeros(4, dtype=torch.long))
+               for _ in range(2)]
+    with torch.no_grad():
+        before = init(*batches[0])[0]
+    bn = init.backbone.stem[1]
+    seen = []
+    h = bn.register_forward_pre_hook(lambda m, i: seen.append(i[0].detach()))
+    n = tr.recalibrate_batchnorm(init, batches)
+    h.remove()
+    assert n == sum(isinstance(m, torch.nn.BatchNorm2d) for m in init.modules()) > 0
+    x = torch.cat([s.transpose(0, 1).flatten(1) for s in seen], 1)
+    assert torch.allclose(bn.running_mean, x.mean(1), atol=1e-4)
+    assert torch.allclose(bn.running_var, x.var(1, unbiased=False), rtol=1e-3)
+    with torch.no_grad():
+        after = init(*batches[0])[0]
+    assert torch.allclose(before, after, atol=1e-4)
+
+
+def test_stage1_from_a_bundle_starts_from_its_weights(tiny_bundle, tiny_run, tiny_data, tmp_path):
+    """With lr 0, one iteration from a bundle: the checkpoint's convolutions are the bundle's, its
+    recipe names the bundle, and in eval mode it gives the graphs' heatmaps (BN recalibrated, not
+    reset: a network whose BatchNorms stayed at the identity would be far off in training mode)."""
+    src = tr.load_checkpoint(tiny_run / "stage1.pt")
+    tc = replace(TrainConfig(**src["train_cfg"]), stage1_iters=1, lr=0.0)
+    tr.stage1(tmp_path, [tiny_data], 9, src["keypoints_3d"], PRESETS["tiny"], tc, src["metas"], init_from=tiny_bundle)
+    ck = tr.load_checkpoint(tmp_path / "stage1.pt")
+    assert ck["recipe"]["init_from_recipe"]["bundle"] == str(tiny_bundle)
+    cfg, init, den, _ = import_bundle(tiny_bundle)
+    for k, v in init.state_dict().items():
+        if "conv" in k and k.endswith("weight"):
+            assert torch.equal(ck["initializer"][k], v), k
+    init.load_state_dict(ck["initializer"])
+    init.eval()
+    x = example_inputs(cfg, 2, 2, seed=3)
+    import onnxruntime as ort
+    sess = ort.InferenceSession(str(tiny_bundle / "initializer.onnx"), providers=["CPUExecutionProvider"])
+    hm_graph = sess.run(None, {"roi": x["roi"], "obj": x["obj"]})[0]
+    with torch.no_grad():
+        hm = init(torch.from_numpy(x["roi"]), torch.from_numpy(x["obj"]))[0].numpy()
+    # one training-mode step moved the running statistics a little towards that batch's
+    assert np.abs(hm - hm_graph).max() <= 0.05 * np.abs(hm_graph).max()
+
+
+def test_stage1_from_a_bundle_for_other_objects_is_refused(tiny_bundle, tiny_run, tiny_data, tmp_path):
+    from sixd_infer.errors import SixdError
+    from sixd_models.datasets import object_meta
+    src = tr.load_checkpoint(tiny_run / "stage1.pt")
+    tc = replace(TrainConfig(**src["train_cfg"]), stage1_iters=1)
+    meta = object_meta(REPO.parent / "shared" / "data" / "lmo" / "models", 5)
+    with pytest.raises(SixdError, match="serves objects"):
+        tr.stage1(tmp_path, [tiny_data], 5, src["keypoints_3d"], PRESETS["tiny"], tc, meta, init_from=tiny_bundle)
+
+
+def test_cli_train_from_a_bundle_uses_its_keypoints(tiny_bundle, tiny_data, lmo_root, tmp_path):
+    """`sixd train --init-from BUNDLE`: keypoints.json holds the bundle's keypoints (its heatmap head
+    was trained for them), and the run's checkpoint says where it started."""
+    from typer.testing import CliRunner
+
+    from sixd_cli.main import app
+    run = tmp_path / "run"
+    r = CliRunner().invoke(app, ["train", str(tiny_data), "--obj", "duck", "--models-dir", str(lmo_root / "models"),
+                                 "--out", str(run), "--config", "tiny", "--stage", "1", "--stage1-iters", "1",
+                                 "--batch", "2", "--init-from", str(tiny_bundle)])
+    assert r.exit_code == 0, r.output
+    kp = np.array(json.loads((run / "keypoints.json").read_text())["9"])
+    manifest = json.loads((tiny_bundle / "manifest.json").read_text())
+    assert np.allclose(kp, np.array(manifest["objects"][0]["keypoints_3d"]), atol=1e-4)
+    assert tr.load_checkpoint(run / "stage1.pt")["recipe"]["init_from_recipe"]["bundle"] == str(tiny_bundle)
+    bad = CliRunner().invoke(app, ["train", str(tiny_data), "--obj", "duck", "--models-dir", str(lmo_root / "models"),
+                                   "--out", str(tmp_path / "r2"), "--config", "tiny", "--init-from",
+                                   str(tmp_path / "nowhere")])
+    assert bad.exit_code != 0 and "bundle folder" in bad.output
