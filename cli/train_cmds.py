@@ -217,6 +217,9 @@ def train_detector_cmd(
     seed: int = typer.Option(0, "--seed"),
     resume: bool = typer.Option(False, "--resume",
                                 help="Continue the run in --out from its detector.pt (same objects and config)."),
+    init_from: Optional[Path] = typer.Option(None, "--init-from",
+                                             help="Start a new run from a detector bundle folder (its ONNX graph "
+                                                  "mapped back to torch) instead of the ImageNet backbone."),
 ):
     """Train the CenterNet detector (EfficientNet-Lite0, ImageNet) on synthetic scenes; checkpoints to
     RUN/detector.pt. A run folder that already holds detector.pt is continued with --resume and
@@ -237,6 +240,11 @@ def train_detector_cmd(
         _check_run_folder(out, [ck] if ck.exists() else [], [CHECKPOINT], resume)
         if resume:
             check_resumable_detector(load_checkpoint(ck), ids, cfg, ck)
+        if init_from is not None and not (init_from / "manifest.json").is_file():
+            raise SixdError(f"--init-from {init_from}: not a detector bundle folder (no manifest.json)")
+        if resume and init_from is not None:
+            raise SixdError("--resume continues a run from its own checkpoint; --init-from starts a new one: "
+                            "give one of them")
         kw = {k: v for k, v in dict(iters=iters, batch_size=batch, lr=lr, checkpoint_every=checkpoint_every).items()
               if v is not None}
         for k, v in kw.items():
@@ -246,7 +254,7 @@ def train_detector_cmd(
         recipe = {"config": cfg.name, "data": [str(d) for d in data], "hardware": _hardware()}
         with _progress() as pg:
             cb = _loss_callback(pg)
-            train_detector(out, data, ids, cfg, tc, progress=cb, recipe=recipe)
+            train_detector(out, data, ids, cfg, tc, progress=cb, recipe=recipe, init_from=init_from)
         console.print(f"detector checkpoint in {out / CHECKPOINT}")
     run_guarded(go)
 

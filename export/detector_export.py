@@ -64,6 +64,16 @@ def parity(net, path: Path, cfg, batches=(1, 2), seed: int = 0) -> dict:
     return rep
 
 
+def write_graph(net, cfg, path: Path, export_batch: int = 2) -> None:
+    """torch.onnx.export of the detector graph (of a copy: the exporter folds BatchNorms in place)."""
+    x = torch.rand(export_batch, 3, cfg.input_height, cfg.input_width)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(DetectorGraph(copy.deepcopy(net)), (x,), str(path), dynamo=False, input_names=["image"],
+                          output_names=list(OUTPUTS), dynamic_axes={n: {0: "B"} for n in ("image",) + OUTPUTS},
+                          opset_version=17, do_constant_folding=True)
+
+
 def export_detector(checkpoint: Path, out_dir: Path, accuracy: dict | None = None, score_threshold: float = 0.1,
                     nms_iou: float = 0.5, max_per_object: int = 10, export_batch: int = 2) -> DetectorManifest:
     """Write detector.onnx and manifest.json of a detector checkpoint (`sixd train-detector`);
@@ -81,12 +91,7 @@ def export_detector(checkpoint: Path, out_dir: Path, accuracy: dict | None = Non
     net = net.float().to(memory_format=torch.contiguous_format)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / GRAPH_FILE
-    x = torch.rand(export_batch, 3, cfg.input_height, cfg.input_width)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(DetectorGraph(copy.deepcopy(net)), (x,), str(path), dynamo=False, input_names=["image"],
-                          output_names=list(OUTPUTS), dynamic_axes={n: {0: "B"} for n in ("image",) + OUTPUTS},
-                          opset_version=17, do_constant_folding=True)
+    write_graph(net, cfg, path, export_batch)
     rep = parity(net, path, cfg)
     worst = max(v for r in rep.values() for k, v in r.items() if k != "peak_mismatch")
     peaks = max(r["peak_mismatch"] for r in rep.values())

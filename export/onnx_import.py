@@ -1,6 +1,6 @@
-"""A pose bundle's ONNX graphs back into torch modules: the inverse of onnx_export, so that training
-can start again from a shipped bundle when the run's checkpoints are gone
-(`sixd train … --init-from BUNDLE_DIR`).
+"""A bundle's ONNX graphs back into torch modules: the inverse of onnx_export and detector_export, so
+that training can start again from a shipped bundle when the run's checkpoints are gone
+(`sixd train … --init-from BUNDLE_DIR`, `sixd train-detector … --init-from DETECTOR_DIR`).
 
 The exporter folds each BatchNorm into the convolution before it and writes the head's transposed
 convolutions as sub-pixel convolutions (graph_rewrite.phase_deconv); the folded tensors keep no
@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sixd_infer.bundle import GRAPHS, read_manifest
+from sixd_infer.bundle import GRAPHS, read_detector_manifest, read_manifest
 from sixd_infer.errors import SixdError
 from sixd_models.config import config_from_dict
 from sixd_models.networks import build
@@ -95,19 +95,19 @@ def _graph_arrays(path: Path) -> list[tuple[str, np.ndarray]]:
     return [(k, numpy_helper.to_array(inits[k])) for k in order]
 
 
-def correspondence(init, den, cfg) -> dict[str, dict[int, tuple[tuple, str, str]]]:
-    """{graph: {position of a graph tensor (_graph_arrays order): (its shape, torch state key, form)}}
-    for this architecture, from one export of tagged weights. The keys are 'init.<initializer key>' or 'den.<denoiser key>'."""
-    _tag([init, den])
-    states = {"init": {k: v.detach().numpy() for k, v in init.state_dict().items()},
-              "den": {k: v.detach().numpy() for k, v in den.state_dict().items()}}
-    deconv = {f"{n}.weight" for n, m in init.named_modules() if isinstance(m, torch.nn.ConvTranspose2d)}
+def correspondence(modules: dict, write) -> dict[str, dict[int, tuple[tuple, str, str]]]:
+    """{graph: {position of a graph tensor (_graph_arrays order): (its shape, torch key, form)}} for
+    these modules (their weights are overwritten with tags), from one export: write(folder) ->
+    {graph: path}. Torch keys are '<modules key>.<state key>'."""
+    _tag(modules.values())
     cands: dict[tuple, list] = {}
-    for pre, st in states.items():
-        for k, v in st.items():
+    for pre, mod in modules.items():
+        deconv = {f"{n}.weight" for n, m in mod.named_modules() if isinstance(m, torch.nn.ConvTranspose2d)}
+        for k, v in mod.state_dict().items():
+            v = v.detach().numpy()
             if not np.issubdtype(v.dtype, np.floating) or v.size < 2:
                 continue
-            for form, arr in _forms(k, v, deconv if pre == "init" else set()):
+            for form, arr in _forms(k, v, deconv):
                 cands.setdefault(arr.shape, []).append((f"{pre}.{k}", form, arr))
     flat: dict[int, list] = {}
     for k, form, arr in (c for v in cands.values() for c in v):
@@ -115,10 +115,9 @@ def correspondence(init, den, cfg) -> dict[str, dict[int, tuple[tuple, str, str]
             flat.setdefault(arr.size, []).append((k, form, arr.ravel()))
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
-        write_graphs(init, den, cfg, Path(tmp))
-        for g in GRAPHS:
+        for g, path in write(Path(tmp)).items():
             out[g] = {}
-            for pos, (_, a) in enumerate(_graph_arrays(Path(tmp) / f"{g}.onnx")):
+            for pos, (_, a) in enumerate(_graph_arrays(path)):
                 hits = [(k, f) for k, f, arr in cands.get(a.shape, [])
                         if arr.dtype == a.dtype and np.allclose(a, arr, rtol=_RTOL, atol=_ATOL)]
                 if not hits:                    # a reshape folded into a constant (the per-object head bias)
@@ -129,19 +128,48 @@ def correspondence(init, den, cfg) -> dict[str, dict[int, tuple[tuple, str, str]
     return out
 
 
-def _identity_bn(module, bias_from: dict[str, np.ndarray], state: dict) -> None:
-    """Every BatchNorm of module the identity plus the bias found for it (state updated in place)."""
-    for n, m in module.named_modules():
-        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+def _is_bn(m) -> bool:
+    return isinstance(m, torch.nn.modules.batchnorm._BatchNorm)
+
+
+def import_weights(where: Path, modules: dict, write, graphs: dict[str, Path]) -> None:
+    """Load into modules (eval mode) the weights of the exported graphs {graph: path} that write
+    (see correspondence) would make from them; every BatchNorm the identity plus its folded bias.
+    SixdError when a graph has another layout or a network tensor has no counterpart."""
+    shapes = {f"{pre}.{k}": tuple(v.shape) for pre, mod in modules.items() for k, v in mod.state_dict().items()}
+    corr = correspondence(modules, write)
+    found: dict[str, np.ndarray] = {}
+    for g, path in graphs.items():
+        arrays = _graph_arrays(path)
+        for pos, (gshape, key, form) in corr[g].items():
+            if pos >= len(arrays) or arrays[pos][1].shape != gshape:
+                raise SixdError(f"bundle {where}: {path.name} does not have the layout this version of sixd exports "
+                                f"for its model_config (tensor {pos}); it cannot be mapped back to torch")
+            found[key] = _invert(form, arrays[pos][1], shapes[key]).astype(np.float32)
+    for pre, mod in modules.items():
+        state = mod.state_dict()
+        bn = {n: m for n, m in mod.named_modules() if _is_bn(m)}
+        fb = {k[len(pre) + 1:]: v for k, v in found.items() if k.startswith(pre + ".")}
+        params = dict(mod.named_parameters())
+        missing = [k for k in params if params[k].numel() > 1 and k not in fb and k.rsplit(".", 1)[0] not in bn]
+        if missing:
+            raise SixdError(f"bundle {where}: no graph tensor for {len(missing)} torch tensor(s) "
+                            f"({', '.join(missing[:3])}…); it cannot be imported")
+        for k, v in fb.items():
+            if k.rsplit(".", 1)[0] not in bn:
+                state[k] = torch.from_numpy(v)
+        for n, m in bn.items():
             state[f"{n}.weight"] = torch.ones_like(m.weight)
             state[f"{n}.running_mean"] = torch.zeros_like(m.running_mean)
             state[f"{n}.running_var"] = torch.full_like(m.running_var, 1.0 - m.eps)
-            state[f"{n}.bias"] = torch.from_numpy(bias_from.get(f"{n}.bias", np.zeros(m.bias.shape, np.float32)))
+            state[f"{n}.bias"] = torch.from_numpy(fb.get(f"{n}.bias", np.zeros(m.bias.shape, np.float32)))
+        mod.load_state_dict(state)
+        mod.eval()
 
 
 def import_bundle(bundle_dir: Path | str):
     """(cfg, initializer, denoiser, manifest) in eval mode, carrying a pose bundle's weights;
-    SixdError when a tensor of the network has no counterpart in the graphs or parity fails."""
+    SixdError when the graphs cannot be mapped back or the modules differ from them (parity)."""
     bundle_dir = Path(bundle_dir)
     manifest = read_manifest(bundle_dir)
     if not manifest.model_config:
@@ -149,33 +177,38 @@ def import_bundle(bundle_dir: Path | str):
     cfg = config_from_dict(dict(manifest.model_config))
     init, den = build(cfg)
     init.eval(), den.eval()
-    corr = correspondence(init, den, cfg)
-    found: dict[str, np.ndarray] = {}
-    for g in GRAPHS:
-        arrays = _graph_arrays(bundle_dir / manifest.graphs[g]["file"])
-        for pos, (gshape, key, form) in corr[g].items():
-            if pos >= len(arrays) or arrays[pos][1].shape != gshape:
-                raise SixdError(f"bundle {bundle_dir}: {g}.onnx does not have the layout this version of sixd "
-                                f"exports for its model_config (tensor {pos}); it cannot be mapped back to torch")
-            pre, k = key.split(".", 1)
-            shape = tuple((init if pre == "init" else den).state_dict()[k].shape)
-            found[key] = _invert(form, arrays[pos][1], shape).astype(np.float32)
-    for pre, mod in (("init", init), ("den", den)):
-        state = mod.state_dict()
-        bn = {n for n, m in mod.named_modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)}
-        fb = {k[len(pre) + 1:]: v for k, v in found.items() if k.startswith(pre + ".")}
-        missing = [k for k, v in state.items() if torch.is_floating_point(v) and v.numel() > 1
-                   and k not in fb and k.rsplit(".", 1)[0] not in bn and k in dict(mod.named_parameters())]
-        if missing:
-            raise SixdError(f"bundle {bundle_dir}: no graph tensor for {len(missing)} torch tensor(s) "
-                            f"({', '.join(missing[:3])}…); it cannot be imported")
-        for k, v in fb.items():
-            if k.rsplit(".", 1)[0] not in bn:
-                state[k] = torch.from_numpy(v)
-        _identity_bn(mod, fb, state)
-        mod.load_state_dict(state)
-    rep = parity(init, den, bundle_dir, cfg)
-    worst = max(v for r in rep.values() for v in r.values())
+
+    def write(folder: Path) -> dict[str, Path]:
+        write_graphs(init, den, cfg, folder)
+        return {g: folder / f"{g}.onnx" for g in GRAPHS}
+
+    import_weights(bundle_dir, {"init": init, "den": den}, write,
+                   {g: bundle_dir / manifest.graphs[g]["file"] for g in GRAPHS})
+    worst = max(v for r in parity(init, den, bundle_dir, cfg).values() for v in r.values())
     if not worst <= PARITY_TOL * 10:
         raise SixdError(f"bundle {bundle_dir}: the imported torch modules differ from its graphs by {worst:.2e}")
     return cfg, init, den, manifest
+
+
+def import_detector_bundle(bundle_dir: Path | str):
+    """(cfg, detector network in eval mode, manifest) carrying a detector bundle's weights."""
+    from sixd_models.detector import CenterNet, detector_config_from_dict
+
+    from .detector_export import parity as detector_parity
+    from .detector_export import write_graph
+    bundle_dir = Path(bundle_dir)
+    manifest = read_detector_manifest(bundle_dir)
+    cfg = detector_config_from_dict(dict(manifest.model_config))
+    net = CenterNet(cfg).eval()
+
+    def write(folder: Path) -> dict[str, Path]:
+        write_graph(net, cfg, folder / "detector.onnx")
+        return {"detector": folder / "detector.onnx"}
+
+    path = bundle_dir / manifest.graph["file"]
+    import_weights(bundle_dir, {"net": net}, write, {"detector": path})
+    rep = detector_parity(net, path, cfg)
+    worst = max(v for r in rep.values() for k, v in r.items() if k != "peak_mismatch")
+    if not worst <= PARITY_TOL * 10:
+        raise SixdError(f"bundle {bundle_dir}: the imported detector differs from its graph by {worst:.2e}")
+    return cfg, net, manifest

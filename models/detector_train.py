@@ -28,8 +28,8 @@ from sixd_infer.objects import obj_name
 
 from .datasets import ImageReader, photometric_augment, scene_dirs
 from .detector import CenterNet, DetectorConfig, centernet_targets, detector_config_from_dict, detector_loss
-from .train import (_autocast, _log, _lr, _optimise, _train_mode, load_checkpoint, prefetch, prepare_training,
-                    resumed_recipe, save_checkpoint)
+from .train import (BN_CALIBRATION_BATCHES, _autocast, _log, _lr, _optimise, _train_mode, load_checkpoint, prefetch,
+                    prepare_training, recalibrate_batchnorm, resumed_recipe, save_checkpoint)
 
 CHECKPOINT = "detector.pt"
 Progress = Callable[[str, int, int, float], None]   # (stage, iteration, total, loss)
@@ -186,11 +186,29 @@ def detector_from_checkpoint(ck: dict) -> tuple[DetectorConfig, CenterNet]:
     return cfg, net.eval()
 
 
+def _from_bundle(net, path: Path, ids: list[int], cfg: DetectorConfig) -> dict:
+    """Load a detector bundle's weights (its graph mapped back to torch) into net; the same objects
+    in the same order and the same config required. -> the recipe of what it came from."""
+    from sixd_export.onnx_import import import_detector_bundle
+    theirs, src, manifest = import_detector_bundle(path)
+    bundle_ids = [o.obj_id for o in manifest.objects]
+    if bundle_ids != ids:
+        raise SixdError(f"detector bundle {path} detects objects {bundle_ids}, not {ids}: give the same --obj list "
+                        "in the same order to start from it")
+    if replace(theirs, n_objects=cfg.n_objects) != cfg:
+        diff = [k for k, v in asdict(cfg).items() if asdict(theirs).get(k) != v]
+        raise SixdError(f"detector bundle {path} has config {theirs.name!r}, which differs in {', '.join(diff)}: "
+                        "give its own --config to start from it")
+    net.load_state_dict(src.state_dict())
+    return {**(manifest.recipe or {}), "bundle": str(path), "imported_from": "onnx graph"}
+
+
 def train_detector(run_dir: Path, data_roots, obj_ids, cfg: DetectorConfig, tcfg: DetectorTrainConfig,
-                   progress: Progress | None = None, recipe: dict | None = None) -> Path:
+                   progress: Progress | None = None, recipe: dict | None = None, init_from: Path | None = None) -> Path:
     """Train the detector for the BOP ids obj_ids (heatmap channel = index in the list); writes
     run_dir/detector.pt every checkpoint_every iterations and at the end, and continues from it
-    when it is there (same objects and config, else a SixdError)."""
+    when it is there (same objects and config, else a SixdError). init_from: a detector bundle
+    folder whose weights start a new run (instead of the ImageNet backbone)."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(tcfg.threads)
@@ -203,7 +221,9 @@ def train_detector(run_dir: Path, data_roots, obj_ids, cfg: DetectorConfig, tcfg
         check_resumable_detector(ck, ids, cfg, ck_path)
     net = CenterNet(cfg)
     recipe = dict(recipe or {})
-    if ck is None:
+    if ck is None and init_from is not None:
+        recipe["init_from_recipe"] = _from_bundle(net, Path(init_from), ids, cfg)
+    elif ck is None:
         net.load_pretrained()
         recipe["pretrained"] = f"{cfg.backbone} ImageNet ({cfg.backbone.replace('_', '-')}-pytorch-model)"
     net, frozen, opt = prepare_training(net, tcfg, recipe)
@@ -217,6 +237,9 @@ def train_detector(run_dir: Path, data_roots, obj_ids, cfg: DetectorConfig, tcfg
     n_boxes = np.bincount(np.concatenate([i.labels for i in images]), minlength=len(ids)).tolist()
     sampler = DetectionSampler(images, cfg, tcfg)
     rng = np.random.default_rng([tcfg.seed, 3, it0])
+    if ck is None and init_from is not None:
+        recalibrate_batchnorm(net, [(torch.from_numpy(sampler.sample(tcfg.batch_size, rng)["image"]),)
+                                    for _ in range(BN_CALIBRATION_BATCHES)])
     _train_mode(net, frozen)
     t0, total = time.time(), tcfg.iters
     batches = prefetch(sampler, tcfg.batch_size, rng)

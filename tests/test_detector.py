@@ -529,6 +529,25 @@ def test_tiny_train_resume_export_and_runtime_parity(multi_data, lmo_root, tmp_p
     assert np.array_equal(got["peak"], ref["peak"][0])
     dets = det.detect(img, score_threshold=0.0)
     assert dets and all(d.obj_id in (9, 10) for d in dets)
+    # the bundle's graph back into torch: the checkpoint's function; a new run starts from it
+    from sixd_export.onnx_import import import_detector_bundle
+    _, imported, _ = import_detector_bundle(bundle)
+    back = torch_outputs(imported, np.ascontiguousarray(canvas.transpose(2, 0, 1)[None], np.float32) / 255.0)
+    for k in ("heatmap", "size", "offset"):
+        assert np.abs(back[k] - ref[k]).max() < 1e-4, k
+    again = [a if a != str(run) else str(tmp_path / "again") for a in base]
+    _one_line_error(runner.invoke(app, again + ["--iters", "1", "--init-from", str(tmp_path / "nowhere")]),
+                    "not a detector bundle folder")
+    _one_line_error(runner.invoke(app, [a if a != "eggbox" else "ape" for a in again] + ["--iters", "1", "--init-from",
+                                                                                          str(bundle)]), "detects objects [9, 10]")
+    r = runner.invoke(app, again + ["--iters", "1", "--lr", "1e-12", "--init-from", str(bundle)])
+    assert r.exit_code == 0, r.output
+    ck2 = load_checkpoint(tmp_path / "again" / "detector.pt")
+    assert ck2["recipe"]["init_from_recipe"]["bundle"] == str(bundle) and "pretrained" not in ck2["recipe"]
+    src = imported.state_dict()
+    for k, v in ck2["detector"].items():
+        if k.endswith("weight") and v.dim() == 4:                 # convolutions: the bundle's (lr ~ 0)
+            assert torch.allclose(v.float(), src[k], atol=1e-6), k
 
 
 def test_bench_times_the_detector_per_stage_and_the_timings_add_up(scene_bundle, lmo_root):
