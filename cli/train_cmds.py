@@ -112,6 +112,9 @@ def train(
                                 help="Continue the run in --out from its last checkpoint (same objects and config)."),
     stage2_loss: Optional[str] = typer.Option(None, "--stage2-loss",
                                               help="Stage 2: the denoiser's loss on d0, mse or l1 (default: mse)."),
+    bf16: Optional[bool] = typer.Option(None, "--bf16/--no-bf16",
+                                        help="bfloat16 autocast (default: where the CPU has bf16 instructions, "
+                                             "AMX or AVX512-BF16; elsewhere it is emulated and slower than fp32)."),
     step_anchor: Optional[bool] = typer.Option(None, "--step-anchor/--no-step-anchor",
                                                help="Stage 2: the denoiser's d0 prediction starts from the heatmap "
                                                     "argmax (default: the stage-1 network's config)."),
@@ -143,7 +146,7 @@ def train(
         if stage2_loss not in (None, "mse", "l1"):
             raise SixdError(f"--stage2-loss {stage2_loss!r}: use mse or l1")
         kw = {k: v for k, v in dict(stage1_iters=stage1_iters, stage2_iters=stage2_iters, batch_size=batch, lr=lr,
-                                    stage2_loss=stage2_loss).items() if v is not None}
+                                    stage2_loss=stage2_loss, bf16=bf16).items() if v is not None}
         tc = replace(tc, **kw)
         metas = [object_meta(models_dir, o) for o in ids]
         recipe = {"config": cfg.name, "data": [str(d) for d in data], "hardware": _hardware()}
@@ -217,6 +220,8 @@ def train_detector_cmd(
     seed: int = typer.Option(0, "--seed"),
     resume: bool = typer.Option(False, "--resume",
                                 help="Continue the run in --out from its detector.pt (same objects and config)."),
+    bf16: Optional[bool] = typer.Option(None, "--bf16/--no-bf16",
+                                        help="bfloat16 autocast (default: where the CPU has bf16 instructions)."),
     init_from: Optional[Path] = typer.Option(None, "--init-from",
                                              help="Start a new run from a detector bundle folder (its ONNX graph "
                                                   "mapped back to torch) instead of the ImageNet backbone."),
@@ -250,7 +255,8 @@ def train_detector_cmd(
         for k, v in kw.items():
             if v <= 0:
                 raise SixdError(f"--{k.replace('_size', '').replace('_', '-')} must be > 0, got {v}")
-        tc = replace(DetectorTrainConfig(threads=threads, seed=seed, box=box), **kw)
+        tc = replace(DetectorTrainConfig(threads=threads, seed=seed, box=box), **kw,
+                     **({} if bf16 is None else {"bf16": bf16}))
         recipe = {"config": cfg.name, "data": [str(d) for d in data], "hardware": _hardware()}
         with _progress() as pg:
             cb = _loss_callback(pg)

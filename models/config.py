@@ -6,7 +6,8 @@ Presets: ``paper`` (the 6D-Diff paper's sizes), ``small`` (CPU training, the shi
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
+from functools import lru_cache
 from pathlib import Path
 
 
@@ -61,6 +62,17 @@ class ModelConfig:
         return self.roi_size // 16
 
 
+@lru_cache(maxsize=1)
+def native_bf16() -> bool:
+    """Whether this CPU runs bfloat16 matrix maths natively (x86 AMX-BF16 or AVX512-BF16 in
+    /proc/cpuinfo); elsewhere torch emulates bf16 and autocast is slower than fp32."""
+    try:
+        flags = set(Path("/proc/cpuinfo").read_text().split())
+    except OSError:
+        return False
+    return bool(flags & {"amx_bf16", "avx512_bf16"})
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Optimisation settings for both stages."""
@@ -81,7 +93,9 @@ class TrainConfig:
     dzi_shift: float = 0.25             # centre shift, fraction of the box size
     seed: int = 0
     threads: int = 2
-    bf16: bool = True                   # torch.autocast bfloat16 + channels_last (AMX: 1.6-2.1x fp32)
+    # torch.autocast bfloat16: 1.6-2.1x fp32 with AMX; about 10x slower than fp32 where the CPU has
+    # no bf16 instructions (emulated; measured on a 2-core AVX2 EPYC), so the default follows the CPU
+    bf16: bool = field(default_factory=lambda: native_bf16())
     freeze_blocks: int = 3              # pretrained backbones: stem + the first n blocks stay frozen
     size_weight: float = 10.0           # weight of the depth head's L1 loss on log size
 

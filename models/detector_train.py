@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -27,6 +27,7 @@ from sixd_infer.errors import SixdError
 from sixd_infer.objects import obj_name
 
 from .datasets import ImageReader, photometric_augment, scene_dirs
+from .config import native_bf16
 from .detector import CenterNet, DetectorConfig, centernet_targets, detector_config_from_dict, detector_loss
 from .train import (BN_CALIBRATION_BATCHES, _autocast, _log, _lr, _optimise, _train_mode, load_checkpoint, prefetch,
                     prepare_training, recalibrate_batchnorm, resumed_recipe, save_checkpoint)
@@ -54,7 +55,7 @@ class DetectorTrainConfig:
     offset_weight: float = 1.0
     seed: int = 0
     threads: int = 2
-    bf16: bool = True                   # torch.autocast bfloat16 + channels_last, as models.train
+    bf16: bool = field(default_factory=lambda: native_bf16())   # autocast bf16 where native (models.config)
     freeze_blocks: int = 3              # the trunk's stem + the first n blocks stay frozen (ImageNet)
 
 
@@ -247,7 +248,7 @@ def train_detector(run_dir: Path, data_roots, obj_ids, cfg: DetectorConfig, tcfg
         for g in opt.param_groups:
             g["lr"] = _lr(tcfg.lr, it, total)
         b = {k: torch.from_numpy(v) for k, v in next(batches).items()}
-        x = b["image"].contiguous(memory_format=torch.channels_last) if tcfg.bf16 else b["image"]
+        x = b["image"].contiguous(memory_format=torch.channels_last)
         with _autocast(tcfg):
             out = net(x)
         loss, parts = detector_loss(out, b, tcfg.size_weight, tcfg.offset_weight)

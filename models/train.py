@@ -131,12 +131,12 @@ def _freeze_early(init, n_blocks: int) -> list:
 
 def prepare_training(net, tcfg, recipe: dict):
     """Freeze the pretrained backbone's first tcfg.freeze_blocks blocks (noted in recipe), go
-    channels-last under bf16, and build AdamW over the trainable parameters -> (net, frozen, opt)."""
+    channels-last (faster in fp32 too: 1.2-1.6x a training step on a 2-core AVX2 EPYC), and build
+    AdamW over the trainable parameters -> (net, frozen, opt)."""
     frozen = _freeze_early(net, tcfg.freeze_blocks)
     if frozen:
         recipe["frozen"] = f"stem + blocks 0-{tcfg.freeze_blocks - 1}"
-    if tcfg.bf16:
-        net = net.to(memory_format=torch.channels_last)
+    net = net.to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=tcfg.lr,
                             weight_decay=tcfg.weight_decay)
     return net, frozen, opt
@@ -194,7 +194,7 @@ def _warm_start(init, path: Path, ids: list[int], cfg: ModelConfig) -> dict:
         if bundle_ids != ids:
             raise SixdError(f"bundle {path} serves objects {bundle_ids}, not {ids}: give the same --obj list in "
                             "the same order to start from it")
-        if replace(theirs, n_objects=cfg.n_objects) != cfg:
+        if replace(theirs, n_objects=cfg.n_objects, step_anchor=cfg.step_anchor) != cfg:   # step_anchor: stage 2's
             diff = [k for k, v in asdict(cfg).items() if asdict(theirs).get(k) != v]
             raise SixdError(f"bundle {path} has config {theirs.name!r}, which differs in {', '.join(diff)}: "
                             "give its own --config to start from it")
@@ -307,7 +307,7 @@ def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: Mo
         obj = torch.from_numpy(b["obj"])
         x = torch.from_numpy(b["roi"])
         with _autocast(tcfg):
-            hm, f_app = init(x.contiguous(memory_format=torch.channels_last) if tcfg.bf16 else x, obj)
+            hm, f_app = init(x.contiguous(memory_format=torch.channels_last), obj)
             loss = heatmap_loss(hm.float(), torch.from_numpy(b["heatmaps"]))
             if cfg.size_head:
                 ls = init.log_size(f_app, obj)

@@ -319,3 +319,23 @@ def test_stage2_with_step_anchor_records_it_and_refuses_to_resume_without_it(tin
     tr.stage2(run, [tiny_data], replace(tc, stage2_iters=3))          # resumes with its own choice
     ck = tr.load_checkpoint(run / "stage2.pt")
     assert ck["iteration"] == 3 and ck["model_cfg"]["step_anchor"] is True
+
+
+def test_bf16_default_follows_the_cpu_and_the_flag_overrides_it(tiny_data, lmo_root, tmp_path, monkeypatch):
+    """bf16 autocast only where the CPU has bf16 instructions (emulated elsewhere: ~10x slower than
+    fp32); --bf16/--no-bf16 override it and the checkpoint's train_cfg records what ran."""
+    from pathlib import Path as P
+    from sixd_models import config as C
+    flags = set(P("/proc/cpuinfo").read_text().split()) if P("/proc/cpuinfo").exists() else set()
+    assert C.native_bf16() == bool(flags & {"amx_bf16", "avx512_bf16"})
+    assert TrainConfig().bf16 == C.native_bf16()
+    from typer.testing import CliRunner
+    from sixd_cli.main import app
+    for flag, want in (("--bf16", True), ("--no-bf16", False)):
+        run = tmp_path / flag
+        r = CliRunner().invoke(app, ["train", str(tiny_data), "--obj", "duck", "--models-dir", str(lmo_root / "models"),
+                                     "--out", str(run), "--config", "tiny", "--stage", "1", "--stage1-iters", "1",
+                                     "--batch", "2", flag])
+        assert r.exit_code == 0, r.output
+        from sixd_models.train import load_checkpoint
+        assert load_checkpoint(run / "stage1.pt")["train_cfg"]["bf16"] is want
