@@ -107,7 +107,8 @@ def train(
     seed: int = typer.Option(0, "--seed"),
     init_from: Optional[Path] = typer.Option(None, "--init-from",
                                              help="Start stage 1 from the matching weights of another run's checkpoint, "
-                                                  "or from a pose bundle folder (its ONNX graphs mapped back to torch)."),
+                                                  "or from a pose bundle folder (its ONNX graphs mapped back to torch; "
+                                                  "then stage 2 starts from its denoiser too)."),
     resume: bool = typer.Option(False, "--resume",
                                 help="Continue the run in --out from its last checkpoint (same objects and config)."),
     stage2_loss: Optional[str] = typer.Option(None, "--stage2-loss",
@@ -169,7 +170,8 @@ def train(
             if stage in ("1", "all"):
                 tr.stage1(out, data, ids, kp, cfg, tc, metas, progress=cb, recipe=recipe, init_from=init_from)
             if stage in ("2", "all"):
-                tr.stage2(out, data, tc, progress=cb, step_anchor=step_anchor)
+                tr.stage2(out, data, tc, progress=cb, step_anchor=step_anchor,
+                          init_from=init_from if init_from is not None and init_from.is_dir() else None)
         console.print(f"checkpoints in {out}")
     run_guarded(go)
 

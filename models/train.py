@@ -346,11 +346,34 @@ def diffusion_batch(init, sampler: RoiSampler, cfg: ModelConfig, tcfg: TrainConf
             "d0": torch.from_numpy(np.broadcast_to(d0, d_k.shape).astype(np.float32))}
 
 
+def _denoiser_from_bundle(den, path: Path, model_cfg: dict, objects) -> dict:
+    """Load a pose bundle's denoiser (its graphs mapped back to torch) into den; the bundle must
+    serve the same objects (checkpoint_objects) in the same order, with the same keypoints and
+    config. -> the recipe it came from."""
+    from sixd_export.onnx_import import import_bundle
+    theirs, _, src, manifest = import_bundle(path)
+    ids = [o for o, _, _ in objects]
+    if [o.obj_id for o in manifest.objects] != ids:
+        raise SixdError(f"bundle {path} serves objects {[o.obj_id for o in manifest.objects]}, not {ids}: its "
+                        "denoiser cannot start this stage 2")
+    if not all(np.allclose(np.asarray(o.keypoints_3d), kp, atol=1e-3) for o, (_, kp, _) in zip(manifest.objects, objects)):
+        raise SixdError(f"bundle {path} has other keypoints than this run's stage 1: its denoiser cannot start "
+                        "this stage 2 (start stage 1 from the bundle too)")
+    if theirs != config_from_dict(model_cfg):
+        diff = [k for k, v in model_cfg.items() if asdict(theirs).get(k) != v]
+        raise SixdError(f"bundle {path} has another denoiser config ({', '.join(diff)}): give the bundle's own "
+                        "--config and --step-anchor choice to start from it")
+    den.load_state_dict(src.state_dict())
+    return {"bundle": str(path), "stage2_iters": (manifest.recipe or {}).get("stage2_iters")}
+
+
 def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | None = None,
-           step_anchor: bool | None = None) -> Path:
+           step_anchor: bool | None = None, init_from: Path | None = None) -> Path:
     """Train the denoiser on the frozen stage-1 initializer; writes run_dir/stage2.pt.
     step_anchor: the denoiser's d0 prediction starts from the heatmap argmax (networks.Step);
-    None: as the stage-1 network's config says (a resumed stage 2 keeps its own)."""
+    None: as the stage-1 network's config says (a resumed stage 2 keeps its own).
+    init_from: a pose bundle folder whose denoiser starts a new stage 2 (fine-tuning it to this
+    run's initializer instead of training it from random weights)."""
     run_dir = Path(run_dir)
     torch.set_num_threads(tcfg.threads)
     torch.manual_seed(tcfg.seed + 1)
@@ -369,11 +392,15 @@ def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | No
     cfg, init, den = models_from_checkpoint({**s1, "model_cfg": model_cfg})
     opt = torch.optim.AdamW(den.parameters(), lr=tcfg.lr * 0.5, weight_decay=tcfg.weight_decay)
     it0, wall0 = 0, 0.0
+    objects = checkpoint_objects(s1)
+    recipe = dict(s1.get("recipe", s1.get("meta", {}).get("recipe", {})))
     if ck is not None:
         den.load_state_dict(ck["denoiser"])
         opt.load_state_dict(ck["opt"])
         it0, wall0 = ck["iteration"], ck.get("wall_s", 0.0)
-    objects = checkpoint_objects(s1)
+        recipe = ck.get("recipe", recipe)
+    elif init_from is not None and Path(init_from).is_dir():
+        recipe["denoiser_init_from"] = _denoiser_from_bundle(den, Path(init_from), model_cfg, objects)
     syms = {o: m.get("symmetries_discrete", []) for o, _, m in objects}
     sampler = RoiSampler(load_instances(data_roots, [o for o, _, _ in objects], tcfg.min_visib_fract, syms),
                          np.stack([kp for _, kp, _ in objects]), cfg, tcfg, diameters=[m["diameter"] for _, _, m in objects])
@@ -396,7 +423,7 @@ def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | No
                             stage1_train_cfg=s1["train_cfg"], stage1_iters=s1["iteration"],
                             stage1_wall_s=s1.get("wall_s", 0.0), obj_ids=[o for o, _, _ in objects],
                             keypoints_3d=np.stack([kp for _, kp, _ in objects]), metas=[m for _, _, m in objects],
-                            recipe=s1.get("recipe", s1.get("meta", {}).get("recipe", {})),
+                            recipe=recipe,
                             init_from=s1.get("init_from"), wall_s=wall0 + time.time() - t0,
                             n_instances=[len(p) for p in sampler.by_obj])
     return ck_path

@@ -132,3 +132,26 @@ def test_cli_train_from_a_bundle_uses_its_keypoints(tiny_bundle, tiny_data, lmo_
                                    "--out", str(tmp_path / "r2"), "--config", "tiny", "--init-from",
                                    str(tmp_path / "nowhere")])
     assert bad.exit_code != 0 and "bundle folder" in bad.output
+
+
+def test_stage2_from_a_bundle_starts_from_its_denoiser(tiny_bundle, tiny_run, tiny_data, tmp_path):
+    """stage 2 with init_from a bundle: with lr 0 the denoiser stays the bundle's (the stage-2
+    checkpoint's, which made the bundle); the recipe names the bundle; other keypoints are refused."""
+    import shutil
+    from sixd_infer.errors import SixdError
+    shutil.copy(tiny_run / "stage1.pt", tmp_path / "stage1.pt")
+    src = tr.load_checkpoint(tiny_run / "stage2.pt")
+    tc = replace(TrainConfig(**src["train_cfg"]), stage2_iters=1, lr=0.0)
+    tr.stage2(tmp_path, [tiny_data], tc, init_from=tiny_bundle)
+    ck = tr.load_checkpoint(tmp_path / "stage2.pt")
+    assert ck["recipe"]["denoiser_init_from"]["bundle"] == str(tiny_bundle)
+    for k, v in src["denoiser"].items():
+        if v.dtype.is_floating_point and v.numel() > 1:
+            assert torch.allclose(ck["denoiser"][k], v, atol=1e-6), k
+    s1 = tr.load_checkpoint(tiny_run / "stage1.pt")
+    s1["keypoints_3d"] = np.asarray(s1["keypoints_3d"]) + 1.0
+    other = tmp_path / "other"
+    other.mkdir()
+    tr.save_checkpoint(other / "stage1.pt", **s1)
+    with pytest.raises(SixdError, match="other keypoints"):
+        tr.stage2(other, [tiny_data], tc, init_from=tiny_bundle)
