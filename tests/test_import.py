@@ -155,3 +155,17 @@ def test_stage2_from_a_bundle_starts_from_its_denoiser(tiny_bundle, tiny_run, ti
     tr.save_checkpoint(other / "stage1.pt", **s1)
     with pytest.raises(SixdError, match="other keypoints"):
         tr.stage2(other, [tiny_data], tc, init_from=tiny_bundle)
+
+
+def test_a_bundle_whose_graphs_do_not_match_its_config_is_refused(tiny_bundle, tmp_path):
+    """A manifest that claims another architecture than its graphs hold: one clear error, no
+    silently mixed-up weights."""
+    import shutil
+    from sixd_infer.errors import SixdError
+    bad = tmp_path / "bad"
+    shutil.copytree(tiny_bundle, bad)
+    m = json.loads((bad / "manifest.json").read_text())
+    m["model_config"]["deconv_channels"] *= 2
+    (bad / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(SixdError, match="does not have the layout|no graph tensor|differ"):
+        import_bundle(bad)
