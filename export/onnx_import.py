@@ -26,10 +26,14 @@ from sixd_infer.errors import SixdError
 from sixd_models.config import config_from_dict
 from sixd_models.networks import build
 
-from .graph_rewrite import phase_weights
+from .graph_rewrite import PHASES, TAPS, phase_weights
 from .onnx_export import PARITY_TOL, parity, write_graphs
 
 _RTOL, _ATOL = 1e-4, 1e-6
+
+
+def _is_bn(m) -> bool:
+    return isinstance(m, torch.nn.modules.batchnorm._BatchNorm)
 
 
 def _tag(modules, seed: int = 0) -> None:
@@ -40,7 +44,7 @@ def _tag(modules, seed: int = 0) -> None:
     with torch.no_grad():
         for mod in modules:
             for m in mod.modules():
-                if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                if _is_bn(m):
                     m.weight.fill_(1.0)
                     m.bias.copy_(torch.randn(m.bias.shape, generator=g) * 0.1)
                     m.running_mean.zero_()
@@ -72,7 +76,7 @@ def _invert(form: str, a: np.ndarray, shape: tuple) -> np.ndarray:
         return a[: shape[0]]
     if form == "reshape":
         return a.reshape(shape)
-    from .graph_rewrite import PHASES, TAPS              # phase: (4O,C,2,2) blocks -> (C,O,4,4)
+    # phase: (4O,C,2,2) blocks -> (C,O,4,4)
     c, o = shape[0], shape[1]
     w = np.zeros(shape, np.float32)
     for i, (pa, pb) in enumerate(PHASES):
@@ -126,10 +130,6 @@ def correspondence(modules: dict, write) -> dict[str, dict[int, tuple[tuple, str
                 if len({k for k, _ in hits}) == 1:
                     out[g][pos] = (a.shape, *hits[0])
     return out
-
-
-def _is_bn(m) -> bool:
-    return isinstance(m, torch.nn.modules.batchnorm._BatchNorm)
 
 
 def import_weights(where: Path, modules: dict, write, graphs: dict[str, Path]) -> None:

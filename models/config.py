@@ -95,7 +95,7 @@ class TrainConfig:
     threads: int = 2
     # torch.autocast bfloat16: 1.6-2.1x fp32 with AMX; about 10x slower than fp32 where the CPU has
     # no bf16 instructions (emulated; measured on a 2-core AVX2 EPYC), so the default follows the CPU
-    bf16: bool = field(default_factory=lambda: native_bf16())
+    bf16: bool = field(default_factory=native_bf16)
     freeze_blocks: int = 3              # pretrained backbones: stem + the first n blocks stay frozen
     size_weight: float = 10.0           # weight of the depth head's L1 loss on log size
 

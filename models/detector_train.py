@@ -29,7 +29,7 @@ from sixd_infer.objects import obj_name
 from .datasets import ImageReader, photometric_augment, scene_dirs
 from .config import native_bf16
 from .detector import CenterNet, DetectorConfig, centernet_targets, detector_config_from_dict, detector_loss
-from .train import (BN_CALIBRATION_BATCHES, _autocast, _log, _lr, _optimise, _train_mode, load_checkpoint, prefetch,
+from .train import (BN_CALIBRATION_BATCHES, _autocast, check_bundle_fits, _log, _lr, _optimise, _train_mode, load_checkpoint, prefetch,
                     prepare_training, recalibrate_batchnorm, resumed_recipe, save_checkpoint)
 
 CHECKPOINT = "detector.pt"
@@ -55,7 +55,7 @@ class DetectorTrainConfig:
     offset_weight: float = 1.0
     seed: int = 0
     threads: int = 2
-    bf16: bool = field(default_factory=lambda: native_bf16())   # autocast bf16 where native (models.config)
+    bf16: bool = field(default_factory=native_bf16)   # autocast bf16 where native (models.config)
     freeze_blocks: int = 3              # the trunk's stem + the first n blocks stay frozen (ImageNet)
 
 
@@ -192,14 +192,8 @@ def _from_bundle(net, path: Path, ids: list[int], cfg: DetectorConfig) -> dict:
     in the same order and the same config required. -> the recipe of what it came from."""
     from sixd_export.onnx_import import import_detector_bundle
     theirs, src, manifest = import_detector_bundle(path)
-    bundle_ids = [o.obj_id for o in manifest.objects]
-    if bundle_ids != ids:
-        raise SixdError(f"detector bundle {path} detects objects {bundle_ids}, not {ids}: give the same --obj list "
-                        "in the same order to start from it")
-    if replace(theirs, n_objects=cfg.n_objects) != cfg:
-        diff = [k for k, v in asdict(cfg).items() if asdict(theirs).get(k) != v]
-        raise SixdError(f"detector bundle {path} has config {theirs.name!r}, which differs in {', '.join(diff)}: "
-                        "give its own --config to start from it")
+    check_bundle_fits(f"detector bundle {path}", "detects", [o.obj_id for o in manifest.objects],
+                      replace(theirs, n_objects=cfg.n_objects), ids, cfg)
     net.load_state_dict(src.state_dict())
     return {**(manifest.recipe or {}), "bundle": str(path), "imported_from": "onnx graph"}
 

@@ -182,22 +182,37 @@ def source_recipe(ck: dict) -> dict:
             "stage1_iters_total": int(ck.get("train_cfg", {}).get("stage1_iters", ck["iteration"]))}
 
 
-def _warm_start(init, path: Path, ids: list[int], cfg: ModelConfig) -> dict:
+def check_bundle_fits(name: str, verb: str, bundle_ids: list[int], theirs, ids: list[int], ours) -> None:
+    """Refuse to start a run from a bundle (name: 'bundle PATH', verb: what it does with its objects)
+    made for other objects (BOP ids, in order) or with another config (dataclasses theirs, ours)."""
+    if bundle_ids != ids:
+        raise SixdError(f"{name} {verb} objects {bundle_ids}, not {ids}: give the same --obj list in the same order "
+                        "to start from it")
+    if theirs != ours:
+        diff = [k for k, v in asdict(ours).items() if asdict(theirs).get(k) != v]
+        raise SixdError(f"{name} has config {theirs.name!r}, which differs in {', '.join(diff)}: give its own "
+                        "--config to start from it")
+
+
+def _check_bundle_keypoints(path: Path, manifest, keypoints_3d) -> None:
+    """Refuse a bundle whose keypoints (per object, mm) are not the run's (O,N,3): its heatmap head
+    and denoiser are trained for its own."""
+    if not all(np.allclose(np.asarray(o.keypoints_3d), kp, atol=1e-3) for o, kp in zip(manifest.objects, keypoints_3d)):
+        raise SixdError(f"bundle {path} has other keypoints than this run: start stage 1 from the bundle with "
+                        "`sixd train --init-from`, which takes its keypoints")
+
+
+def _warm_start(init, path: Path, ids: list[int], cfg: ModelConfig, keypoints_3d) -> dict:
     """Copy every same-named, same-shaped initializer tensor from another run's checkpoint, or all of
-    them from a pose bundle folder (its graphs mapped back to torch; same objects in the same order
-    and the same config required) -> the recipe of what it came from."""
+    them from a pose bundle folder (its graphs mapped back to torch; same objects in the same order,
+    keypoints and config required) -> the recipe of what it came from."""
     path = Path(path)
     if path.is_dir():
         from sixd_export.onnx_import import import_bundle
         theirs, src, _, manifest = import_bundle(path)
-        bundle_ids = [o.obj_id for o in manifest.objects]
-        if bundle_ids != ids:
-            raise SixdError(f"bundle {path} serves objects {bundle_ids}, not {ids}: give the same --obj list in "
-                            "the same order to start from it")
-        if replace(theirs, n_objects=cfg.n_objects, step_anchor=cfg.step_anchor) != cfg:   # step_anchor: stage 2's
-            diff = [k for k, v in asdict(cfg).items() if asdict(theirs).get(k) != v]
-            raise SixdError(f"bundle {path} has config {theirs.name!r}, which differs in {', '.join(diff)}: "
-                            "give its own --config to start from it")
+        check_bundle_fits(f"bundle {path}", "serves", [o.obj_id for o in manifest.objects],
+                          replace(theirs, n_objects=cfg.n_objects, step_anchor=cfg.step_anchor), ids, cfg)
+        _check_bundle_keypoints(path, manifest, keypoints_3d)          # step_anchor above: stage 2's choice
         init.load_state_dict(src.state_dict())
         return {**(manifest.recipe or {}), "bundle": str(path), "imported_from": "onnx graphs"}
     ck = load_checkpoint(path)
@@ -280,7 +295,7 @@ def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: Mo
     it0, wall0 = 0, 0.0
     ck = load_checkpoint(ck_path) if ck_path.exists() else None
     if ck is None and init_from is not None:
-        recipe["init_from_recipe"] = _warm_start(init, init_from, ids, cfg)
+        recipe["init_from_recipe"] = _warm_start(init, init_from, ids, cfg, keypoints_3d)
     elif ck is None and init.load_pretrained():
         recipe["pretrained"] = f"{cfg.backbone} ImageNet ({cfg.backbone.replace('_', '-')}-pytorch-model)"
     init, frozen, opt = prepare_training(init, tcfg, recipe)
@@ -352,17 +367,9 @@ def _denoiser_from_bundle(den, path: Path, model_cfg: dict, objects) -> dict:
     config. -> the recipe it came from."""
     from sixd_export.onnx_import import import_bundle
     theirs, _, src, manifest = import_bundle(path)
-    ids = [o for o, _, _ in objects]
-    if [o.obj_id for o in manifest.objects] != ids:
-        raise SixdError(f"bundle {path} serves objects {[o.obj_id for o in manifest.objects]}, not {ids}: its "
-                        "denoiser cannot start this stage 2")
-    if not all(np.allclose(np.asarray(o.keypoints_3d), kp, atol=1e-3) for o, (_, kp, _) in zip(manifest.objects, objects)):
-        raise SixdError(f"bundle {path} has other keypoints than this run's stage 1: its denoiser cannot start "
-                        "this stage 2 (start stage 1 from the bundle too)")
-    if theirs != config_from_dict(model_cfg):
-        diff = [k for k, v in model_cfg.items() if asdict(theirs).get(k) != v]
-        raise SixdError(f"bundle {path} has another denoiser config ({', '.join(diff)}): give the bundle's own "
-                        "--config and --step-anchor choice to start from it")
+    check_bundle_fits(f"bundle {path}", "serves", [o.obj_id for o in manifest.objects], theirs,
+                      [o for o, _, _ in objects], config_from_dict(model_cfg))
+    _check_bundle_keypoints(path, manifest, [kp for _, kp, _ in objects])
     den.load_state_dict(src.state_dict())
     return {"bundle": str(path), "stage2_iters": (manifest.recipe or {}).get("stage2_iters")}
 
@@ -399,7 +406,7 @@ def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | No
         opt.load_state_dict(ck["opt"])
         it0, wall0 = ck["iteration"], ck.get("wall_s", 0.0)
         recipe = ck.get("recipe", recipe)
-    elif init_from is not None and Path(init_from).is_dir():
+    elif init_from is not None:
         recipe["denoiser_init_from"] = _denoiser_from_bundle(den, Path(init_from), model_cfg, objects)
     syms = {o: m.get("symmetries_discrete", []) for o, _, m in objects}
     sampler = RoiSampler(load_instances(data_roots, [o for o, _, _ in objects], tcfg.min_visib_fract, syms),
