@@ -67,6 +67,10 @@ def synth(
                               help="uniform (any rotation) or tabletop (resting on a table, camera above)."),
     cluster: float = typer.Option(0.0, "--cluster", help="Probability (0-1) that a target is placed overlapping "
                                   "another, in front or behind: occlusion between targets, as in LM-O."),
+    clutter: int = typer.Option(0, "--clutter", help="Max photo-textured clutter shapes per image, placed beside "
+                                "and behind the targets at their depth (needs --backgrounds for photo textures)."),
+    photo_fraction: float = typer.Option(0.5, "--photo-fraction", help="Share (0-1) of the backgrounds that are "
+                                         "photos from --backgrounds."),
 ):
     """Render synthetic training images in BOP format (rgb, depth, mask_visib, scene_gt*, camera)."""
     def go():
@@ -80,7 +84,7 @@ def synth(
             task = pg.add_task("synth", total=n, info="")
             generate(models_dir, ids, n, out, seed=seed, scene_id=scene_id, objects_per_image=(1, per_image),
                      n_distractors=(0, distractors), backend=backend, split=split, backgrounds_dir=backgrounds, poses=poses,
-                     cluster=cluster,
+                     cluster=cluster, clutter=(0, clutter), photo_fraction=photo_fraction,
                      progress=lambda i, tot: pg.update(task, completed=i))
         console.print(f"{n} images written under {out}")
         if split == "test":

@@ -110,10 +110,13 @@ class TabletopPoses:
 
 
 class BackgroundSampler:
-    """Random (H,W,3) uint8 RGB backgrounds: procedural, or photos from `image_dir` (half the time)."""
+    """Random (H,W,3) uint8 RGB backgrounds: procedural, or photos from `image_dir` (a fraction
+    `photo_fraction` of the time), and photo textures for clutter (`texture`)."""
 
-    def __init__(self, width: int, height: int, image_dir=None):
+    def __init__(self, width: int, height: int, image_dir=None, photo_fraction: float = 0.5):
         self.W, self.H = int(width), int(height)
+        self.photo_fraction = float(photo_fraction)
+        self._textures: list[np.ndarray] | None = None
         self.w, self.h = max(2, self.W // 4), max(2, self.H // 4)  # procedural base resolution
         ys, xs = np.mgrid[0:self.h, 0:self.w].astype(np.float32) * 4
         self.xs, self.ys = xs, ys
@@ -219,8 +222,31 @@ class BackgroundSampler:
             im = im[::-1]
         return np.ascontiguousarray(im[:, :, ::-1])
 
+    def texture(self, rng, w: int, h: int) -> np.ndarray:
+        """(h,w,3) uint8 RGB: a random crop (2-60 % of the side) of a photo from the folder, or a
+        procedural texture when there is none. Photos are read once, at most 640 px on a side."""
+        if not self.files:
+            return cv2.resize(self.procedural(rng), (w, h), interpolation=cv2.INTER_AREA)
+        if self._textures is None:
+            self._textures = []
+            for path in self.files:
+                im = cv2.imread(path, cv2.IMREAD_COLOR)
+                if im is None:
+                    raise SixdError(f"cannot read background image {path}")
+                f = 640.0 / max(im.shape[:2])
+                if f < 1:
+                    im = cv2.resize(im, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
+                self._textures.append(np.ascontiguousarray(im[:, :, ::-1]))
+        im = self._textures[int(rng.integers(len(self._textures)))]
+        H, W = im.shape[:2]
+        s = rng.uniform(0.02, 0.6)
+        cw = max(2, int(W * s))
+        ch = max(2, min(H, int(cw * h / max(w, 1))))
+        x0, y0 = int(rng.integers(0, W - cw + 1)), int(rng.integers(0, H - ch + 1))
+        return cv2.resize(im[y0:y0 + ch, x0:x0 + cw], (w, h), interpolation=cv2.INTER_LINEAR)
+
     def __call__(self, rng) -> np.ndarray:
-        if self.files and rng.random() < 0.5:
+        if self.files and rng.random() < self.photo_fraction:
             return self.photo(rng)
         return self.procedural(rng)
 
@@ -329,7 +355,8 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
              width: int = 640, height: int = 480, dist_range_mm=(500.0, 1300.0), objects_per_image=(1, 1),
              n_distractors=(0, 3), backend: str = "auto", scene_id: int = 0, progress=None,
              backgrounds_dir=None, min_visib_fract: float = 0.1, center_margin: float = 0.05,
-             split: str = "train", poses: str = "uniform", cluster: float = 0.0) -> dict:
+             split: str = "train", poses: str = "uniform", cluster: float = 0.0, clutter=(0, 0),
+             photo_fraction: float = 0.5) -> dict:
     """Render n_images synthetic BOP images of the objects obj_ids (BOP ids, models_dir/obj_XXXXXX.ply).
 
     K: (3,3) intrinsics (default LM-O), image width x height px. dist_range_mm: (min, max) depth of
@@ -343,6 +370,11 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
     cluster: probability that each target after the first is placed overlapping one placed before
     it, nearer or farther by 0.5-1.5 times their radii, so that targets occlude each other as in
     LM-O (0: targets anywhere in the image; the output is then as before, byte for byte).
+    clutter: inclusive (min, max) count of extra photo-textured shapes per image placed beside and
+    behind the targets at about their depth, touching or partly covering them (the cluttered tables of
+    LM-O); each is shaded under the scene's light and textured in the image plane by a crop of a
+    background photo (`_sample_clutter`). (0, 0): none, and the output is as before, byte for byte.
+    photo_fraction: share of the backgrounds that are photos from backgrounds_dir (0.5 before).
 
     Writes out_dir/camera.json and out_dir/train/{scene_id:06d}/ (BOP layout; depth uint16 mm,
     depth_scale 1). scene_gt_info: bbox_obj from the full silhouette (may extend past the image),
@@ -362,6 +394,11 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
         raise SixdError(f"unknown poses {poses!r}; use one of {', '.join(POSES)}")
     if not 0.0 <= float(cluster) <= 1.0:
         raise SixdError(f"cluster must be a probability in [0, 1], got {cluster}")
+    clo, chi = (int(x) for x in clutter)
+    if not 0 <= clo <= chi:
+        raise SixdError(f"bad clutter range {clutter}; give (min, max) with 0 <= min <= max")
+    if not 0.0 <= float(photo_fraction) <= 1.0:
+        raise SixdError(f"photo_fraction must be in [0, 1], got {photo_fraction}")
     zmin, zmax = (float(x) for x in dist_range_mm)
     if not (0 < zmin <= zmax):
         raise SixdError(f"bad dist_range_mm {dist_range_mm}; give (min, max) in mm, min > 0")
@@ -383,7 +420,7 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
     g = np.random.default_rng([seed, scene_id, 1_000_003])
     library = distractor_library(g)
     noise_bank = g.standard_normal((H + 64, W + 64, 3)).astype(np.float32)
-    backgrounds = BackgroundSampler(W, H, backgrounds_dir)
+    backgrounds = BackgroundSampler(W, H, backgrounds_dir, photo_fraction)
 
     scene_camera, scene_gt, scene_gt_info = {}, {}, {}
     n_inst = 0
@@ -398,8 +435,9 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
                 targets = _sample_targets(rng, meshes, obj_ids, lo, hi, K, W, H, zmin, zmax, center_margin,
                                           prior, cam, cluster)
                 distractors = _sample_distractors(rng, library, targets, dlo, dhi, K, W, H, zmin, zmax)
+                clutter_objs = _sample_clutter(rng, library, meshes, targets, clo, chi, K) if chi > 0 else []
                 light = _sample_light(rng, None if cam is None else cam[:, 2])
-                objs = [(meshes[o], R, t, m) for o, R, t, m in targets] + distractors
+                objs = [(meshes[o], R, t, m) for o, R, t, m in targets] + distractors + clutter_objs
                 out = renderer.render(objs, K, light)
                 infos = []
                 for i, (o, R, t, _) in enumerate(targets):
@@ -414,6 +452,8 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
             img = backgrounds(rng)
             fg = out.inst >= 0
             img[fg] = out.rgb[fg]
+            if clutter_objs:
+                _texture_clutter(rng, img, out, backgrounds, range(len(objs) - len(clutter_objs), len(objs)))
             img = _postprocess(rng, img, noise_bank)
             depth = np.clip(np.rint(out.depth), 0, 65535).astype(np.uint16)
             name = f"{im_id:06d}"
@@ -494,6 +534,43 @@ def _sample_distractors(rng, library, targets, lo, hi, K, W, H, zmin, zmax):
         t = np.linalg.solve(K, np.array([u, v, 1.0])) * z
         out.append((mesh, s * R, t, mat))
     return out
+
+
+def _sample_clutter(rng, library, meshes, targets, lo, hi, K):
+    """[(mesh, s * R, t, Material)]: random primitives of size s = 40-220 mm, each beside one target
+    at 0.9-1.3 times its depth and 0.3-1.2 (r_target + s/2) from its centre in the image, so that
+    it touches, backs or partly covers it. White albedo: `_texture_clutter` gives it a photo texture."""
+    out = []
+    for _ in range(int(rng.integers(lo, hi + 1))):
+        mesh = library[int(rng.integers(len(library)))]
+        R = random_rotation(rng)
+        o, Rt, tt, _ = targets[int(rng.integers(len(targets)))]
+        c = Rt @ meshes[o].center + tt
+        z = c[2] * rng.uniform(0.9, 1.3)
+        s = rng.uniform(40, 220)
+        a = rng.uniform(0, 2 * np.pi)
+        d = rng.uniform(0.3, 1.2) * (meshes[o].radius + s / 2) * K[0, 0] / c[2]
+        p = K @ c
+        u, v = p[:2] / p[2] + d * np.array([np.cos(a), np.sin(a)])
+        t = np.linalg.solve(K, np.array([u, v, 1.0])) * z
+        g = float(rng.uniform(0.7, 1.3))
+        spec = float(rng.uniform(0.0, 0.4)) if rng.random() < 0.5 else 0.0
+        out.append((mesh, s * R, t, Material(color_gain=(g, g, g), specular=spec, shininess=float(rng.uniform(5, 60)))))
+    return out
+
+
+def _texture_clutter(rng, img: np.ndarray, out, backgrounds: "BackgroundSampler", indices) -> None:
+    """In place on img (H,W,3) uint8: the pixels of each rendered object in `indices` become their
+    shading (out.rgb of a white-albedo object, /255) times a photo texture fitted to the object's box."""
+    for i in indices:
+        m = out.inst == i
+        if not m.any():
+            continue
+        x, y, w, h = mask_bbox(m)
+        tex = backgrounds.texture(rng, w, h).astype(np.float32)
+        sub = m[y:y + h, x:x + w]
+        shade = out.rgb[y:y + h, x:x + w][sub].astype(np.float32) / 255.0
+        img[y:y + h, x:x + w][sub] = np.clip(tex[sub] * shade, 0, 255).astype(np.uint8)
 
 
 def _write_pngs(jobs):

@@ -233,3 +233,50 @@ def test_cluster_places_targets_over_each_other_and_zero_changes_nothing(scene, 
     assert stats[1.0][1] < stats[0.0][1] - 0.05, stats                             # and hide each other
     with pytest.raises(SixdError, match="cluster"):
         generate(MODELS, [9], 1, tmp_path / "o", cluster=1.5)
+
+
+def test_texture_clutter_is_shading_times_the_photo(tmp_path):
+    """_texture_clutter: a clutter object's pixels = its white-albedo shading / 255 x a photo texture;
+    other pixels untouched. The only background photo is one flat colour, so the texture is that colour."""
+    from sixd_models.render import RenderOutput
+    from sixd_models.synth import BackgroundSampler, _texture_clutter
+    (tmp_path / "bg").mkdir()
+    cv2.imwrite(str(tmp_path / "bg/flat.png"), np.full((50, 80, 3), (40, 120, 200), np.uint8))   # BGR
+    bgs = BackgroundSampler(64, 48, tmp_path / "bg", photo_fraction=1.0)
+    assert (bgs(np.random.default_rng(0)) == (200, 120, 40)).all()                  # photo_fraction 1: the photo, RGB
+    inst = np.full((48, 64), -1, np.int16)
+    inst[10:20, 5:30], inst[30:40, 40:60] = 0, 1
+    rgb = np.zeros((48, 64, 3), np.uint8)
+    rgb[inst == 0], rgb[inst == 1] = 90, 255
+    img = np.full((48, 64, 3), 7, np.uint8)
+    img[inst >= 0] = rgb[inst >= 0]
+    _texture_clutter(np.random.default_rng(1), img, RenderOutput(rgb, np.zeros((48, 64), np.float32), inst), bgs, [1])
+    assert (img[inst == 1] == (200, 120, 40)).all()                                 # full shading: the texture
+    assert (img[inst == 0] == 90).all() and (img[inst < 0] == 7).all()              # object 0 (a target) untouched
+    rgb[inst == 1] = 128
+    img[inst == 1] = 128
+    _texture_clutter(np.random.default_rng(1), img, RenderOutput(rgb, np.zeros((48, 64), np.float32), inst), bgs, [1])
+    assert np.abs(img[inst == 1].astype(int) - np.array([200, 120, 40]) * 128 / 255).max() <= 1
+
+
+def test_clutter_sits_beside_the_targets_and_zero_changes_nothing(scene, tmp_path):
+    kw = dict(seed=3, objects_per_image=(1, 3), n_distractors=(1, 3))
+    generate(MODELS, [9, 1], 2, tmp_path / "c0", clutter=(0, 0), photo_fraction=0.5, **kw)
+    assert (tmp_path / "c0/train/000000/rgb/000001.png").read_bytes() == \
+        (scene[0] / "train/000000/rgb/000001.png").read_bytes()      # clutter 0: the images as before
+    generate(MODELS, [9], 3, tmp_path / "k", seed=5, n_distractors=(0, 0), clutter=(4, 4))
+    gt, info = load(tmp_path / "k/train/000000/scene_gt.json"), load(tmp_path / "k/train/000000/scene_gt_info.json")
+    near = []
+    for im in gt:
+        assert len(gt[im]) == 1                                        # clutter is not a target
+        depth = cv2.imread(str(tmp_path / f"k/train/000000/depth/{int(im):06d}.png"), cv2.IMREAD_UNCHANGED)
+        mask = cv2.imread(str(tmp_path / f"k/train/000000/mask_visib/{int(im):06d}_000000.png"), 0) > 0
+        assert mask.sum() == info[im][0]["px_count_visib"]
+        other = (depth > 0) & ~mask                                    # clutter pixels
+        z = gt[im][0]["cam_t_m2c"][2]
+        near.append(other.sum() > 200 and 0.6 * z < np.median(depth[other]) < 1.5 * z)
+    assert np.mean(near) >= 2 / 3, near
+    with pytest.raises(SixdError, match="clutter"):
+        generate(MODELS, [9], 1, tmp_path / "o", clutter=(3, 1))
+    with pytest.raises(SixdError, match="photo_fraction"):
+        generate(MODELS, [9], 1, tmp_path / "o", photo_fraction=2.0)
