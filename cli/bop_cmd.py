@@ -38,6 +38,8 @@ def bop(
     int8: bool = typer.Option(False, "--int8", help="Use the objects' int8 bundles (sixd quantize variants)."),
     translation: Optional[str] = typer.Option(None, "--translation",
                                               help="pnp, size_head or fused (default: the bundle's choice)."),
+    views: Optional[int] = typer.Option(None, "--views", help="Heatmap path: 1, 3, 7 or 11 views of each box, "
+                                        "keypoints and depth combined by the median (default: the bundle's)."),
     drop_failed: bool = typer.Option(False, "--drop-failed",
                                      help="Write no row for a pose that fails PnP's checks (default: write its "
                                           "best-effort pose with a near-zero score; BOP counts a missing one as wrong)."),
@@ -59,7 +61,7 @@ def bop(
                         limit=limit, resume=resume, vis_dir=vis, diffusion=diffusion, steps=steps,
                         samples=samples, seed=seed, threads=threads, device=device,
                         precision="int8" if int8 else None, translation=translation, drop_failed=drop_failed,
-                        progress=cb)
+                        views=views, progress=cb)
         for m in s.messages:
             err_console.print(f"[yellow]note:[/] {escape(m)}", highlight=False, soft_wrap=True)
         t = Table(title=escape(f"sixd bop -> {out}"))

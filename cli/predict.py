@@ -42,11 +42,12 @@ def intrinsics(K_text: Optional[str], camera: Optional[Path], image_path: Path) 
 
 
 def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, seed, diffusion, steps,
-             samples, device, threads, int8, translation=None):
+             samples, device, threads, int8, translation=None, views=None):
     from sixd_infer.estimator import PoseEstimator, check_inputs, check_options
     from sixd_infer.images import read_rgb
     from sixd_infer.objects import resolve_obj
     from sixd_infer.overlay import draw_box, draw_pose
+    from sixd_infer.roi import VIEWS
 
     oid = resolve_obj(obj) if obj is not None else None
     if oid is None and model is None:
@@ -65,6 +66,8 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
     if bb is not None:
         check_inputs(img, K, bb)              # bad input fails before any model is loaded
     check_options(steps, samples, seed)
+    if views is not None and views not in VIEWS:
+        raise SixdError(f"--views {views}: use one of {', '.join(map(str, VIEWS))}")
     est = None
     if oid is None:                           # --model without --obj: the bundle's own object
         est = PoseEstimator.from_bundle(Path(model), model_dir, threads=threads, device=device,
@@ -81,7 +84,7 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
     if oid not in est.objects:
         raise SixdError(f"bundle {est.bundle.path} serves objects {sorted(est.objects)}, not {oid}")
     pose = est.predict(img, K, bb, obj=oid, diffusion=diffusion, steps=steps, samples=samples, seed=seed,
-                       translation=translation)
+                       translation=translation, views=views)
     spec = est.objects[pose.obj_id]
     show(pose)
     d = pose.to_dict()
@@ -148,7 +151,8 @@ def show(pose) -> None:
     t.add_row("R", "\n".join("  ".join(f"{v:+.5f}" for v in row) for row in R))
     t.add_row("t (mm)", "  ".join(f"{v:.2f}" for v in pose.t))
     t.add_row("score", f"{pose.score:.3f}")
-    t.add_row("mode", "diffusion (MoC -> DDIM)" if pose.samples_2d is not None else "heatmap argmax")
+    t.add_row("mode", "diffusion (MoC -> DDIM)" if pose.samples_2d is not None else
+              "heatmap argmax" + (f", median of {pose.views} views" if pose.views > 1 else ""))
     t.add_row("translation", {"pnp": "PnP", "size_head": "PnP ray, size-head depth",
                               "fused": "PnP ray, mean of PnP and size-head depth"}[pose.translation])
     t.add_row("PnP", f"{pose.pnp_path}, {pose.n_inliers} inliers, RMSE {pose.rmse_px:.2f} px"
@@ -179,11 +183,14 @@ def predict(
     int8: bool = typer.Option(False, "--int8", help="Use the object's int8 bundle (faster; accuracy in `sixd models`)."),
     translation: Optional[str] = typer.Option(None, "--translation",
                                               help="pnp, size_head or fused (default: the bundle's choice)."),
+    views: Optional[int] = typer.Option(None, "--views", help="Heatmap path: 1, 3, 7 or 11 views of the box "
+                                        "(it, scaled +-10 %, shifted +-5 %), keypoints and depth combined by the "
+                                        "median (default: the bundle's)."),
 ):
     """6D pose of one known object in a photo, from its box (--bbox, else the installed detector's best
     box of the object) and the camera intrinsics."""
     run_guarded(_predict, image, obj, bbox, K, camera, model, model_dir, out, overlay, seed, diffusion, steps,
-                samples, device, threads, int8, translation)
+                samples, device, threads, int8, translation, views)
 
 
 def accuracy_summary(manifest, obj_name: str) -> str:
@@ -236,6 +243,29 @@ def models_cmd(model_dir: Optional[Path] = typer.Option(None, "--model-dir", hel
         for d in model_dirs(model_dir):
             for note in dir_index(d)[1]:
                 err_console.print(f"note: skipped {escape(note)}", highlight=False)
+    run_guarded(go)
+
+
+@app.command("configure")
+def configure_cmd(
+    bundle: Path = typer.Argument(..., help="Pose bundle folder."),
+    views: Optional[int] = typer.Option(None, "--views", help="Heatmap path's test-time views: 1, 3, 7 or 11."),
+    default_mode: Optional[str] = typer.Option(None, "--default-mode", help="diffusion or heatmap."),
+    translation: Optional[str] = typer.Option(None, "--translation", help="pnp, size_head or fused."),
+    accuracy: Optional[Path] = typer.Option(None, "--accuracy", help="JSON accuracy record (measure_accuracy.py)."),
+):
+    """Change a bundle's runtime choices (views, default mode, translation, accuracy record) in its
+    manifest, in place; the graphs are checked and kept."""
+    from rich.markup import escape
+
+    from sixd_infer.bundle import configure_bundle
+    from sixd_infer.bop.inout import read_json
+
+    def go():
+        acc = read_json(accuracy, "--accuracy") if accuracy is not None else None
+        m = configure_bundle(bundle, views=views, default_mode=default_mode, translation=translation, accuracy=acc)
+        console.print(f"{escape(str(bundle))}: default mode {m.default_mode}, translation {m.translation}, "
+                      f"views {m.views}", highlight=False)
     run_guarded(go)
 
 

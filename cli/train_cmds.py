@@ -196,13 +196,15 @@ def export_cmd(
                                      help="diffusion or heatmap: what predict runs when not told."),
     translation: Optional[str] = typer.Option(None, "--translation",
                                               help="pnp or size_head (default: size_head when the network has one)."),
+    views: int = typer.Option(1, "--views", help="Heatmap path's test-time views: 1, 3, 7 or 11 (roi.view_boxes)."),
 ):
     """Export three ONNX graphs + manifest; fails if onnxruntime does not reproduce torch (1e-4)."""
     def go():
         _need_train_extra()
         from sixd_export.onnx_export import export_bundle
         acc = json.loads(accuracy.read_text()) if accuracy else None
-        m = export_bundle(checkpoint, out, accuracy=acc, default_mode=default_mode, translation=translation)
+        m = export_bundle(checkpoint, out, accuracy=acc, default_mode=default_mode, translation=translation,
+                          views=views)
         worst = max(v for r in m.parity.values() for v in r.values())
         names = ", ".join(o.obj_name for o in m.objects)
         console.print(f"bundle for {names} written to {out} (parity max abs diff {worst:.1e})")

@@ -24,6 +24,7 @@ import torch
 from sixd_infer.bundle import GRAPHS, MANIFEST, MODES, TRANSLATIONS, Manifest, ObjectSpec, clear_index
 from sixd_infer.diffusion import schedule_metadata
 from sixd_infer.errors import SixdError
+from sixd_infer.roi import VIEWS
 from sixd_models.train import checkpoint_objects, load_checkpoint, models_from_checkpoint
 
 from .graph_rewrite import rewrite_initializer
@@ -180,16 +181,19 @@ def export_graphs(init, den, cfg, out_dir: Path, export_batch: int = 2) -> dict:
 
 
 def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None, default_mode: str = "diffusion",
-                  translation: str | None = None) -> Manifest:
+                  translation: str | None = None, views: int = 1) -> Manifest:
     """Write initializer.onnx, encoder.onnx, step.onnx and manifest.json for every object of a
     stage-2 checkpoint; fail if parity > 1e-4. accuracy: {obj_name: measured figures};
-    translation: "pnp" | "size_head" | "fused" (default: size_head when the network has one)."""
+    translation: "pnp" | "size_head" | "fused" (default: size_head when the network has one);
+    views: the heatmap path's test-time views (roi.view_boxes)."""
     checkpoint, out_dir = Path(checkpoint), Path(out_dir)
     if not checkpoint.is_file():
         raise SixdError(f"checkpoint {checkpoint} not found: train with `sixd train` first")
     ck = load_checkpoint(checkpoint)
     if default_mode not in MODES:
         raise SixdError(f"default mode {default_mode!r}: use {' or '.join(MODES)}")
+    if views not in VIEWS:
+        raise SixdError(f"views {views}: use one of {', '.join(map(str, VIEWS))}")
     if "denoiser" not in ck:
         raise SixdError(f"{checkpoint} is a stage-1 checkpoint; export needs stage2.pt (run stage 2 of `sixd train`)")
     objects = checkpoint_objects(ck)
@@ -218,7 +222,7 @@ def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None,
                 "stage1_wall_s": round(ck.get("stage1_wall_s", 0.0), 1), "stage2_wall_s": round(ck.get("wall_s", 0.0), 1),
                 "n_train_instances": ck.get("n_instances"), "init_from": ck.get("init_from"),
                 "checkpoint": str(checkpoint), **recipe},
-        accuracy=accuracy or {}, parity=rep)
+        accuracy=accuracy or {}, parity=rep, views=views)
     (out_dir / MANIFEST).write_text(manifest.to_json())
     clear_index()
     return manifest

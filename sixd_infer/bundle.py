@@ -30,6 +30,7 @@ import numpy as np
 
 from .errors import SixdError
 from .objects import obj_name
+from .roi import VIEWS
 
 MANIFEST = "manifest.json"
 BUNDLE_FORMAT = "sixd-bundle"
@@ -156,6 +157,7 @@ class Manifest:
     recipe: dict = field(default_factory=dict)
     accuracy: dict = field(default_factory=dict)     # obj_name -> measured figures, commands
     parity: dict = field(default_factory=dict)
+    views: int = 1                  # test-time views of the heatmap path (roi.view_boxes); 1: the box alone
     units: str = "mm"
 
     @property
@@ -235,7 +237,10 @@ class Manifest:
             if not isinstance(v, dict):
                 raise _bad(where, k, "must be an object")
             extra[k] = v
-        return cls(objects=objects, roi_size=roi, heatmap_size=hm,
+        views = d.get("views", 1)
+        if views not in VIEWS or isinstance(views, bool):
+            raise _bad(where, "views", f"must be one of {', '.join(map(str, VIEWS))}")
+        return cls(views=views, objects=objects, roi_size=roi, heatmap_size=hm,
                    pad_ratio=_num(d, "pad_ratio", where, 1.0, 10.0), n_keypoints=n,
                    condition=_choice(d, "condition", where, CONDITIONS),
                    default_mode=_choice(d, "default_mode", where, MODES),
@@ -603,6 +608,30 @@ def resolve_bundle(spec: str | int | Path, precision: str | None = None,
 def bundle_path(spec: str | int | Path, precision: str | None = None, model_dir: Path | str | None = None) -> Path:
     """The bundle folder of resolve_bundle."""
     return resolve_bundle(spec, precision, model_dir)[0]
+
+
+def configure_bundle(path: Path | str, *, views: int | None = None, default_mode: str | None = None,
+                     translation: str | None = None, accuracy: dict | None = None) -> Manifest:
+    """Change a bundle's runtime choices in its manifest, in place: the heatmap path's test-time views,
+    the default mode, the translation, the accuracy record (None: kept). The graphs are checked
+    (sha256) and kept; the result is validated as any manifest is."""
+    if views is not None and views not in VIEWS:
+        raise SixdError(f"views {views}: use one of {', '.join(map(str, VIEWS))}")
+    if default_mode is not None and default_mode not in MODES:
+        raise SixdError(f"default mode {default_mode!r}: use {' or '.join(MODES)}")
+    if translation is not None and translation not in TRANSLATIONS:
+        raise SixdError(f"translation {translation!r}: use one of {', '.join(TRANSLATIONS)}")
+    b = load_bundle(path)
+    d = json.loads(b.manifest.to_json())
+    if translation not in (None, "pnp") and not b.manifest.model_config.get("size_head"):
+        raise SixdError(f"bundle {path}: translation {translation!r} needs a size head, which this network has not")
+    for k, v in (("views", views), ("default_mode", default_mode), ("translation", translation), ("accuracy", accuracy)):
+        if v is not None:
+            d[k] = v
+    m = Manifest.from_json(json.dumps(d), str(path))
+    (Path(path) / MANIFEST).write_text(m.to_json())
+    clear_index()
+    return m
 
 
 def upgrade_bundle(path: Path | str) -> Path:

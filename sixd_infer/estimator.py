@@ -17,7 +17,7 @@ from .errors import SixdError
 from .moc import fit_moc, heatmap_argmax, sample_moc
 from .objects import resolve_obj
 from .pnp import solve_pnp
-from .roi import Roi, roi_from_bbox, to_network_input
+from .roi import VIEWS, roi_from_bbox, to_network_input, view_boxes
 from .sessions import AdaptiveSession, make_session
 
 
@@ -42,6 +42,7 @@ class Pose:
     reason: str
     timings_ms: dict = field(default_factory=dict)
     translation: str = "pnp"          # how t was found: "pnp", "size_head" or "fused" (PnP's ray, other depth)
+    views: int = 1                    # test-time views whose keypoints and depths were combined
 
     def to_dict(self) -> dict:
         return {"obj_id": self.obj_id, "obj_name": self.obj_name, "success": self.success,
@@ -53,7 +54,7 @@ class Pose:
                 "pnp": {"path": self.pnp_path, "n_inliers": int(self.n_inliers), "rmse_px": float(self.rmse_px),
                         "sample_spread_px": None if self.spread_px is None else float(self.spread_px),
                         "reason": self.reason},
-                "translation": self.translation,
+                "translation": self.translation, "views": self.views,
                 "timings_ms": {k: round(v, 3) for k, v in self.timings_ms.items()}}
 
 
@@ -252,7 +253,7 @@ class PoseEstimator:
 
     def predict(self, image: np.ndarray, K: np.ndarray, bbox, *, obj: int | str | None = None,
                 diffusion: bool | None = None, steps: int | None = None, samples: int | None = None,
-                seed: int = 0, translation: str | None = None) -> Pose:
+                seed: int = 0, translation: str | None = None, views: int | None = None) -> Pose:
         """6D pose of an object in an (H,W,3) uint8 **RGB** image (OpenCV reads BGR: convert first),
         given K (3,3) and its box [x,y,w,h] px.
 
@@ -260,26 +261,30 @@ class PoseEstimator:
         reverse diffusion, False the heatmap argmax (Variant A), None the bundle's default_mode.
         translation: "pnp" (t from PnP), "size_head" (PnP's t moved along its ray to the size head's
         depth) or "fused" (to the geometric mean of both depths); None: the bundle's choice.
+        views: test-time views of the heatmap path (roi.view_boxes: the box and jittered copies; their
+        keypoints, in image px, and size-head depths combined by the median); None: the bundle's views.
         """
-        image, K, bb = check_inputs(image, K, bbox)
-        check_options(steps, samples, seed)
-        translation = self.check_translation(translation)
-        oid = self.obj_id if obj is None else resolve_obj(obj, self.objects)
-        tm: dict = {}
-        t0 = time.perf_counter()
-        roi = roi_from_bbox(bb, self.roi_size, self.pad_ratio)
-        crop = roi.crop(image)[None]
-        tm["roi"] = (time.perf_counter() - t0) * 1e3
-        kp, smp, ls = self.keypoints(crop, self.object_index([oid]), diffusion=diffusion, steps=steps,
-                                     samples=samples, seed=seed, timings=tm)
-        return self._solve(oid, roi, kp[0], None if smp is None else smp[0], None if ls is None else float(ls[0]),
-                           K, bb, tm, t0, translation)
+        poses, tm = self.predict_batch(image, K, [bbox], None if obj is None else [obj], diffusion=diffusion,
+                                       steps=steps, samples=samples, seed=seed, translation=translation, views=views)
+        poses[0].timings_ms = dict(tm)
+        return poses[0]
+
+    def check_views(self, views: int | None, diffusion: bool) -> int:
+        """The views to run: the bundle's for the heatmap path, 1 for diffusion; a SixdError for views > 1
+        asked of the diffusion path."""
+        if views is None:
+            return 1 if diffusion else self.bundle.manifest.views
+        if views not in VIEWS:
+            raise SixdError(f"views must be one of {', '.join(map(str, VIEWS))}, got {views}")
+        if diffusion and views > 1:
+            raise SixdError(f"{views} views: test-time views are for the heatmap path; drop --views or add --no-diffusion")
+        return int(views)
 
     def predict_batch(self, image: np.ndarray, K: np.ndarray, boxes, objs=None, *, diffusion: bool | None = None,
                       steps: int | None = None, samples: int | None = None, seed: int = 0,
-                      translation: str | None = None) -> tuple[list, dict]:
+                      translation: str | None = None, views: int | None = None) -> tuple[list, dict]:
         """All boxes of one image, of any objects of the bundle (objs: one name/id per box; default:
-        the estimator's obj_id), as one batch through the graphs, then PnP per box.
+        the estimator's obj_id), as one batch through the graphs (views crops per box), then PnP per box.
 
         -> (list of Pose, timings in ms of the whole batch: roi, initializer, moc, encoder, ddim, pnp, total).
         """
@@ -287,6 +292,9 @@ class PoseEstimator:
         t0 = time.perf_counter()
         check_options(steps, samples, seed)
         translation = self.check_translation(translation)
+        if diffusion is None:
+            diffusion = self.default_mode == "diffusion"
+        V = self.check_views(views, diffusion)
         checked = [check_inputs(image, K, b) for b in boxes]
         if not checked:
             return [], tm
@@ -294,28 +302,37 @@ class PoseEstimator:
         if len(oids) != len(checked):
             raise SixdError(f"{len(checked)} boxes but {len(oids)} objects: give one object per box")
         image, K = checked[0][0], checked[0][1]
-        rois = [roi_from_bbox(bb, self.roi_size, self.pad_ratio) for _, _, bb in checked]
+        rois = [roi_from_bbox(vb, self.roi_size, self.pad_ratio) for _, _, bb in checked
+                for vb in (view_boxes(bb, V) if V > 1 else [bb])]
         crops = np.stack([r.crop(image) for r in rois])
         tm["roi"] = (time.perf_counter() - t0) * 1e3
-        kp, smp, ls = self.keypoints(crops, self.object_index(oids), diffusion=diffusion, steps=steps,
-                                     samples=samples, seed=seed, timings=tm)
+        kp, smp, ls = self.keypoints(crops, self.object_index([o for o in oids for _ in range(V)]), diffusion=diffusion,
+                                     steps=steps, samples=samples, seed=seed, timings=tm)
         t1 = time.perf_counter()
-        poses = [self._solve(o, r, kp[i], None if smp is None else smp[i], None if ls is None else float(ls[i]),
-                             K, c[2], {}, t1, translation)
-                 for i, (o, r, c) in enumerate(zip(oids, rois, checked))]
+        poses = []
+        for i, (o, c) in enumerate(zip(oids, checked)):
+            v = slice(i * V, (i + 1) * V)
+            spec = self.objects[o]
+            kp_img = np.stack([r.norm_to_image(k) for r, k in zip(rois[v], kp[v])])
+            z = None if ls is None else np.array([size_head_depth(float(q), K, spec.diameter, r.side)
+                                                  for r, q in zip(rois[v], ls[v])])
+            kp_img, z = combine_views(kp_img, z)
+            smp_img = None if smp is None else rois[i * V].norm_to_image(smp[i * V])
+            poses.append(self._solve(o, kp_img, smp_img, z, K, c[2], {}, t1, translation))
+            poses[-1].views = V
         tm["pnp"] = (time.perf_counter() - t1) * 1e3
         tm["total"] = (time.perf_counter() - t0) * 1e3
         return poses, tm
 
-    def _solve(self, oid: int, roi: Roi, kp_norm, samples_norm, log_size, K, bb, tm, t0, translation) -> Pose:
+    def _solve(self, oid: int, kp_img, smp_img, z_head, K, bb, tm, t0, translation) -> Pose:
+        """PnP on keypoints kp_img (N,2) px [samples smp_img (M,N,2) px], then the depth: z_head mm
+        (the size head's) or PnP's, as `translation` says."""
         t = time.perf_counter()
         spec = self.objects[oid]
-        kp_img = roi.norm_to_image(kp_norm)
-        smp_img = None if samples_norm is None else roi.norm_to_image(samples_norm)
         res = solve_pnp(kp_img, spec.keypoints_3d, K, samples_2d=smp_img, diameter_mm=spec.diameter)
         tvec = np.asarray(res.t, float).reshape(3)
         if translation != "pnp" and tvec[2] > 0:
-            z = size_head_depth(log_size, K, spec.diameter, roi.side)
+            z = z_head
             # fused: the geometric mean of the two depths (equal weights in log depth); a pose that
             # failed PnP's checks keeps its ray at the size head's depth (its best effort)
             tvec = rescale_depth(tvec, float(np.sqrt(z * tvec[2])) if translation == "fused" and res.success else z)
@@ -328,6 +345,12 @@ class PoseEstimator:
         return Pose(oid, spec.obj_name, np.asarray(res.R, float), tvec,
                     float(score), bool(res.success), bb.tolist(), K, kp_img, smp_img, res.path, int(res.n_inliers),
                     float(res.rmse_px), res.spread_px, res.reason, tm, translation)
+
+
+def combine_views(kp_img: np.ndarray, z: np.ndarray | None) -> tuple[np.ndarray, float | None]:
+    """Keypoints (V,N,2) px and size-head depths (V,) mm of V views of one box -> the per-keypoint,
+    per-coordinate median (N,2) px and the median depth mm (None when there is no size head)."""
+    return np.median(kp_img, axis=0), None if z is None else float(np.median(z))
 
 
 def size_head_depth(log_size: float, K: np.ndarray, diameter: float, roi_side: float) -> float:

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .errors import SixdError
+
 
 @dataclass(frozen=True)
 class Roi:
@@ -78,6 +80,27 @@ def roi_from_bbox(bbox_xywh, size: int, pad_ratio: float = 1.5) -> Roi:
     """
     x, y, w, h = (float(v) for v in bbox_xywh)
     return Roi(cx=x + (w - 1) / 2, cy=y + (h - 1) / 2, side=pad_ratio * max(w, h, 1.0), size=int(size))
+
+
+VIEWS = (1, 3, 7, 11)
+VIEW_SCALE, VIEW_SHIFT = 0.10, 0.05
+
+
+def view_boxes(bbox_xywh, views: int, scale: float = VIEW_SCALE, shift: float = VIEW_SHIFT) -> np.ndarray:
+    """(views, 4) boxes [x, y, w, h] px for test-time views of one box: the box itself, then the box
+    scaled by 1 +- scale about its centre (3 views), shifted by +-shift w or +-shift h (7), and
+    scaled and shifted diagonally (11), a fixed set so that a run is deterministic."""
+    if views not in VIEWS:
+        raise SixdError(f"views must be one of {', '.join(map(str, VIEWS))}, got {views}")
+    jit = [(1.0, 0.0, 0.0), (1 + scale, 0.0, 0.0), (1 - scale, 0.0, 0.0),
+           (1.0, shift, 0.0), (1.0, -shift, 0.0), (1.0, 0.0, shift), (1.0, 0.0, -shift),
+           (1 + scale, shift, shift), (1 - scale, -shift, shift), (1 + scale, -shift, -shift), (1 - scale, shift, -shift)]
+    x, y, w, h = (float(v) for v in bbox_xywh)
+    out = []
+    for s, dx, dy in jit[:views]:
+        cx, cy = x + w / 2 + dx * w, y + h / 2 + dy * h
+        out.append([cx - s * w / 2, cy - s * h / 2, s * w, s * h])
+    return np.array(out, np.float64)
 
 
 def to_network_input(rois_rgb: np.ndarray) -> np.ndarray:

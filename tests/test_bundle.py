@@ -52,6 +52,8 @@ def test_manifest_round_trip():
     (lambda d: d["graphs"]["step"].update(file="/etc/passwd"), "graphs.step"),
     (lambda d: d.update(default_mode="fast"), "default_mode"),
     (lambda d: d.update(translation="guess"), "translation"),
+    (lambda d: d.update(views=5), "views"),
+    (lambda d: d.update(views=True), "views"),
 ])
 def test_bad_manifest_fields_are_named(mutate, field):
     d = _manifest_dict()
@@ -92,6 +94,35 @@ def _fake_bundle(path, d=None):
         d["graphs"][g]["sha256"] = hashlib.sha256((path / f"{g}.onnx").read_bytes()).hexdigest()
     (path / MANIFEST).write_text(json.dumps(d))
     return path
+
+
+def test_configure_changes_the_runtime_choices_and_keeps_the_graphs(tmp_path):
+    """`sixd configure`: views / default mode / translation / accuracy rewritten in the manifest, every
+    other field and the graph files as they were; a missing `views` reads as 1; bad values are
+    one-line errors that leave the manifest untouched."""
+    from typer.testing import CliRunner
+    from sixd_cli.main import app
+    b = _fake_bundle(tmp_path / "b")
+    assert load_bundle(b).manifest.views == 1                       # written before views existed
+    before = json.loads((b / MANIFEST).read_text())
+    graphs = {g: (b / f"{g}.onnx").read_bytes() for g in ("initializer", "encoder", "step")}
+    (tmp_path / "acc.json").write_text(json.dumps({"duck": {"synthetic": {"heatmap": {"add_s_01d": 9.0}}}}))
+    r = CliRunner().invoke(app, ["configure", str(b), "--views", "11", "--default-mode", "diffusion",
+                                 "--accuracy", str(tmp_path / "acc.json")])
+    assert r.exit_code == 0, r.output
+    m = load_bundle(b).manifest
+    assert (m.views, m.default_mode, m.translation) == (11, "diffusion", "pnp")
+    assert m.accuracy["duck"]["synthetic"]["heatmap"]["add_s_01d"] == 9.0
+    after = json.loads((b / MANIFEST).read_text())
+    keep = set(before) - {"default_mode", "accuracy"}
+    assert {k: after[k] for k in keep} == {k: before[k] for k in keep}
+    assert graphs == {g: (b / f"{g}.onnx").read_bytes() for g in graphs}
+    text = (b / MANIFEST).read_text()
+    for args, needle in ((["--views", "4"], "views 4"), (["--translation", "size_head"], "needs a size head"),
+                         (["--default-mode", "fast"], "default mode")):
+        r = CliRunner().invoke(app, ["configure", str(b), *args])
+        assert r.exit_code != 0 and needle in r.output and r.output.count("\n") == 1, r.output
+        assert (b / MANIFEST).read_text() == text
 
 
 def test_graph_outside_the_bundle_is_refused_before_reading(tmp_path):

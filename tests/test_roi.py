@@ -2,6 +2,8 @@
 import cv2
 import numpy as np
 
+import pytest
+
 from sixd_infer.roi import Roi, roi_from_bbox
 
 
@@ -74,3 +76,24 @@ def test_shrinking_crop_is_antialiased_and_keeps_its_geometry():
     edge = roi_from_bbox([-200, -200, 300, 300], 64, 1.0)                   # partly outside: zeros there
     assert (edge.crop(np.full((H, W, 3), 200, np.uint8))[:30, :30] == 0).all()
     assert (roi_from_bbox([2000, 2000, 300, 300], 64, 1.0).crop(stripes) == 0).all()
+
+
+def test_view_boxes_are_the_box_then_scaled_then_shifted_copies():
+    from sixd_infer.errors import SixdError
+    from sixd_infer.roi import view_boxes
+    box = [100.0, 50.0, 40.0, 80.0]
+    v = view_boxes(box, 11)
+    assert v.shape == (11, 4)
+    np.testing.assert_allclose(v[0], box)
+    centre = lambda b: b[:2] + b[2:] / 2
+    for b in v[:3]:
+        np.testing.assert_allclose(centre(b), [120.0, 90.0])          # views 1, 2: same centre
+    np.testing.assert_allclose(v[1, 2:], [44.0, 88.0])
+    np.testing.assert_allclose(v[2, 2:], [36.0, 72.0])
+    np.testing.assert_allclose(centre(v[3]) - [120.0, 90.0], [2.0, 0.0])   # +5 % of w
+    np.testing.assert_allclose(centre(v[6]) - [120.0, 90.0], [0.0, -4.0])  # -5 % of h
+    np.testing.assert_allclose(v[7, 2:], [44.0, 88.0])
+    np.testing.assert_allclose(view_boxes(box, 3), v[:3])
+    assert len({tuple(b) for b in v}) == 11
+    with pytest.raises(SixdError, match="views must be one of"):
+        view_boxes(box, 2)

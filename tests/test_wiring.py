@@ -55,12 +55,15 @@ class StubGraphs:
                                run=lambda names, feed: getattr(self, name)(feed))
 
     def initializer(self, feed):
+        """Blobs at `heat` (N,2) for every ROI of the batch, or at heat[b] for ROI b when heat is (>=B,N,2)."""
         B = len(feed["roi"])
-        c = (self.heat + 1.0) / 2.0 * self.hm - 0.5                  # cell coords of the blob centres
+        heat = self.heat[:B] if self.heat.ndim == 3 and len(self.heat) >= B else \
+            np.broadcast_to(self.heat, (B,) + self.heat.shape[-2:])
+        c = (heat + 1.0) / 2.0 * self.hm - 0.5                       # cell coords of the blob centres
         g = np.arange(self.hm)
-        hm = np.exp(-((g[None, None, :] - c[:, 0, None, None]) ** 2 + (g[None, :, None] - c[:, 1, None, None]) ** 2)
-                    / 2)
-        return [np.broadcast_to(hm, (B,) + hm.shape).astype(np.float32), np.zeros((B, 8, 4, 4), np.float32)]
+        hm = np.exp(-((g[None, None, None, :] - c[:, :, 0, None, None]) ** 2
+                      + (g[None, None, :, None] - c[:, :, 1, None, None]) ** 2) / 2)
+        return [hm.astype(np.float32), np.zeros((B, 8, 4, 4), np.float32)]
 
     def encoder(self, feed):
         return [np.zeros((len(feed["f_app"]), 16, 8), np.float32)]
@@ -167,6 +170,42 @@ def test_the_samples_reach_the_pnp_fallback(stub_bundle, stubs, batch):
     assert pose.spread_px == pytest.approx(np.median(np.linalg.norm(s[0] - s[1], axis=1)) / 2, rel=1e-4)
     assert pose.pnp_path == "fallback" and pose.n_inliers == len(uv)
     assert_pose_is_the_truth(pose)
+
+
+@pytest.mark.parametrize("from_manifest", [False, True], ids=["views=3", "bundle's views"])
+def test_views_map_each_crop_back_through_its_own_roi_and_take_the_median(stub_bundle, stubs, tmp_path,
+                                                                          from_manifest):
+    """Three views of the box (roi.view_boxes: the box, 10 % larger, 10 % smaller): views 0 and 2 see
+    the keypoints where they are, view 1 sees them 25 px off. Each view's keypoints go back to the
+    image through its own ROI and the per-keypoint median is the truth; view 1 alone is not."""
+    import shutil
+    from sixd_infer.bundle import configure_bundle
+    from sixd_infer.roi import view_boxes
+    b = stub_bundle
+    if from_manifest:                                   # the manifest's views are the default
+        b = tmp_path / "duck3"
+        shutil.copytree(stub_bundle, b)
+        assert configure_bundle(b, views=3).views == 3
+    est = estimator.PoseEstimator(load_bundle(b), threads=1)
+    uv, box, _, _ = view(est)
+    rois = [roi_from_bbox(vb, est.roi_size, est.pad_ratio) for vb in view_boxes(box, 3)]
+    assert rois[1].side == pytest.approx(1.1 * rois[0].side) and rois[2].side == pytest.approx(0.9 * rois[0].side)
+    stubs.heat = np.stack([r.image_to_norm(uv + (25.0 if i == 1 else 0.0)) for i, r in enumerate(rois)])
+    img = np.zeros((480, 640, 3), np.uint8)
+    pose = est.predict(img, K, box, diffusion=False, **({} if from_manifest else {"views": 3}))
+    assert pose.views == 3 and pose.to_dict()["views"] == 3
+    np.testing.assert_allclose(pose.keypoints_2d, uv, atol=0.05)
+    assert_pose_is_the_truth(pose)
+    one = est.predict(img, K, box, diffusion=False, views=1)           # the box alone: view 0, the truth
+    assert one.views == 1
+    assert_pose_is_the_truth(one)
+    stubs.heat = stubs.heat[1:2]                                       # every crop sees the shifted keypoints
+    off = est.predict(img, K, box, diffusion=False, views=3)
+    assert np.abs(off.keypoints_2d - uv).max() > 5.0
+    with pytest.raises(estimator.SixdError, match="heatmap path"):
+        est.predict(img, K, box, diffusion=True, views=3)
+    with pytest.raises(estimator.SixdError, match="views must be one of"):
+        est.predict(img, K, box, diffusion=False, views=4)
 
 
 def test_diagnose_runs_each_column_in_its_own_mode(stub_bundle, stubs, lmo_root, tmp_path, monkeypatch):

@@ -69,12 +69,13 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
             model_dir=None, limit: int | None = None, resume: bool = False, vis_dir=None, diffusion: bool | None = None,
             steps: int | None = None, samples: int | None = None, seed: int = 0, threads: int = 2,
             device: str = "cpu", precision: str | None = None, translation: str | None = None,
-            drop_failed: bool = False,
+            drop_failed: bool = False, views: int | None = None,
             progress: Callable[[int, int, BatchSummary], None] | None = None) -> BatchSummary:
     """Run every target of a BOP split; returns a summary. Rows are flushed image by image.
     A detection whose pose fails PnP's checks still gets a row when it has an estimate (R, t in
     front of the camera), scored detection score x 1e-6, so it ranks below every checked pose:
-    BOP counts a missing estimate as wrong (drop_failed: write no row for it).
+    BOP counts a missing estimate as wrong (drop_failed: write no row for it). views: test-time
+    views of the heatmap path (None: each bundle's).
     detections_path None: the boxes come from the detector bundle found in the lookup dirs
     (bundle.find_detector), run per image."""
     from ..detector import Detector
@@ -89,6 +90,8 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
     ids = select_objects(objects, model_dir, precision)
     detector = Detector.from_bundle(None, model_dir, threads=threads, device=device) if dets is None else None
     estimators = object_estimators(ids, model_dir, precision, threads, device)
+    for e in estimators.values():          # bad --views fail here, before any row
+        e.check_views(views, e.default_mode == "diffusion" if diffusion is None else diffusion)
     all_targets = ds.targets(targets_path)
     targets = [t for t in all_targets if t.obj_id in estimators]
     summary = BatchSummary()
@@ -120,7 +123,8 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
     settings = {**source, "objects": sorted(estimators), "bundles": bundles,
                 "graphs_sha256": sorted({e.bundle.manifest.graphs["initializer"]["sha256"] for e in estimators.values()}),
                 "diffusion": diffusion, "steps": steps, "samples": samples, "seed": seed,
-                "precision": precision, "translation": translation, "drop_failed": bool(drop_failed),
+                "precision": precision, "translation": translation, "views": views,
+                "bundle_views": sorted({e.bundle.manifest.views for e in estimators.values()}), "drop_failed": bool(drop_failed),
                 "targets": str(targets_path) if targets_path else None}
     size = ds.image_size                  # (width, height) of camera.json, read before any row is written
     writer = ResultsWriter(out_csv, resume=resume, settings=settings)
@@ -178,7 +182,7 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
                 # every detection of the image that this bundle serves, of any object, in one batch
                 poses, tm = est.predict_batch(rgb, K, [d.bbox for _, d in job], [o for o, _ in job],
                                               diffusion=diffusion, steps=steps, samples=samples, seed=seed,
-                                              translation=translation)
+                                              translation=translation, views=views)
                 for (oid, d), pose in zip(job, poses):
                     for s_, v in tm.items():
                         summary.timings_ms[oid][s_].append(v / len(job))
