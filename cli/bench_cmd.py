@@ -14,7 +14,8 @@ from sixd_infer.errors import SixdError
 
 from .main import app, console, run_guarded
 
-STAGE_LABELS = {"roi": "ROI preparation", "initializer": "initializer", "moc": "MoC fit + sampling",
+STAGE_LABELS = {"roi": "ROI preparation", "initializer": "initializer", "keypoints": "heatmap argmax",
+                "moc": "MoC fit + sampling",
                 "encoder": "encoder", "ddim": "DDIM loop", "pnp": "PnP", "total": "total"}
 
 
@@ -72,6 +73,18 @@ def render(res: dict, command: str | None = None, out=None) -> None:
     if "torch_over_int8_total" in res["single"]:
         c.print(f"torch eager (fp32) / onnxruntime int8, total per object: {_x(res['single']['torch_over_int8_total'])}",
                 highlight=False)
+    if "heatmap" in res:
+        h = res["heatmap"]
+        t = Table(title=f"heatmap path (argmax, PnP), one object per call, ms over {n} runs; the bundle's "
+                        f"views: {h['bundle_views']}")
+        cols = [k for k in h if k.startswith("views_")]
+        for col in ["stage"] + [f"{k.replace('_', ' ')}\nmedian / p90" for k in cols]:
+            t.add_column(col, justify="left" if col == "stage" else "right")
+        for st, label in STAGE_LABELS.items():
+            if st in h[cols[0]]:
+                t.add_row(label, *[f"{h[k][st]['median']:.1f} / {h[k][st]['p90']:.1f}" if st in h[k] else "-"
+                                   for k in cols], style="bold" if st == "total" else None)
+        c.print(t)
     bs = b_ort["batch_sizes"]
     t = Table(title=f"one image's detections as one batch (B = {bs['min']:.0f}..{bs['median']:.0f} median), "
                     f"ms over {n} images")

@@ -334,6 +334,21 @@ def _single(backends: dict, frames, images, repeats, steps, samples) -> tuple[di
     return out, kps
 
 
+def _heatmap(est, frames, images, repeats) -> dict:
+    """The heatmap path, one object per predict() call (repeats + 1 warm-up, cycling over the object's
+    ROIs), with one view and with the bundle's views taking turns: {"views_V": stage stats}."""
+    jobs = [(f, f.boxes[i]) for f in frames for i in f.own] or [(f, f.boxes[0]) for f in frames]
+    views = sorted({1, est.bundle.manifest.views})
+    runs = {v: [] for v in views}
+    for r in range(repeats + 1):
+        f, box = jobs[r % len(jobs)]
+        for v in (views if r % 2 == 0 else views[::-1]):
+            pose = est.predict(images[f.path], f.K, box, diffusion=False, views=v)
+            if r:
+                runs[v].append(dict(pose.timings_ms))
+    return {"bundle_views": est.bundle.manifest.views, **{f"views_{v}": _stage_stats(runs[v]) for v in views}}
+
+
 def _batched(backends: dict, frames, images, repeats, steps, samples) -> dict:
     """repeats + 1 (warm-up) images per backend, all their detections as one batch; backends take turns."""
     runs = {n: [] for n in backends}
@@ -666,6 +681,8 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
             res["machine"]["torch_device"] = backends["torch"].torch_device
     say("one object per call")
     res["single"], kps = _single(backends, frames, images, opt.repeats, opt.steps, opt.samples)
+    say("heatmap path, one object per call")
+    res["heatmap"] = _heatmap(est, frames, images, opt.repeats)
     say("one image as a batch")
     res["batched"] = _batched(backends, frames, images, opt.repeats, opt.steps, opt.samples)
     if "torch" in backends:

@@ -125,6 +125,10 @@ def test_benchmark_end_to_end_tiny(tiny_random, lmo_root, tiny_data, tmp_path):
         assert all(v in (1, 2) for v in g["threads"].values())
     # the torch baseline runs the same checkpoint through the same pipeline: same keypoints
     assert res["single"]["keypoints_max_diff_px"] < 1e-2
+    h = res["heatmap"]                                   # the heatmap path, the bundle's views (1 here)
+    assert h["bundle_views"] == 1 and set(h) == {"bundle_views", "views_1"}
+    assert {"roi", "initializer", "keypoints", "pnp", "total"} <= set(h["views_1"])
+    assert all(v["median"] > 0 and v["n"] == 2 for v in h["views_1"].values())
     out = tmp_path / "b.json"
     bench.write_json(res, out)
     assert json.loads(out.read_text())["graphs"][0]["flops"] == res["graphs"][0]["flops"]
