@@ -40,7 +40,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--iou", type=float, default=0.5)
     ap.add_argument("--json", type=Path, default=None, help="Write the figures here.")
     ap.add_argument("--accuracy-out", type=Path, default=None,
-                    help="Write {obj_name: {real_lmo: {...}}} for `sixd export-detector --accuracy`.")
+                    help="Write {obj_name: {SPLIT: {...}}} for `sixd export-detector --accuracy`; an existing "
+                         "file keeps its other splits.")
+    ap.add_argument("--split", default="real_lmo", help="The record's split name (default real_lmo).")
+    ap.add_argument("--command", default=None, help="How the detections were made, for the record.")
     a = ap.parse_args(argv)
     res = evaluate_detections(a.dataset, a.detections, resolve_objs(a.objects), iou_thr=a.iou)
     ms = file_time_ms(a.detections)
@@ -60,11 +63,15 @@ def main(argv=None) -> dict:
     if a.json:
         a.json.write_text(json.dumps(out, indent=1))
     if a.accuracy_out:
-        cmd = f"python benchmarks/measure_detector.py {a.detections} --dataset {a.dataset}"
-        a.accuracy_out.write_text(json.dumps({r["name"]: {"real_lmo": {
-            "recall_top1_iou50": r["recall_top1"], "ap50": r["ap"], "median_iou_top1": r["median_iou_top1"],
-            "n_targets": r["n_targets"], "time_ms_median": ms, "command": cmd}} for o, r in res.items() if o != "mean"},
-            indent=1))
+        cmd = (a.command + " && " if a.command else "") + \
+            f"python benchmarks/measure_detector.py {a.detections} --dataset {a.dataset}"
+        rec = json.loads(a.accuracy_out.read_text()) if a.accuracy_out.is_file() else {}
+        for o, r in res.items():
+            if o != "mean":
+                rec.setdefault(r["name"], {})[a.split] = {
+                    "recall_top1_iou50": r["recall_top1"], "ap50": r["ap"], "median_iou_top1": r["median_iou_top1"],
+                    "n_targets": r["n_targets"], "time_ms_median": ms, "command": cmd}
+        a.accuracy_out.write_text(json.dumps(rec, indent=1))
     return out
 
 

@@ -218,6 +218,8 @@ def train_detector(run_dir: Path, data_roots, obj_ids, cfg: DetectorConfig, tcfg
     recipe = dict(recipe or {})
     if ck is None and init_from is not None:
         recipe["init_from_recipe"] = _from_bundle(net, Path(init_from), ids, cfg)
+        if "pretrained" in recipe["init_from_recipe"]:      # the lineage's ImageNet weights, not loaded again
+            recipe["pretrained"] = recipe["init_from_recipe"]["pretrained"]
     elif ck is None:
         net.load_pretrained()
         recipe["pretrained"] = f"{cfg.backbone} ImageNet ({cfg.backbone.replace('_', '-')}-pytorch-model)"

@@ -543,7 +543,8 @@ def test_tiny_train_resume_export_and_runtime_parity(multi_data, lmo_root, tmp_p
     r = runner.invoke(app, again + ["--iters", "1", "--lr", "1e-12", "--init-from", str(bundle)])
     assert r.exit_code == 0, r.output
     ck2 = load_checkpoint(tmp_path / "again" / "detector.pt")
-    assert ck2["recipe"]["init_from_recipe"]["bundle"] == str(bundle) and "pretrained" not in ck2["recipe"]
+    assert ck2["recipe"]["init_from_recipe"]["bundle"] == str(bundle)
+    assert ck2["recipe"].get("pretrained") == ck2["recipe"]["init_from_recipe"].get("pretrained")  # its lineage's
     src = imported.state_dict()
     for k, v in ck2["detector"].items():
         if k.endswith("weight") and v.dim() == 4:                 # convolutions: the bundle's (lr ~ 0)
