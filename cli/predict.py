@@ -68,6 +68,8 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
     check_options(steps, samples, seed)
     if views is not None and views not in VIEWS:
         raise SixdError(f"--views {views}: use one of {', '.join(map(str, VIEWS))}")
+    if views is not None and views > 1 and diffusion:
+        raise SixdError(f"--views {views}: test-time views are for the heatmap path; drop --views or add --no-diffusion")
     est = None
     if oid is None:                           # --model without --obj: the bundle's own object
         est = PoseEstimator.from_bundle(Path(model), model_dir, threads=threads, device=device,
