@@ -226,7 +226,8 @@ def models_cmd(model_dir: Optional[Path] = typer.Option(None, "--model-dir", hel
             if (oid, prec) in seen:
                 continue
             seen.add((oid, prec))
-            t.add_row(escape(name), str(oid), escape(str(m.model_config.get("name", "?"))), prec, m.default_mode,
+            mode = m.default_mode + (f" ({m.views} views)" if m.default_mode == "heatmap" and m.views > 1 else "")
+            t.add_row(escape(name), str(oid), escape(str(m.model_config.get("name", "?"))), prec, mode,
                       m.translation, accuracy_summary(m, name), escape(str(path)))
         console.print(t)
         dets = list_detectors(model_dir)
