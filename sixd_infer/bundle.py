@@ -625,9 +625,14 @@ def configure_bundle(path: Path | str, *, views: int | None = None, default_mode
     d = json.loads(b.manifest.to_json())
     if translation not in (None, "pnp") and not b.manifest.model_config.get("size_head"):
         raise SixdError(f"bundle {path}: translation {translation!r} needs a size head, which this network has not")
-    for k, v in (("views", views), ("default_mode", default_mode), ("translation", translation), ("accuracy", accuracy)):
-        if v is not None:
-            d[k] = v
+    changed = {k: v for k, v in (("views", views), ("default_mode", default_mode), ("translation", translation))
+               if v is not None}
+    d.update(changed)
+    if accuracy is not None:
+        d["accuracy"] = accuracy
+        changed["accuracy"] = "replaced"
+    if changed:                              # provenance: what `sixd configure` changed, in order
+        d["recipe"] = {**d.get("recipe", {}), "configured": [*d.get("recipe", {}).get("configured", []), changed]}
     m = Manifest.from_json(json.dumps(d), str(path))
     (Path(path) / MANIFEST).write_text(m.to_json())
     clear_index()

@@ -113,8 +113,9 @@ def test_configure_changes_the_runtime_choices_and_keeps_the_graphs(tmp_path):
     m = load_bundle(b).manifest
     assert (m.views, m.default_mode, m.translation) == (11, "diffusion", "pnp")
     assert m.accuracy["duck"]["synthetic"]["heatmap"]["add_s_01d"] == 9.0
+    assert m.recipe["configured"] == [{"views": 11, "default_mode": "diffusion", "accuracy": "replaced"}]
     after = json.loads((b / MANIFEST).read_text())
-    keep = set(before) - {"default_mode", "accuracy"}
+    keep = set(before) - {"default_mode", "accuracy", "recipe"}
     assert {k: after[k] for k in keep} == {k: before[k] for k in keep}
     assert graphs == {g: (b / f"{g}.onnx").read_bytes() for g in graphs}
     text = (b / MANIFEST).read_text()
