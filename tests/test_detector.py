@@ -565,3 +565,24 @@ def test_bench_times_the_detector_per_stage_and_the_timings_add_up(scene_bundle,
     assert all(st[s]["n"] == 3 and 0 < st[s]["median"] <= st[s]["p90"] for s in st)
     assert st["total"]["median"] >= st["graph"]["median"]
     assert _detector(BenchOptions(detector=None), [], {}) is None              # --detector none: skipped
+
+
+def test_measure_detector_merges_splits_into_one_accuracy_record(lmo_root, tmp_path):
+    """benchmarks/measure_detector.py --accuracy-out: a second split is added beside the first (each with
+    its command), the figures are those of evaluate_detections on the same file."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("measure_detector", Path(__file__).resolve().parents[1]
+                                                  / "benchmarks" / "measure_detector.py")
+    md = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(md)
+    from sixd_infer.bop.detection_eval import evaluate_detections
+    dets = lmo_root / "detections" / "cosypose-maskrcnn-pbr_lmo-test.json"
+    out = tmp_path / "acc.json"
+    md.main([str(dets), "--objects", "duck,glue", "--accuracy-out", str(out), "--command", "made by X"])
+    md.main([str(dets), "--objects", "duck,glue", "--accuracy-out", str(out), "--split", "again"])
+    rec = json.loads(out.read_text())
+    ref = evaluate_detections(lmo_root, dets, [9, 11], iou_thr=0.5)
+    assert set(rec) == {"duck", "glue"} and set(rec["duck"]) == {"real_lmo", "again"}
+    assert rec["duck"]["real_lmo"]["recall_top1_iou50"] == ref[9]["recall_top1"] == rec["duck"]["again"]["recall_top1_iou50"]
+    assert rec["glue"]["real_lmo"]["command"].startswith("made by X && python benchmarks/measure_detector.py")
+    assert not rec["glue"]["again"]["command"].startswith("made by X")
