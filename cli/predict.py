@@ -47,7 +47,7 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
     from sixd_infer.images import read_rgb
     from sixd_infer.objects import resolve_obj
     from sixd_infer.overlay import draw_box, draw_pose
-    from sixd_infer.roi import VIEWS
+    from sixd_infer.roi import check_views
 
     oid = resolve_obj(obj) if obj is not None else None
     if oid is None and model is None:
@@ -66,10 +66,8 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
     if bb is not None:
         check_inputs(img, K, bb)              # bad input fails before any model is loaded
     check_options(steps, samples, seed)
-    if views is not None and views not in VIEWS:
-        raise SixdError(f"--views {views}: use one of {', '.join(map(str, VIEWS))}")
-    if views is not None and views > 1 and diffusion:
-        raise SixdError(f"--views {views}: test-time views are for the heatmap path; drop --views or add --no-diffusion")
+    if views is not None:
+        check_views(views, bool(diffusion))   # before the detector runs
     est = None
     if oid is None:                           # --model without --obj: the bundle's own object
         est = PoseEstimator.from_bundle(Path(model), model_dir, threads=threads, device=device,

@@ -314,10 +314,15 @@ def _order(backends: dict, r: int) -> list:
     return names if r % 2 == 0 else names[::-1]
 
 
+def _object_jobs(frames) -> list:
+    """[(frame, box)] of the benchmarked object's own detections (every frame's first box if none)."""
+    return [(f, f.boxes[i]) for f in frames for i in f.own] or [(f, f.boxes[0]) for f in frames]
+
+
 def _single(backends: dict, frames, images, repeats, steps, samples) -> tuple[dict, dict]:
     """repeats + 1 (warm-up) predict() calls per backend, cycling over the object's ROIs; the backends
     take turns on each ROI. -> ({backend: result}, {backend: [keypoints_2d per call]})."""
-    jobs = [(f, f.boxes[i]) for f in frames for i in f.own] or [(f, f.boxes[0]) for f in frames]
+    jobs = _object_jobs(frames)
     runs = {n: [] for n in backends}
     paths = {n: {} for n in backends}
     kps = {n: [] for n in backends}
@@ -337,16 +342,15 @@ def _single(backends: dict, frames, images, repeats, steps, samples) -> tuple[di
 def _heatmap(est, frames, images, repeats) -> dict:
     """The heatmap path, one object per predict() call (repeats + 1 warm-up, cycling over the object's
     ROIs), with one view and with the bundle's views taking turns: {"views_V": stage stats}."""
-    jobs = [(f, f.boxes[i]) for f in frames for i in f.own] or [(f, f.boxes[0]) for f in frames]
-    views = sorted({1, est.bundle.manifest.views})
-    runs = {v: [] for v in views}
+    jobs = _object_jobs(frames)
+    runs = {v: [] for v in sorted({1, est.bundle.manifest.views})}
     for r in range(repeats + 1):
         f, box = jobs[r % len(jobs)]
-        for v in (views if r % 2 == 0 else views[::-1]):
+        for v in _order(runs, r):
             pose = est.predict(images[f.path], f.K, box, diffusion=False, views=v)
             if r:
                 runs[v].append(dict(pose.timings_ms))
-    return {"bundle_views": est.bundle.manifest.views, **{f"views_{v}": _stage_stats(runs[v]) for v in views}}
+    return {"bundle_views": est.bundle.manifest.views, **{f"views_{v}": _stage_stats(runs[v]) for v in runs}}
 
 
 def _batched(backends: dict, frames, images, repeats, steps, samples) -> dict:

@@ -24,7 +24,7 @@ import torch
 from sixd_infer.bundle import GRAPHS, MANIFEST, MODES, TRANSLATIONS, Manifest, ObjectSpec, clear_index
 from sixd_infer.diffusion import schedule_metadata
 from sixd_infer.errors import SixdError
-from sixd_infer.roi import VIEWS
+from sixd_infer.roi import check_views
 from sixd_models.train import checkpoint_objects, load_checkpoint, models_from_checkpoint
 
 from .graph_rewrite import rewrite_initializer
@@ -192,8 +192,7 @@ def export_bundle(checkpoint: Path, out_dir: Path, accuracy: dict | None = None,
     ck = load_checkpoint(checkpoint)
     if default_mode not in MODES:
         raise SixdError(f"default mode {default_mode!r}: use {' or '.join(MODES)}")
-    if views not in VIEWS:
-        raise SixdError(f"views {views}: use one of {', '.join(map(str, VIEWS))}")
+    check_views(views)
     if "denoiser" not in ck:
         raise SixdError(f"{checkpoint} is a stage-1 checkpoint; export needs stage2.pt (run stage 2 of `sixd train`)")
     objects = checkpoint_objects(ck)

@@ -30,7 +30,7 @@ import numpy as np
 
 from .errors import SixdError
 from .objects import obj_name
-from .roi import VIEWS
+from .roi import VIEWS, check_views
 
 MANIFEST = "manifest.json"
 BUNDLE_FORMAT = "sixd-bundle"
@@ -615,8 +615,8 @@ def configure_bundle(path: Path | str, *, views: int | None = None, default_mode
     """Change a bundle's runtime choices in its manifest, in place: the heatmap path's test-time views,
     the default mode, the translation, the accuracy record (None: kept). The graphs are checked
     (sha256) and kept; the result is validated as any manifest is."""
-    if views is not None and views not in VIEWS:
-        raise SixdError(f"views {views}: use one of {', '.join(map(str, VIEWS))}")
+    if views is not None:
+        check_views(views)
     if default_mode is not None and default_mode not in MODES:
         raise SixdError(f"default mode {default_mode!r}: use {' or '.join(MODES)}")
     if translation is not None and translation not in TRANSLATIONS:

@@ -17,7 +17,7 @@ from .errors import SixdError
 from .moc import fit_moc, heatmap_argmax, sample_moc
 from .objects import resolve_obj
 from .pnp import solve_pnp
-from .roi import VIEWS, roi_from_bbox, to_network_input, view_boxes
+from .roi import check_views, roi_from_bbox, to_network_input, view_boxes
 from .sessions import AdaptiveSession, make_session
 
 
@@ -274,11 +274,7 @@ class PoseEstimator:
         asked of the diffusion path."""
         if views is None:
             return 1 if diffusion else self.bundle.manifest.views
-        if views not in VIEWS:
-            raise SixdError(f"views must be one of {', '.join(map(str, VIEWS))}, got {views}")
-        if diffusion and views > 1:
-            raise SixdError(f"{views} views: test-time views are for the heatmap path; drop --views or add --no-diffusion")
-        return int(views)
+        return check_views(views, diffusion)
 
     def predict_batch(self, image: np.ndarray, K: np.ndarray, boxes, objs=None, *, diffusion: bool | None = None,
                       steps: int | None = None, samples: int | None = None, seed: int = 0,
@@ -332,10 +328,10 @@ class PoseEstimator:
         res = solve_pnp(kp_img, spec.keypoints_3d, K, samples_2d=smp_img, diameter_mm=spec.diameter)
         tvec = np.asarray(res.t, float).reshape(3)
         if translation != "pnp" and tvec[2] > 0:
-            z = z_head
             # fused: the geometric mean of the two depths (equal weights in log depth); a pose that
             # failed PnP's checks keeps its ray at the size head's depth (its best effort)
-            tvec = rescale_depth(tvec, float(np.sqrt(z * tvec[2])) if translation == "fused" and res.success else z)
+            tvec = rescale_depth(tvec, float(np.sqrt(z_head * tvec[2])) if translation == "fused" and res.success
+                                 else z_head)
         tm["pnp"] = (time.perf_counter() - t) * 1e3
         tm["total"] = (time.perf_counter() - t0) * 1e3
         n = len(spec.keypoints_3d)

@@ -86,12 +86,21 @@ VIEWS = (1, 3, 7, 11)
 VIEW_SCALE, VIEW_SHIFT = 0.10, 0.05
 
 
+def check_views(views: int, diffusion: bool = False) -> int:
+    """views itself if it is a test-time view count (VIEWS) the path can take; a SixdError otherwise
+    (the diffusion path takes one view)."""
+    if views not in VIEWS or isinstance(views, bool):
+        raise SixdError(f"--views {views}: views must be one of {', '.join(map(str, VIEWS))}")
+    if diffusion and views > 1:
+        raise SixdError(f"--views {views}: test-time views are for the heatmap path; drop --views or add --no-diffusion")
+    return int(views)
+
+
 def view_boxes(bbox_xywh, views: int, scale: float = VIEW_SCALE, shift: float = VIEW_SHIFT) -> np.ndarray:
     """(views, 4) boxes [x, y, w, h] px for test-time views of one box: the box itself, then the box
     scaled by 1 +- scale about its centre (3 views), shifted by +-shift w or +-shift h (7), and
     scaled and shifted diagonally (11), a fixed set so that a run is deterministic."""
-    if views not in VIEWS:
-        raise SixdError(f"views must be one of {', '.join(map(str, VIEWS))}, got {views}")
+    check_views(views)
     jit = [(1.0, 0.0, 0.0), (1 + scale, 0.0, 0.0), (1 - scale, 0.0, 0.0),
            (1.0, shift, 0.0), (1.0, -shift, 0.0), (1.0, 0.0, shift), (1.0, 0.0, -shift),
            (1 + scale, shift, shift), (1 - scale, -shift, shift), (1 + scale, -shift, -shift), (1 - scale, shift, -shift)]
