@@ -123,6 +123,11 @@ def train(
     step_anchor: Optional[bool] = typer.Option(None, "--step-anchor/--no-step-anchor",
                                                help="Stage 2: the denoiser's d0 prediction starts from the heatmap "
                                                     "argmax (default: the stage-1 network's config)."),
+    occlude: Optional[float] = typer.Option(None, "--occlude",
+                                            help="Probability that a training ROI gets a pasted occluder over part of "
+                                                 "its box and the box of the visible rest (default 0)."),
+    min_visib: Optional[float] = typer.Option(None, "--min-visib",
+                                              help="Train on instances at least this visible (default 0.3)."),
 ):
     """Train the initializer (stage 1) and the denoiser (stage 2). A run folder that already holds a
     checkpoint of a stage to train is continued with --resume and refused without it."""
@@ -150,8 +155,12 @@ def train(
         tc = TrainConfig(threads=threads, seed=seed)
         if stage2_loss not in (None, "mse", "l1"):
             raise SixdError(f"--stage2-loss {stage2_loss!r}: use mse or l1")
+        for flag, v in (("--occlude", occlude), ("--min-visib", min_visib)):
+            if v is not None and not 0.0 <= v <= 1.0:
+                raise SixdError(f"{flag} {v}: give a fraction in [0, 1]")
         kw = {k: v for k, v in dict(stage1_iters=stage1_iters, stage2_iters=stage2_iters, batch_size=batch, lr=lr,
-                                    stage2_loss=stage2_loss, bf16=bf16).items() if v is not None}
+                                    stage2_loss=stage2_loss, bf16=bf16, occlude=occlude,
+                                    min_visib_fract=min_visib).items() if v is not None}
         tc = replace(tc, **kw)
         metas = [object_meta(models_dir, o) for o in ids]
         recipe = {"config": cfg.name, "data": [str(d) for d in data], "hardware": _hardware()}

@@ -98,6 +98,10 @@ class TrainConfig:
     bf16: bool = field(default_factory=native_bf16)
     freeze_blocks: int = 3              # pretrained backbones: stem + the first n blocks stay frozen
     size_weight: float = 10.0           # weight of the depth head's L1 loss on log size
+    # probability that a training ROI gets a straight-edged occluder over 15-55 % of its box, textured
+    # by a piece of another training image, and the ROI from the box of what stays visible (as a
+    # detector sees an occluded object; datasets.occlusion_cut); the targets stay the whole object's
+    occlude: float = 0.0
 
 
 PRESETS: dict[str, ModelConfig] = {

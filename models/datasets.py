@@ -166,6 +166,48 @@ def photometric_augment(roi: np.ndarray, rng: np.random.Generator) -> np.ndarray
     return np.ascontiguousarray(x)
 
 
+def occlusion_cut(bbox_xywh, rng: np.random.Generator, from_below: float = 0.6,
+                  cut: tuple[float, float] = (0.15, 0.55)) -> tuple[np.ndarray, np.ndarray]:
+    """A straight-edged occluder over part of a visible box [x,y,w,h] px, as objects standing in
+    front of it hide a part (on a table, mostly the lower part): the half-plane n.p > c with unit
+    normal n pointing into the occluder (from below with p = from_below, else any direction) and c
+    cutting a fraction in `cut` of the box's extent along n.
+    -> (the box of what stays visible [x,y,w,h] px, the half-plane (nx, ny, c))."""
+    x, y, w, h = (float(v) for v in bbox_xywh)
+    a = (np.pi / 2 + rng.uniform(-np.pi / 6, np.pi / 6) if rng.random() < from_below
+         else rng.uniform(-np.pi, np.pi))
+    n = np.array([np.cos(a), np.sin(a)])
+    corners = np.array([[x, y], [x + w, y], [x + w, y + h], [x, y + h]])
+    s = corners @ n
+    c = s.max() - rng.uniform(*cut) * (s.max() - s.min())
+    # the box of the rectangle clipped to n.p <= c (Sutherland-Hodgman against one edge)
+    keep = []
+    for i in range(4):
+        p, q = corners[i], corners[(i + 1) % 4]
+        sp, sq = p @ n - c, q @ n - c
+        if sp <= 0:
+            keep.append(p)
+        if sp * sq < 0:
+            keep.append(p + (q - p) * sp / (sp - sq))
+    k = np.array(keep)
+    lo, hi = k.min(0), k.max(0)
+    return np.array([lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1]]), np.array([n[0], n[1], c])
+
+
+def paste_occluder(crop: np.ndarray, roi: Roi, plane: np.ndarray, texture: np.ndarray,
+                   rng: np.random.Generator) -> np.ndarray:
+    """Paint texture (R,R,3) uint8 over the ROI pixels whose image position p has n.p > c
+    (plane (nx, ny, c), image px), with a 1-px soft edge and the texture's brightness scaled by
+    0.6-1.2 (the occluder's own shading) -> (R,R,3) uint8."""
+    R = crop.shape[0]
+    g = np.arange(R, dtype=np.float64)
+    uv = roi.roi_to_image(np.stack(np.meshgrid(g, g), axis=-1))            # (R,R,2) image px
+    d = (uv @ plane[:2] - plane[2]) * roi.scale                             # signed distance, ROI px
+    m = np.clip(d + 0.5, 0.0, 1.0)[..., None]
+    occ = np.clip(texture.astype(np.float32) * rng.uniform(0.6, 1.2), 0, 255)
+    return (crop * (1.0 - m) + occ * m).astype(np.uint8)
+
+
 def log_size(K: np.ndarray, t: np.ndarray, diameter: float, roi_side: float) -> float:
     """Scale-invariant depth target (CDPN's SITE): log(f D / (z S)), f = sqrt(fx fy) px, D mm,
     z = t[2] mm, S the ROI side in image px."""
@@ -214,11 +256,16 @@ class RoiSampler:
         picks = [pools[o][rng.integers(len(pools[o]))] for o in rng.integers(0, len(pools), batch)]
         for b, i in enumerate(picks):
             it = self.inst[i]
+            box, plane = it.bbox, None
+            if augment and rng.random() < self.tcfg.occlude:
+                box, plane = occlusion_cut(it.bbox, rng)          # the detector then sees the visible part
             if augment:
-                roi = dynamic_zoom_in(it.bbox, R, rng, cfg.pad_ratio, self.tcfg.dzi_scale, self.tcfg.dzi_shift)
+                roi = dynamic_zoom_in(box, R, rng, cfg.pad_ratio, self.tcfg.dzi_scale, self.tcfg.dzi_shift)
             else:
-                roi = roi_from_bbox(it.bbox, R, cfg.pad_ratio)
+                roi = roi_from_bbox(box, R, cfg.pad_ratio)
             crop = roi.crop(self.image(it.image))
+            if plane is not None:
+                crop = paste_occluder(crop, roi, plane, self._texture(rng, R), rng)
             rois[b] = photometric_augment(crop, rng) if augment else crop
             kps[b] = roi.image_to_norm(project(self.kp3d[it.obj], it.R, it.t, it.K))
             sizes[b] = log_size(it.K, it.t, self.diameters[it.obj], roi.side)
@@ -226,6 +273,16 @@ class RoiSampler:
         x = rois.astype(np.float32).transpose(0, 3, 1, 2) / 255.0
         obj = np.array([self.inst[i].obj for i in picks], np.int64)
         return {"roi": np.ascontiguousarray(x), "heatmaps": heat, "keypoints": kps, "obj": obj, "log_size": sizes}
+
+
+    def _texture(self, rng: np.random.Generator, size: int) -> np.ndarray:
+        """(size,size,3) uint8: a random square of a random training image (its objects, clutter and
+        background), 0.5-1.5 times the size, for an occluder's surface."""
+        img = self.image(self.inst[int(rng.integers(len(self.inst)))].image)
+        H, W = img.shape[:2]
+        s = int(min(H, W, size * rng.uniform(0.5, 1.5)))
+        x0, y0 = int(rng.integers(0, W - s + 1)), int(rng.integers(0, H - s + 1))
+        return cv2.resize(img[y0:y0 + s, x0:x0 + s], (size, size), interpolation=cv2.INTER_LINEAR)
 
 
 def object_meta(models_dir: str | Path, obj_id: int) -> dict:

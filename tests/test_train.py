@@ -339,3 +339,83 @@ def test_bf16_default_follows_the_cpu_and_the_flag_overrides_it(tiny_data, lmo_r
         assert r.exit_code == 0, r.output
         from sixd_models.train import load_checkpoint
         assert load_checkpoint(run / "stage1.pt")["train_cfg"]["bf16"] is want
+
+
+def test_occlusion_cut_keeps_the_pixels_on_the_visible_side():
+    """The box the cut returns is the box of the original box's pixels with n.p <= c (rasterised
+    independently), the cut takes 15-55 % of the extent along n, and 'from below' hides the bottom."""
+    from sixd_models.datasets import occlusion_cut
+    rng = np.random.default_rng(3)
+    bb = np.array([40.0, 25.0, 120.0, 80.0])
+    ys, xs = np.meshgrid(np.linspace(25, 105, 321), np.linspace(40, 160, 481), indexing="ij")
+    pts = np.stack([xs.ravel(), ys.ravel()], 1)
+    for k in range(40):
+        vis, (nx, ny, c) = occlusion_cut(bb, rng, from_below=1.0 if k < 20 else 0.0)
+        s = pts @ (nx, ny)
+        keep = pts[s <= c]
+        want = np.r_[keep.min(0), keep.max(0) - keep.min(0)]
+        assert np.allclose(np.r_[vis[:2], vis[:2] + vis[2:]], np.r_[want[:2], want[:2] + want[2:]], atol=0.3)
+        frac = (s.max() - c) / (s.max() - s.min())
+        assert 0.14 < frac < 0.56
+        if k < 20:                                   # from below (within 30 deg): the top edge stays
+            assert ny > 0.86 and vis[1] == pytest.approx(25.0, abs=0.5)
+
+
+def test_paste_occluder_covers_exactly_the_half_plane_in_roi_pixels():
+    from sixd_infer.roi import roi_from_bbox
+    from sixd_models.datasets import paste_occluder
+    roi = roi_from_bbox([100.0, 50.0, 60.0, 60.0], 64, 1.5)
+    plane = np.array([0.0, 1.0, 90.0])               # image rows below y = 90 px are hidden
+    out = paste_occluder(np.zeros((64, 64, 3), np.uint8), roi, plane, np.full((64, 64, 3), 200, np.uint8),
+                         np.random.default_rng(0))
+    y_img = roi.roi_to_image(np.stack([np.zeros(64), np.arange(64.0)], 1))[:, 1]
+    hidden, shown = y_img > 90.0 + 1.0 / roi.scale, y_img < 90.0 - 1.0 / roi.scale
+    assert (out[shown] == 0).all()
+    v = out[hidden]
+    assert (v > 100).all() and (v == v[0, 0, 0]).all()   # one constant grey, 200 x a gain in 0.6-1.2
+
+
+def test_sampler_occludes_and_crops_around_the_visible_box(tiny_data, monkeypatch):
+    """With occlude=1 the ROI is the visible box's (keypoint and depth targets follow it, for the
+    whole object), and the occluder's pixels carry the texture."""
+    from sixd_infer.roi import roi_from_bbox
+    from sixd_models import datasets as ds
+    inst = ds.load_instances([tiny_data], 9, 0.0)[:1]
+    it = inst[0]
+    x, y, w, h = it.bbox
+    cut = np.array([x, y, w, h * 0.6])                     # the bottom 40 % hidden
+    plane = np.array([0.0, 1.0, y + h * 0.6])
+    monkeypatch.setattr(ds, "occlusion_cut", lambda bb, rng: (cut, plane))
+    monkeypatch.setattr(ds.RoiSampler, "_texture", lambda self, rng, size: np.full((size, size, 3), 123, np.uint8))
+    monkeypatch.setattr(ds, "photometric_augment", lambda roi, rng: roi)
+    kp3 = np.random.default_rng(0).normal(size=(8, 3)) * 20
+    tc = TrainConfig(occlude=1.0, dzi_scale=0.0, dzi_shift=0.0)
+    s = ds.RoiSampler(inst, kp3, PRESETS["tiny"], tc, diameters=[100.0])
+    b = s.sample(1, np.random.default_rng(0))
+    roi = roi_from_bbox(cut, 64, 1.5)
+    assert np.allclose(b["keypoints"][0], roi.image_to_norm(project(kp3, it.R, it.t, it.K)), atol=1e-5)
+    assert b["log_size"][0] == pytest.approx(ds.log_size(it.K, it.t, 100.0, roi.side), abs=1e-5)
+    img = (b["roi"][0].transpose(1, 2, 0) * 255).round()
+    rows = roi.roi_to_image(np.stack([np.zeros(64), np.arange(64.0)], 1))[:, 1]
+    below = rows > plane[2] + 2.0 / roi.scale
+    g = img[below]
+    assert below.any() and (g == g[0, 0, 0]).all() and 60 <= g[0, 0, 0] <= 150
+    # occlude=0 (the default) leaves the ROI on the whole visible box
+    b0 = ds.RoiSampler(inst, kp3, PRESETS["tiny"], replace(tc, occlude=0.0), diameters=[100.0]).sample(
+        1, np.random.default_rng(0))
+    assert np.allclose(b0["keypoints"][0], roi_from_bbox(it.bbox, 64, 1.5).image_to_norm(
+        project(kp3, it.R, it.t, it.K)), atol=1e-5)
+
+
+def test_cli_occlude_and_min_visib_are_recorded_and_checked(tiny_data, lmo_root, tmp_path):
+    from typer.testing import CliRunner
+    from sixd_cli.main import app
+    from sixd_models.train import load_checkpoint
+    base = ["train", str(tiny_data), "--models-dir", str(lmo_root / "models"), "--out", str(tmp_path / "r"),
+            "--config", "tiny", "--stage", "1", "--batch", "2", "--stage1-iters", "1", "--obj", "duck"]
+    r = CliRunner().invoke(app, base + ["--occlude", "1.5"])
+    assert r.exit_code != 0 and "--occlude 1.5" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(app, base + ["--occlude", "0.5", "--min-visib", "0.2"])
+    assert r.exit_code == 0, r.output
+    tc = load_checkpoint(tmp_path / "r" / "stage1.pt")["train_cfg"]
+    assert tc["occlude"] == 0.5 and tc["min_visib_fract"] == 0.2
