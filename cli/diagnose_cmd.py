@@ -50,6 +50,7 @@ def diagnose(
             for m in ("heatmap", "diffusion"):
                 rows += [(f"kp px {b} {m[:4]}", f"kp_err_px_{b}_{m}"), (f"ADD % {b} {m[:4]}", f"add_{b}_{m}"),
                          (f"rot deg {b} {m[:4]}", f"rot_err_deg_{b}_{m}"), (f"depth % {b} {m[:4]}", f"depth_err_pct_{b}_{m}"),
+                         (f"depth bias % {b} {m[:4]}", f"depth_bias_pct_{b}_{m}"),
                          (f"ADD % true z {b} {m[:4]}", f"add_true_depth_{b}_{m}"),
                          (f"ADD % true R {b} {m[:4]}", f"add_true_rot_{b}_{m}")]
         rows += [(f"PnP room % {m[:4]}", f"pnp_headroom_{m}") for m in ("heatmap", "diffusion")]
@@ -60,7 +61,7 @@ def diagnose(
         console.print("det / gt: from the detector's box / the projected-CAD GT box; heat / diff: heatmap argmax / "
                       "diffusion; kp px: median keypoint error, image px; ADD %: ADD(-S) at 0.1 d; PnP room: ADD(-S) "
                       "% of PnP on GT keypoints + noise of the measured error; rot deg / depth %: median rotation error and "
-                      "|z - z_gt| / z_gt; ADD % true z: the same poses moved along their ray to the true depth; ADD % true R: their t with the true "
+                      "|z - z_gt| / z_gt; depth bias %: the median of 100 ln(z / z_gt), > 0 when the poses are too far; ADD % true z: the same poses moved along their ray to the true depth; ADD % true R: their t with the true "
                       "rotation.")
         if json_out is not None:
             json_out.write_text(json.dumps({str(k): v for k, v in rep.items()}, indent=1) + "\n")

@@ -93,3 +93,5 @@ def test_true_depth_and_true_rotation_columns_substitute_one_part_of_the_pose(lm
             for m in ("heatmap", "diffusion"):
                 assert s[f"add_{b}_{m}"] == 0.0 and s[f"{right}_{b}_{m}"] == 100.0, (spoil, b, m, s)
                 assert s[f"{wrong}_{b}_{m}"] == 0.0, (spoil, b, m, s)
+                # the signed depth bias: 100 ln(1.15) = +14.0 % when the depth is spoiled, 0 otherwise
+                assert s[f"depth_bias_pct_{b}_{m}"] == pytest.approx(13.98 if spoil == "z" else 0.0, abs=0.01)

@@ -77,6 +77,7 @@ class ObjectBudget:
     headroom: dict = field(default_factory=lambda: {m: [] for m in MODES})                       # GT box
     rot_err: dict = field(default_factory=lambda: {(b, m): [] for b in BOXES for m in MODES})   # deg
     depth_err: dict = field(default_factory=lambda: {(b, m): [] for b in BOXES for m in MODES})  # % of z_gt
+    depth_bias: dict = field(default_factory=lambda: {(b, m): [] for b in BOXES for m in MODES})  # 100 log(z/z_gt)
     correct_true_depth: dict = field(default_factory=lambda: {(b, m): [] for b in BOXES for m in MODES})
     correct_true_rot: dict = field(default_factory=lambda: {(b, m): [] for b in BOXES for m in MODES})
 
@@ -93,6 +94,7 @@ class ObjectBudget:
                 out[f"add_{b}_{m}"] = pct(self.correct[(b, m)], self.n_targets)
                 out[f"rot_err_deg_{b}_{m}"] = med(self.rot_err[(b, m)])
                 out[f"depth_err_pct_{b}_{m}"] = med(self.depth_err[(b, m)])
+                out[f"depth_bias_pct_{b}_{m}"] = med(self.depth_bias[(b, m)])
                 out[f"add_true_depth_{b}_{m}"] = pct(self.correct_true_depth[(b, m)], self.n_targets)
                 out[f"add_true_rot_{b}_{m}"] = pct(self.correct_true_rot[(b, m)], self.n_targets)
         for m in MODES:
@@ -161,6 +163,7 @@ def diagnose(dataset_root, detections_path, objects: list[int], *, model_dir=Non
                     bud.rot_err[(b, m)].append(min(rotation_error_deg(pose.R, g.R @ S[:3, :3])
                                                    for S in [np.eye(4)] + list(info.symmetries_discrete)))
                     bud.depth_err[(b, m)].append(100.0 * abs(pose.t[2] - g.t[2]) / g.t[2])
+                    bud.depth_bias[(b, m)].append(100.0 * float(np.log(pose.t[2] / g.t[2])))   # > 0: too far
                     t_true = rescale_depth(pose.t, g.t[2])
                     bud.correct_true_depth[(b, m)].append(bool(add_or_adds(
                         pose.R, t_true, g.R, g.t, pts[t.obj_id], info.symmetric, trees[t.obj_id]) < 0.1 * info.diameter))
