@@ -223,12 +223,14 @@ def _warm_start(init, path: Path, ids: list[int], cfg: ModelConfig, keypoints_3d
 
 
 @torch.no_grad()
-def recalibrate_batchnorm(module, batches) -> int:
+def recalibrate_batchnorm(module, batches, forward=None) -> int:
     """Give every BatchNorm of module the running statistics of its input over batches (an iterable
-    of argument tuples for module.forward), keeping its eval-mode function: with the old per-channel
-    map y -> a*y + c, the new one has mean mu, variance s2, weight a*sqrt(s2 + eps), bias a*mu + c.
-    A module imported from ONNX graphs (BatchNorms at the identity) then trains from where it was.
-    -> how many BatchNorms. module is left in eval mode."""
+    of argument tuples for forward(module, *args), default module.forward), keeping its eval-mode
+    function: with the old per-channel map y -> a*y + c, the new one has mean mu, variance s2,
+    weight a*sqrt(s2 + eps), bias a*mu + c. A module imported from ONNX graphs (BatchNorms at the
+    identity) then trains from where it was. forward must reach every BatchNorm (a branch it misses,
+    such as a head outside module.forward, would train from batch statistics its eval-mode function
+    never saw): a SixdError names those it missed. -> how many BatchNorms. module is left in eval mode."""
     bns = [m for m in module.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
     acc = {id(m): [0, 0.0, 0.0] for m in bns}
 
@@ -241,12 +243,17 @@ def recalibrate_batchnorm(module, batches) -> int:
 
     handles = [m.register_forward_pre_hook(hook) for m in bns]
     module.eval()
+    forward = forward or (lambda m, *args: m(*args))
     try:
         for args in batches:
-            module(*args)
+            forward(module, *args)
     finally:
         for h in handles:
             h.remove()
+    missed = [name for name, m in module.named_modules() if id(m) in acc and not acc[id(m)][0]]
+    if missed:
+        raise SixdError(f"BatchNorm recalibration: {', '.join(missed)} saw no input; run every branch of the "
+                        "network in the calibration forward")
     for m in bns:
         n, s, ss = acc[id(m)]
         if not n:
@@ -260,6 +267,12 @@ def recalibrate_batchnorm(module, batches) -> int:
         m.weight.copy_(a * torch.sqrt(var + m.eps))
         m.bias.copy_(a * mu + c)
     return len(bns)
+
+
+def initializer_forward(init, roi, obj):
+    """Every branch of the initializer: heatmaps and f_app, and the size head's log size when it has one."""
+    hm, f_app = init(roi, obj)
+    return hm, f_app, None if init.size_head is None else init.log_size(f_app, obj)
 
 
 def check_resumable(ck: dict, ids: list[int], cfg: ModelConfig, path: Path) -> None:
@@ -311,7 +324,8 @@ def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: Mo
     rng = np.random.default_rng([tcfg.seed, 1, it0])
     if ck is None and init_from is not None and Path(init_from).is_dir():
         calib = [sampler.sample(tcfg.batch_size, rng) for _ in range(BN_CALIBRATION_BATCHES)]
-        recalibrate_batchnorm(init, [(torch.from_numpy(b["roi"]), torch.from_numpy(b["obj"])) for b in calib])
+        recalibrate_batchnorm(init, [(torch.from_numpy(b["roi"]), torch.from_numpy(b["obj"])) for b in calib],
+                              forward=initializer_forward)
     _train_mode(init, frozen)
     t0, total = time.time(), tcfg.stage1_iters
     batches = prefetch(sampler, tcfg.batch_size, rng)

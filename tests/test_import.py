@@ -169,3 +169,43 @@ def test_a_bundle_whose_graphs_do_not_match_its_config_is_refused(tiny_bundle, t
     (bad / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(SixdError, match="does not have the layout|no graph tensor|differ"):
         import_bundle(bad)
+
+
+def test_recalibration_reaches_the_size_head_so_training_starts_from_the_imported_depths():
+    """An imported network's BatchNorms are the identity plus the folded bias (the eval function). In
+    training mode a BatchNorm normalises by the batch's statistics instead, so one that the calibration
+    forward never reached (the size head lies outside Initializer.forward) would start training from
+    another function: the depths of `sixd train --init-from BUNDLE` moved 3 % in one step at lr 0.
+    With initializer_forward every BatchNorm is calibrated and the training-mode log size on the
+    calibration batch is the eval-mode one; the plain forward is refused, naming the size head."""
+    from sixd_infer.errors import SixdError
+    from sixd_models.networks import build
+    torch.manual_seed(0)
+    init, _ = build(replace(PRESETS["tiny"], size_head=True))
+    for m in init.modules():                                   # as import_bundle leaves them
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.zero_(), m.running_var.fill_(1.0), m.weight.data.fill_(1.0)
+            m.bias.data.normal_(0.0, 0.1)
+    g = torch.Generator().manual_seed(1)
+    batch = (torch.rand(8, 3, 64, 64, generator=g), torch.zeros(8, dtype=torch.long))
+
+    def log_size(train: bool):
+        init.train(train)
+        with torch.no_grad():
+            return tr.initializer_forward(init, *batch)[2]
+
+    ref = log_size(False)
+    assert (log_size(True) - ref).abs().max() > 0.05               # the identity BNs: another function in training
+    for m in init.modules():                                       # (restore the eval stats the train pass moved)
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.zero_(), m.running_var.fill_(1.0)
+    with pytest.raises(SixdError, match="size_head"):
+        tr.recalibrate_batchnorm(init, [batch])
+    n = tr.recalibrate_batchnorm(init, [batch], forward=tr.initializer_forward)
+    assert n == sum(isinstance(m, torch.nn.BatchNorm2d) for m in init.modules())
+    assert torch.allclose(log_size(False), ref, atol=1e-4)          # the eval function is kept
+    init.eval()
+    for m in init.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.momentum = 0.0                                       # keep the stats while we look in train mode
+    assert torch.allclose(log_size(True), ref, atol=1e-3)           # and training mode computes it too
