@@ -24,6 +24,19 @@ def _need_train_extra():
         raise SixdError("this command needs the training extra: pip install 'sixd[train]'")
 
 
+def resumed_train_config(out: Path, stage: str, tc):
+    """The settings a resumed run continues with: those in its checkpoint (stage2.pt for --stage 2 when
+    there is one, else stage1.pt), the threads of this call; the options given again override them."""
+    from dataclasses import fields
+    from sixd_models import train as tr
+    src = out / "stage2.pt" if stage == "2" and (out / "stage2.pt").exists() else out / "stage1.pt"
+    if not src.exists():
+        return tc
+    saved = tr.load_checkpoint(src).get("train_cfg", {})
+    known = {f.name for f in fields(tc)} - {"threads"}
+    return replace(tc, **{k: v for k, v in saved.items() if k in known})
+
+
 def _check_run_folder(out: Path, found: list[Path], names: list[str], resume: bool) -> None:
     """A run folder holding a checkpoint (found) is continued only with --resume; --resume needs one."""
     if found and not resume:
@@ -108,7 +121,7 @@ def train(
     batch: Optional[int] = typer.Option(None, "--batch"),
     lr: Optional[float] = typer.Option(None, "--lr"),
     threads: int = typer.Option(2, "--threads"),
-    seed: int = typer.Option(0, "--seed"),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Random seed (default 0; a resumed run keeps its own)."),
     init_from: Optional[Path] = typer.Option(None, "--init-from",
                                              help="Start stage 1 from the matching weights of another run's checkpoint, "
                                                   "or from a pose bundle folder (its ONNX graphs mapped back to torch; "
@@ -152,7 +165,7 @@ def train(
                             "give one of them")
         if resume and (out / "stage1.pt").exists():
             tr.check_resumable(tr.load_checkpoint(out / "stage1.pt"), ids, cfg, out / "stage1.pt")
-        tc = TrainConfig(threads=threads, seed=seed)
+        tc = TrainConfig(threads=threads)
         if stage2_loss not in (None, "mse", "l1"):
             raise SixdError(f"--stage2-loss {stage2_loss!r}: use mse or l1")
         for flag, v in (("--occlude", occlude), ("--min-visib", min_visib)):
@@ -160,8 +173,8 @@ def train(
                 raise SixdError(f"{flag} {v}: give a fraction in [0, 1]")
         kw = {k: v for k, v in dict(stage1_iters=stage1_iters, stage2_iters=stage2_iters, batch_size=batch, lr=lr,
                                     stage2_loss=stage2_loss, bf16=bf16, occlude=occlude,
-                                    min_visib_fract=min_visib).items() if v is not None}
-        tc = replace(tc, **kw)
+                                    min_visib_fract=min_visib, seed=seed).items() if v is not None}
+        tc = replace(resumed_train_config(out, stage, tc) if resume else tc, **kw)
         metas = [object_meta(models_dir, o) for o in ids]
         recipe = {"config": cfg.name, "data": [str(d) for d in data], "hardware": _hardware()}
         out.mkdir(parents=True, exist_ok=True)
@@ -175,7 +188,7 @@ def train(
         for o, m in zip(ids, metas):
             if len(saved.get(str(o), [])) != cfg.n_keypoints:
                 mesh = load_mesh(Path(m["model_path"]))
-                saved[str(o)] = surface_keypoints(mesh.vertices, mesh.faces, cfg.n_keypoints, seed=seed).round(5).tolist()
+                saved[str(o)] = surface_keypoints(mesh.vertices, mesh.faces, cfg.n_keypoints, seed=tc.seed).round(5).tolist()
         kp_path.write_text(json.dumps(saved))
         kp = np.array([saved[str(o)] for o in ids])
         with _progress() as pg:

@@ -419,3 +419,24 @@ def test_cli_occlude_and_min_visib_are_recorded_and_checked(tiny_data, lmo_root,
     assert r.exit_code == 0, r.output
     tc = load_checkpoint(tmp_path / "r" / "stage1.pt")["train_cfg"]
     assert tc["occlude"] == 0.5 and tc["min_visib_fract"] == 0.2
+
+
+def test_cli_resume_keeps_the_runs_own_settings_unless_given_again(tiny_data, lmo_root, tmp_path):
+    """`sixd train --resume` continues with the checkpoint's learning rate, occlusion and seed (not the
+    defaults); an option given again overrides its setting."""
+    from typer.testing import CliRunner
+    from sixd_cli.main import app
+    from sixd_models.train import load_checkpoint
+    run = tmp_path / "r"
+    base = ["train", str(tiny_data), "--models-dir", str(lmo_root / "models"), "--out", str(run),
+            "--config", "tiny", "--stage", "1", "--batch", "2", "--obj", "duck"]
+    r = CliRunner().invoke(app, base + ["--stage1-iters", "1", "--lr", "0.0005", "--occlude", "0.5", "--seed", "7"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(app, base + ["--resume", "--stage1-iters", "2"])
+    assert r.exit_code == 0, r.output
+    tc = load_checkpoint(run / "stage1.pt")["train_cfg"]
+    assert (tc["lr"], tc["occlude"], tc["seed"], tc["stage1_iters"]) == (0.0005, 0.5, 7, 2)
+    r = CliRunner().invoke(app, base + ["--resume", "--stage1-iters", "3", "--lr", "0.0002"])
+    assert r.exit_code == 0, r.output
+    tc = load_checkpoint(run / "stage1.pt")["train_cfg"]
+    assert (tc["lr"], tc["occlude"], tc["seed"]) == (0.0002, 0.5, 7)
