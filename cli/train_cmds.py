@@ -24,17 +24,16 @@ def _need_train_extra():
         raise SixdError("this command needs the training extra: pip install 'sixd[train]'")
 
 
-def resumed_train_config(out: Path, stage: str, tc):
-    """The settings a resumed run continues with: those in its checkpoint (stage2.pt for --stage 2 when
-    there is one, else stage1.pt), the threads of this call; the options given again override them."""
+def resumed_config(checkpoint: Path, tc):
+    """tc with the training settings saved in checkpoint (its train_cfg), threads excepted: a resumed
+    run goes on as it was trained (learning rate, augmentation, seed ...); the options given again
+    are applied after this."""
     from dataclasses import fields
-    from sixd_models import train as tr
-    src = out / "stage2.pt" if stage == "2" and (out / "stage2.pt").exists() else out / "stage1.pt"
-    if not src.exists():
-        return tc
-    saved = tr.load_checkpoint(src).get("train_cfg", {})
-    known = {f.name for f in fields(tc)} - {"threads"}
-    return replace(tc, **{k: v for k, v in saved.items() if k in known})
+    from sixd_models.train import load_checkpoint
+    saved = load_checkpoint(checkpoint).get("train_cfg", {})
+    known = {f.name: f for f in fields(tc)}
+    return replace(tc, **{k: tuple(v) if isinstance(getattr(tc, k), tuple) else v for k, v in saved.items()
+                          if k in known and k != "threads"})
 
 
 def _check_run_folder(out: Path, found: list[Path], names: list[str], resume: bool) -> None:
@@ -174,7 +173,10 @@ def train(
         kw = {k: v for k, v in dict(stage1_iters=stage1_iters, stage2_iters=stage2_iters, batch_size=batch, lr=lr,
                                     stage2_loss=stage2_loss, bf16=bf16, occlude=occlude,
                                     min_visib_fract=min_visib, seed=seed).items() if v is not None}
-        tc = replace(resumed_train_config(out, stage, tc) if resume else tc, **kw)
+        if resume:                              # stage2.pt's settings for --stage 2 when there is one
+            src = out / "stage2.pt" if stage == "2" and (out / "stage2.pt").exists() else out / "stage1.pt"
+            tc = resumed_config(src, tc) if src.exists() else tc
+        tc = replace(tc, **kw)
         metas = [object_meta(models_dir, o) for o in ids]
         recipe = {"config": cfg.name, "data": [str(d) for d in data], "hardware": _hardware()}
         out.mkdir(parents=True, exist_ok=True)
@@ -244,12 +246,14 @@ def train_detector_cmd(
     iters: Optional[int] = typer.Option(None, "--iters", help="Training iterations (default 8000)."),
     batch: Optional[int] = typer.Option(None, "--batch", help="Images per batch (default 16)."),
     lr: Optional[float] = typer.Option(None, "--lr"),
-    box: str = typer.Option("visib", "--box", help="Training boxes: visib (visible part) or obj (whole object)."),
+    box: Optional[str] = typer.Option(None, "--box", help="Training boxes: visib (visible part, the default) or obj "
+                                                           "(whole object)."),
     checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every"),
     threads: int = typer.Option(2, "--threads"),
-    seed: int = typer.Option(0, "--seed"),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Random seed (default 0; a resumed run keeps its own)."),
     resume: bool = typer.Option(False, "--resume",
-                                help="Continue the run in --out from its detector.pt (same objects and config)."),
+                                help="Continue the run in --out from its detector.pt (same objects and config, "
+                                     "its own settings unless given again)."),
     bf16: Optional[bool] = typer.Option(None, "--bf16/--no-bf16",
                                         help="bfloat16 autocast (default: where the CPU has bf16 instructions)."),
     init_from: Optional[Path] = typer.Option(None, "--init-from",
@@ -267,7 +271,7 @@ def train_detector_cmd(
         from sixd_models.train import load_checkpoint
         ids = list(dict.fromkeys(resolve_obj(o) for o in obj))
         cfg = get_detector_config(config)
-        if box not in ("visib", "obj"):
+        if box not in (None, "visib", "obj"):
             raise SixdError(f"--box {box!r}: use visib (the visible part) or obj (the whole object)")
         for o in ids:
             object_meta(models_dir, o)                   # every object is in models_info.json
@@ -285,8 +289,9 @@ def train_detector_cmd(
         for k, v in kw.items():
             if v <= 0:
                 raise SixdError(f"--{k.replace('_size', '').replace('_', '-')} must be > 0, got {v}")
-        tc = replace(DetectorTrainConfig(threads=threads, seed=seed, box=box), **kw,
-                     **({} if bf16 is None else {"bf16": bf16}))
+        tc = DetectorTrainConfig(threads=threads)
+        tc = replace(resumed_config(ck, tc) if resume else tc, **kw,
+                     **{k: v for k, v in dict(seed=seed, box=box, bf16=bf16).items() if v is not None})
         recipe = {"config": cfg.name, "data": [str(d) for d in data], "hardware": _hardware()}
         with _progress() as pg:
             cb = _loss_callback(pg)

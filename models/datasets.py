@@ -257,7 +257,7 @@ class RoiSampler:
         for b, i in enumerate(picks):
             it = self.inst[i]
             box, plane = it.bbox, None
-            if augment and rng.random() < self.tcfg.occlude:
+            if augment and self.tcfg.occlude > 0 and rng.random() < self.tcfg.occlude:   # 0: the old draws
                 box, plane = occlusion_cut(it.bbox, rng)          # the detector then sees the visible part
             if augment:
                 roi = dynamic_zoom_in(box, R, rng, cfg.pad_ratio, self.tcfg.dzi_scale, self.tcfg.dzi_shift)
@@ -273,7 +273,6 @@ class RoiSampler:
         x = rois.astype(np.float32).transpose(0, 3, 1, 2) / 255.0
         obj = np.array([self.inst[i].obj for i in picks], np.int64)
         return {"roi": np.ascontiguousarray(x), "heatmaps": heat, "keypoints": kps, "obj": obj, "log_size": sizes}
-
 
     def _texture(self, rng: np.random.Generator, size: int) -> np.ndarray:
         """(size,size,3) uint8: a random square of a random training image (its objects, clutter and

@@ -256,8 +256,6 @@ def recalibrate_batchnorm(module, batches, forward=None) -> int:
                         "network in the calibration forward")
     for m in bns:
         n, s, ss = acc[id(m)]
-        if not n:
-            continue
         mu = s / n
         var = (ss / n - mu * mu).clamp_min(1e-8)
         a = m.weight.double() / torch.sqrt(m.running_var.double() + m.eps)
@@ -336,10 +334,9 @@ def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: Mo
         obj = torch.from_numpy(b["obj"])
         x = torch.from_numpy(b["roi"])
         with _autocast(tcfg):
-            hm, f_app = init(x.contiguous(memory_format=torch.channels_last), obj)
+            hm, _, ls = initializer_forward(init, x.contiguous(memory_format=torch.channels_last), obj)
             loss = heatmap_loss(hm.float(), torch.from_numpy(b["heatmaps"]))
-            if cfg.size_head:
-                ls = init.log_size(f_app, obj)
+            if ls is not None:
                 loss = loss + tcfg.size_weight * size_loss(ls, torch.from_numpy(b["log_size"]))
         _optimise(opt, loss)
         _report(run_dir, 1, it + 1, total, loss.item(), opt, wall0 + time.time() - t0, tcfg, progress)

@@ -586,3 +586,22 @@ def test_measure_detector_merges_splits_into_one_accuracy_record(lmo_root, tmp_p
     assert rec["duck"]["real_lmo"]["recall_top1_iou50"] == ref[9]["recall_top1"] == rec["duck"]["again"]["recall_top1_iou50"]
     assert rec["glue"]["real_lmo"]["command"].startswith("made by X && python benchmarks/measure_detector.py")
     assert not rec["glue"]["again"]["command"].startswith("made by X")
+
+
+def test_train_detector_resume_keeps_the_runs_own_settings(multi_data, lmo_root, tmp_path):
+    """`sixd train-detector --resume` goes on with the checkpoint's learning rate, seed and boxes (not
+    the defaults); an option given again overrides its setting."""
+    from sixd_models.train import load_checkpoint
+    run = tmp_path / "run"
+    base = ["train-detector", str(multi_data), "--obj", "duck", "--obj", "eggbox", "--models-dir",
+            str(lmo_root / "models"), "--out", str(run), "--config", "tiny", "--batch", "2"]
+    r = runner.invoke(app, base + ["--iters", "1", "--lr", "0.0005", "--seed", "3", "--box", "obj"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, base + ["--iters", "2", "--resume"])
+    assert r.exit_code == 0, r.output
+    tc = load_checkpoint(run / "detector.pt")["train_cfg"]
+    assert (tc["lr"], tc["seed"], tc["box"], tc["iters"]) == (0.0005, 3, "obj", 2)
+    r = runner.invoke(app, base + ["--iters", "3", "--resume", "--lr", "0.0002"])
+    assert r.exit_code == 0, r.output
+    tc = load_checkpoint(run / "detector.pt")["train_cfg"]
+    assert (tc["lr"], tc["seed"], tc["box"]) == (0.0002, 3, "obj")
