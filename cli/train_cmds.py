@@ -83,6 +83,8 @@ def synth(
                                 "and behind the targets at their depth (needs --backgrounds for photo textures)."),
     photo_fraction: float = typer.Option(0.5, "--photo-fraction", help="Share (0-1) of the backgrounds that are "
                                          "photos from --backgrounds."),
+    occluders: float = typer.Option(0.0, "--occluders", help="Probability (0-1) that a target gets a photo-textured "
+                                    "shape in front of it that hides its lower part, as on a cluttered table."),
 ):
     """Render synthetic training images in BOP format (rgb, depth, mask_visib, scene_gt*, camera)."""
     def go():
@@ -96,7 +98,7 @@ def synth(
             task = pg.add_task("synth", total=n, info="")
             generate(models_dir, ids, n, out, seed=seed, scene_id=scene_id, objects_per_image=(1, per_image),
                      n_distractors=(0, distractors), backend=backend, split=split, backgrounds_dir=backgrounds, poses=poses,
-                     cluster=cluster, clutter=(0, clutter), photo_fraction=photo_fraction,
+                     cluster=cluster, clutter=(0, clutter), photo_fraction=photo_fraction, occluders=occluders,
                      progress=lambda i, tot: pg.update(task, completed=i))
         console.print(f"{n} images written under {out}")
         if split == "test":

@@ -356,7 +356,7 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
              n_distractors=(0, 3), backend: str = "auto", scene_id: int = 0, progress=None,
              backgrounds_dir=None, min_visib_fract: float = 0.1, center_margin: float = 0.05,
              split: str = "train", poses: str = "uniform", cluster: float = 0.0, clutter=(0, 0),
-             photo_fraction: float = 0.5) -> dict:
+             photo_fraction: float = 0.5, occluders: float = 0.0) -> dict:
     """Render n_images synthetic BOP images of the objects obj_ids (BOP ids, models_dir/obj_XXXXXX.ply).
 
     K: (3,3) intrinsics (default LM-O), image width x height px. dist_range_mm: (min, max) depth of
@@ -375,6 +375,9 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
     LM-O); each is shaded under the scene's light and textured in the image plane by a crop of a
     background photo (`_sample_clutter`). (0, 0): none, and the output is as before, byte for byte.
     photo_fraction: share of the backgrounds that are photos from backgrounds_dir (0.5 before).
+    occluders: probability that each target gets a photo-textured shape in front of it, below its centre
+    in the image, hiding its lower part as the things in front of an object on a table do
+    (`_sample_front_occluders`). 0: none, and the output is as before, byte for byte.
 
     Writes out_dir/camera.json and out_dir/train/{scene_id:06d}/ (BOP layout; depth uint16 mm,
     depth_scale 1). scene_gt_info: bbox_obj from the full silhouette (may extend past the image),
@@ -399,6 +402,8 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
         raise SixdError(f"bad clutter range {clutter}; give (min, max) with 0 <= min <= max")
     if not 0.0 <= float(photo_fraction) <= 1.0:
         raise SixdError(f"photo_fraction must be in [0, 1], got {photo_fraction}")
+    if not 0.0 <= float(occluders) <= 1.0:
+        raise SixdError(f"occluders must be a probability in [0, 1], got {occluders}")
     zmin, zmax = (float(x) for x in dist_range_mm)
     if not (0 < zmin <= zmax):
         raise SixdError(f"bad dist_range_mm {dist_range_mm}; give (min, max) in mm, min > 0")
@@ -436,6 +441,8 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
                                           prior, cam, cluster)
                 distractors = _sample_distractors(rng, library, targets, dlo, dhi, K, W, H, zmin, zmax)
                 clutter_objs = _sample_clutter(rng, library, meshes, targets, clo, chi, K) if chi > 0 else []
+                if occluders > 0:
+                    clutter_objs += _sample_front_occluders(rng, library, meshes, targets, float(occluders), K)
                 light = _sample_light(rng, None if cam is None else cam[:, 2])
                 objs = [(meshes[o], R, t, m) for o, R, t, m in targets] + distractors + clutter_objs
                 out = renderer.render(objs, K, light)
@@ -556,6 +563,32 @@ def _sample_clutter(rng, library, meshes, targets, lo, hi, K):
         g = float(rng.uniform(0.7, 1.3))
         spec = float(rng.uniform(0.0, 0.4)) if rng.random() < 0.5 else 0.0
         out.append((mesh, s * R, t, Material(color_gain=(g, g, g), specular=spec, shininess=float(rng.uniform(5, 60)))))
+    return out
+
+
+def _sample_front_occluders(rng, library, meshes, targets, p: float, K):
+    """[(mesh, s * R, t, Material)]: with probability p per target, a primitive in front of it (its centre
+    at 0.55-0.85 times the target's depth), centred 0.5-1.3 projected target radii r below the target's
+    centre in the image (within 35 degrees of straight down), 1-2 r across: it hides the target's lower
+    part, as the objects standing in front of it on a table do. White albedo: `_texture_clutter` gives it
+    a photo texture."""
+    out = []
+    for o, Rt, tt, _ in targets:
+        if rng.random() >= p:
+            continue
+        mesh = library[int(rng.integers(len(library)))]
+        c = Rt @ meshes[o].center + tt
+        z = c[2] * rng.uniform(0.55, 0.85)
+        r_px = meshes[o].radius * K[0, 0] / c[2]
+        a = np.pi / 2 + rng.uniform(-0.61, 0.61)           # image v points down
+        d = rng.uniform(0.5, 1.3) * r_px
+        p_c = K @ c
+        u, v = p_c[:2] / p_c[2] + d * np.array([np.cos(a), np.sin(a)])
+        s = rng.uniform(1.0, 2.0) * r_px * z / K[0, 0]     # max extent, mm
+        t = np.linalg.solve(K, np.array([u, v, 1.0])) * z
+        g = float(rng.uniform(0.7, 1.3))
+        out.append((mesh, s * random_rotation(rng), t, Material(color_gain=(g, g, g), specular=float(rng.uniform(0, 0.3)),
+                                                               shininess=float(rng.uniform(5, 60)))))
     return out
 
 

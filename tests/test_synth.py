@@ -280,3 +280,31 @@ def test_clutter_sits_beside_the_targets_and_zero_changes_nothing(scene, tmp_pat
         generate(MODELS, [9], 1, tmp_path / "o", clutter=(3, 1))
     with pytest.raises(SixdError, match="photo_fraction"):
         generate(MODELS, [9], 1, tmp_path / "o", photo_fraction=2.0)
+
+
+def test_front_occluders_hide_the_lower_part_and_zero_changes_nothing(scene, tmp_path):
+    """occluders=1: every target gets a shape nearer the camera than itself that covers pixels of its
+    full silhouette, more of them below its projected centre than above; occluders=0: the images as before."""
+    kw = dict(seed=3, objects_per_image=(1, 3), n_distractors=(1, 3))
+    generate(MODELS, [9, 1], 2, tmp_path / "o0", occluders=0.0, **kw)
+    assert (tmp_path / "o0/train/000000/rgb/000001.png").read_bytes() == \
+        (scene[0] / "train/000000/rgb/000001.png").read_bytes()
+    generate(MODELS, [8], 4, tmp_path / "f", seed=2, n_distractors=(0, 0), occluders=1.0, min_visib_fract=0.0)
+    d = tmp_path / "f/train/000000"
+    gt, info, cam = load(d / "scene_gt.json"), load(d / "scene_gt_info.json"), load(tmp_path / "f/camera.json")
+    below, hidden = [], []
+    for im in gt:
+        t = np.array(gt[im][0]["cam_t_m2c"])
+        v_c = cam["fy"] * t[1] / t[2] + cam["cy"]
+        depth = cv2.imread(str(d / f"depth/{int(im):06d}.png"), cv2.IMREAD_UNCHANGED).astype(float)
+        mask = cv2.imread(str(d / f"mask_visib/{int(im):06d}_000000.png"), 0) > 0
+        x, y, w, h = info[im][0]["bbox_obj"]
+        win = np.zeros_like(mask)
+        win[max(y, 0):y + h, max(x, 0):x + w] = True
+        front = win & ~mask & (depth > 0) & (depth < t[2])         # nearer than the target, inside its box
+        rows = np.nonzero(front)[0]
+        below.append(len(rows) > 0 and np.mean(rows > v_c) > 0.5)
+        hidden.append(info[im][0]["visib_fract"] < 0.98)
+    assert np.mean(below) >= 0.75 and np.mean(hidden) >= 0.75, (below, hidden)
+    with pytest.raises(SixdError, match="occluders"):
+        generate(MODELS, [9], 1, tmp_path / "x", occluders=1.5)
