@@ -212,6 +212,34 @@ def _hardware() -> str:
     return f"{m['cpu']}, {m['cores']} cores, torch {m['versions']['torch']}"
 
 
+@app.command()
+def average(
+    checkpoints: List[Path] = typer.Argument(..., help="stage1.pt (or stage2.pt) files of fine-tunes of one network, "
+                                                       "and the network itself (`sixd train --init-from B --lr 0 "
+                                                       "--stage1-iters 1` gives a bundle's)."),
+    out: Path = typer.Option(..., "--out", help="Run folder to write: stage1.pt, keypoints.json."),
+    weights: Optional[str] = typer.Option(None, "--weights", help="Comma-separated weight per checkpoint "
+                                          "(default: equal)."),
+):
+    """Average the initializer weights of fine-tunes of one network (WiSE-FT): out/stage1.pt, which
+    `sixd train --stage 2 --out OUT` and `sixd export` take as any run's."""
+    def go():
+        _need_train_extra()
+        from sixd_models.train import average_initializers
+        for c in checkpoints:
+            if not c.is_file():
+                raise SixdError(f"checkpoint {c} not found")
+        if (out / "stage1.pt").exists():
+            raise SixdError(f"{out} already holds stage1.pt: choose another --out")
+        try:
+            w = [1.0] * len(checkpoints) if weights is None else [float(x) for x in weights.split(",")]
+        except ValueError:
+            raise SixdError(f"--weights {weights!r}: give one number per checkpoint, comma-separated") from None
+        path = average_initializers(checkpoints, w, out)
+        console.print(f"averaged {len(checkpoints)} checkpoints into {path}")
+    run_guarded(go)
+
+
 @app.command("export")
 def export_cmd(
     checkpoint: Path = typer.Argument(..., help="stage2.pt from `sixd train`."),

@@ -273,6 +273,51 @@ def initializer_forward(init, roi, obj):
     return hm, f_app, None if init.size_head is None else init.log_size(f_app, obj)
 
 
+def average_initializers(paths, weights, out_dir: Path) -> Path:
+    """Weight averaging of fine-tunes (WiSE-FT, Wortsman et al., CVPR 2022; "model soups", ICML 2022):
+    theta = sum_i w_i theta_i over the initializer tensors of stage-1 checkpoints (BatchNorm running
+    statistics included) of one config, object list and keypoint set, such as fine-tunes of one start
+    and the start itself; the weights are normalised to sum 1. Writes out_dir/stage1.pt (the last
+    checkpoint's settings and optimiser state, so `sixd train --stage 2` and `--resume` take it; its
+    recipe names the parts and weights) and out_dir/keypoints.json -> the stage1.pt path."""
+    paths = [Path(p) for p in paths]
+    w = np.asarray(weights, np.float64)
+    if len(paths) < 2 or len(w) != len(paths) or not np.all(np.isfinite(w)) or (w < 0).any() or w.sum() <= 0:
+        raise SixdError(f"give two or more checkpoints and one weight >= 0 for each (got {len(paths)} checkpoints, "
+                        f"weights {list(weights)})")
+    w = w / w.sum()
+    cks = [load_checkpoint(p) for p in paths]
+    first, last = cks[0], cks[-1]
+    for p, ck in zip(paths, cks):
+        if "initializer" not in ck or "model_cfg" not in ck:
+            raise SixdError(f"{p} is not a stage-1 or stage-2 checkpoint of `sixd train`")
+        ids = [int(o) for o in ck.get("obj_ids", [ck.get("obj_id")])]
+        if ids != [int(o) for o in first.get("obj_ids", [first.get("obj_id")])] or \
+                config_from_dict(ck["model_cfg"]) != config_from_dict(first["model_cfg"]):
+            raise SixdError(f"{p} was trained for other objects or with another config than {paths[0]}: "
+                            "only fine-tunes of one network can be averaged")
+        if not np.allclose(np.asarray(ck["keypoints_3d"]), np.asarray(first["keypoints_3d"]), atol=1e-3):
+            raise SixdError(f"{p} has other keypoints than {paths[0]}: only fine-tunes of one network can be averaged")
+    sd = {}
+    for k, v in last["initializer"].items():
+        if v.is_floating_point():
+            sd[k] = sum(float(wi) * ck["initializer"][k].double() for wi, ck in zip(w, cks)).to(v.dtype)
+        else:
+            sd[k] = v.clone()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    recipe = {**(last.get("recipe") or {}),
+              "averaged": {"method": "weight averaging (WiSE-FT)", "weights": [round(float(x), 6) for x in w],
+                           "checkpoints": [str(p) for p in paths],
+                           "recipes": [source_recipe(ck) for ck in cks]}}
+    ids = [int(o) for o in last.get("obj_ids", [last.get("obj_id")])]
+    kp = np.asarray(last["keypoints_3d"], np.float64).reshape(len(ids), -1, 3)
+    (out_dir / "keypoints.json").write_text(json.dumps({str(o): k.round(5).tolist() for o, k in zip(ids, kp)}))
+    path = out_dir / "stage1.pt"
+    save_checkpoint(path, **{**last, "initializer": sd, "recipe": recipe})
+    return path
+
+
 def check_resumable(ck: dict, ids: list[int], cfg: ModelConfig, path: Path) -> None:
     """Refuse to continue a checkpoint made for other objects (BOP ids, in order) or another config."""
     cfg = replace(cfg, n_objects=len(ids))

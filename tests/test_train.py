@@ -440,3 +440,41 @@ def test_cli_resume_keeps_the_runs_own_settings_unless_given_again(tiny_data, lm
     assert r.exit_code == 0, r.output
     tc = load_checkpoint(run / "stage1.pt")["train_cfg"]
     assert (tc["lr"], tc["occlude"], tc["seed"]) == (0.0002, 0.5, 7)
+
+
+def test_average_initializers_is_the_weighted_mean_and_stage2_takes_it(tiny_run, tiny_data, tmp_path):
+    """sixd average: every float tensor of the averaged initializer is sum w_i theta_i (weights
+    normalised), weights (1, 0) give the first network back exactly, the folder trains on in stage 2,
+    and checkpoints of other objects or bad weights are refused in one line."""
+    from typer.testing import CliRunner
+    from cli.main import app
+    from sixd_infer.errors import SixdError
+    from sixd_models import train as tr
+    a = tiny_run / "stage1.pt"
+    src = tr.load_checkpoint(a)
+    tc = replace(TrainConfig(**src["train_cfg"]), stage1_iters=2, lr=1e-2)
+    tr.stage1(tmp_path / "ft", [tiny_data], 9, src["keypoints_3d"], PRESETS["tiny"], tc, src["metas"], init_from=a)
+    b = tmp_path / "ft" / "stage1.pt"
+    A, B = src["initializer"], tr.load_checkpoint(b)["initializer"]
+    moved = [k for k in A if A[k].is_floating_point() and not torch.equal(A[k], B[k])]
+    assert len(moved) > 10                                            # the fine-tune changed the weights
+    r = CliRunner().invoke(app, ["average", str(a), str(b), "--weights", "1,3", "--out", str(tmp_path / "avg")])
+    assert r.exit_code == 0, r.output
+    M = tr.load_checkpoint(tmp_path / "avg" / "stage1.pt")
+    for k in moved:
+        assert torch.allclose(M["initializer"][k], 0.25 * A[k] + 0.75 * B[k], atol=1e-6), k
+    assert M["recipe"]["averaged"]["weights"] == [0.25, 0.75]
+    tr.average_initializers([a, b], [1, 0], tmp_path / "first")
+    F1 = tr.load_checkpoint(tmp_path / "first" / "stage1.pt")["initializer"]
+    assert all(torch.equal(F1[k], A[k]) for k in A if A[k].is_floating_point())
+    tr.stage2(tmp_path / "avg", [tiny_data], replace(tc, stage2_iters=1))
+    s2 = tr.load_checkpoint(tmp_path / "avg" / "stage2.pt")
+    assert all(torch.equal(s2["initializer"][k], M["initializer"][k]) for k in moved)
+    other = dict(tr.load_checkpoint(b), obj_ids=[1])
+    tr.save_checkpoint(tmp_path / "other.pt", **other)
+    with pytest.raises(SixdError, match="other objects"):
+        tr.average_initializers([a, tmp_path / "other.pt"], [1, 1], tmp_path / "x")
+    r = CliRunner().invoke(app, ["average", str(a), str(b), "--weights", "1,x", "--out", str(tmp_path / "y")])
+    assert r.exit_code != 0 and "--weights" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(app, ["average", str(a), str(b), "--weights", "1", "--out", str(tmp_path / "z")])
+    assert r.exit_code != 0 and "one weight" in r.output
