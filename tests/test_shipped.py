@@ -65,7 +65,11 @@ def test_every_lmo_object_has_a_shipped_bundle(name, monkeypatch):
     for split in ("synthetic", "real_lmo"):
         assert "sixd bop" in acc[split]["command"] and "sixd eval" in acc[split]["command"]
     r = b.manifest.recipe                                   # how to rebuild it: data, config, lineage
-    assert r["config"] == "lite" and r["data"] and r["init_from_recipe"]["pretrained"].startswith("efficientnet")
+    assert r["config"] == "lite" and r["data"]
+    lineage, pretrained = r, None                           # warm starts back to the ImageNet weights
+    while lineage and pretrained is None:
+        pretrained, lineage = lineage.get("pretrained"), lineage.get("init_from_recipe")
+    assert pretrained and pretrained.startswith("efficientnet")
 
 
 @pytest.mark.parametrize("name", LMO_NAMES)
