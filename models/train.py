@@ -288,12 +288,13 @@ def average_initializers(paths, weights, out_dir: Path) -> Path:
     w = w / w.sum()
     cks = [load_checkpoint(p) for p in paths]
     first, last = cks[0], cks[-1]
+
+    def obj_ids(ck):
+        return [int(o) for o in ck.get("obj_ids", [ck.get("obj_id")])]
     for p, ck in zip(paths, cks):
         if "initializer" not in ck or "model_cfg" not in ck:
             raise SixdError(f"{p} is not a stage-1 or stage-2 checkpoint of `sixd train`")
-        ids = [int(o) for o in ck.get("obj_ids", [ck.get("obj_id")])]
-        if ids != [int(o) for o in first.get("obj_ids", [first.get("obj_id")])] or \
-                config_from_dict(ck["model_cfg"]) != config_from_dict(first["model_cfg"]):
+        if obj_ids(ck) != obj_ids(first) or config_from_dict(ck["model_cfg"]) != config_from_dict(first["model_cfg"]):
             raise SixdError(f"{p} was trained for other objects or with another config than {paths[0]}: "
                             "only fine-tunes of one network can be averaged")
         if not np.allclose(np.asarray(ck["keypoints_3d"]), np.asarray(first["keypoints_3d"]), atol=1e-3):
@@ -310,7 +311,7 @@ def average_initializers(paths, weights, out_dir: Path) -> Path:
               "averaged": {"method": "weight averaging (WiSE-FT)", "weights": [round(float(x), 6) for x in w],
                            "checkpoints": [str(p) for p in paths],
                            "recipes": [source_recipe(ck) for ck in cks]}}
-    ids = [int(o) for o in last.get("obj_ids", [last.get("obj_id")])]
+    ids = obj_ids(last)
     kp = np.asarray(last["keypoints_3d"], np.float64).reshape(len(ids), -1, 3)
     (out_dir / "keypoints.json").write_text(json.dumps({str(o): k.round(5).tolist() for o, k in zip(ids, kp)}))
     path = out_dir / "stage1.pt"
