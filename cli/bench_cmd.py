@@ -54,7 +54,9 @@ def render(res: dict, command: str | None = None, out=None) -> None:
     s_ort, s_t, s_8 = res["single"]["ort"], res["single"].get("torch"), res["single"].get("int8")
     b_ort, b_t, b_8 = res["batched"]["ort"], res["batched"].get("torch"), res["batched"].get("int8")
     n = res["options"]["repeats"]
-    t = Table(title=f"one object per call (PoseEstimator.predict), ms over {n} runs after a warm-up")
+    dv = res["bundle"].get("diffusion_views", 1)
+    t = Table(title=f"one object per call (PoseEstimator.predict, diffusion path"
+                    f"{f', {dv} views' if dv > 1 else ''}), ms over {n} runs after a warm-up")
     for col in (("stage", "ort\nmedian", "ort\np90") + (("torch\nmedian", "torch\np90", "torch /\nort") if s_t else ())
                 + (("int8\nmedian", "int8\np90", "ort /\nint8") if s_8 else ())):
         t.add_column(col, justify="left" if col == "stage" else "right")

@@ -38,8 +38,9 @@ def bop(
     int8: bool = typer.Option(False, "--int8", help="Use the objects' int8 bundles (sixd quantize variants)."),
     translation: Optional[str] = typer.Option(None, "--translation",
                                               help="pnp, size_head or fused (default: the bundle's choice)."),
-    views: Optional[int] = typer.Option(None, "--views", help="Heatmap path: 1, 3, 7 or 11 views of each box, "
-                                        "keypoints and depth combined by the median (default: the bundle's)."),
+    views: Optional[int] = typer.Option(None, "--views", help="1, 3, 7 or 11 views of each box, keypoints and "
+                                        "depth combined by the median; on the diffusion path their keypoints anchor "
+                                        "one denoising (default: the bundle's)."),
     drop_failed: bool = typer.Option(False, "--drop-failed",
                                      help="Write no row for a pose that fails PnP's checks (default: write its "
                                           "best-effort pose with a near-zero score; BOP counts a missing one as wrong)."),

@@ -67,7 +67,7 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
         check_inputs(img, K, bb)              # bad input fails before any model is loaded
     check_options(steps, samples, seed)
     if views is not None:
-        check_views(views, bool(diffusion))   # before the detector runs
+        check_views(views)   # before the detector runs
     est = None
     if oid is None:                           # --model without --obj: the bundle's own object
         est = PoseEstimator.from_bundle(Path(model), model_dir, threads=threads, device=device,
@@ -151,7 +151,8 @@ def show(pose) -> None:
     t.add_row("R", "\n".join("  ".join(f"{v:+.5f}" for v in row) for row in R))
     t.add_row("t (mm)", "  ".join(f"{v:.2f}" for v in pose.t))
     t.add_row("score", f"{pose.score:.3f}")
-    t.add_row("mode", "diffusion (MoC -> DDIM)" if pose.samples_2d is not None else
+    t.add_row("mode", ("diffusion (MoC -> DDIM)" + (f", anchored at the median of {pose.views} views"
+                                                    if pose.views > 1 else "")) if pose.samples_2d is not None else
               "heatmap argmax" + (f", median of {pose.views} views" if pose.views > 1 else ""))
     t.add_row("translation", {"pnp": "PnP", "size_head": "PnP ray, size-head depth",
                               "fused": "PnP ray, mean of PnP and size-head depth"}[pose.translation])
@@ -183,9 +184,9 @@ def predict(
     int8: bool = typer.Option(False, "--int8", help="Use the object's int8 bundle (faster; accuracy in `sixd models`)."),
     translation: Optional[str] = typer.Option(None, "--translation",
                                               help="pnp, size_head or fused (default: the bundle's choice)."),
-    views: Optional[int] = typer.Option(None, "--views", help="Heatmap path: 1, 3, 7 or 11 views of the box "
-                                        "(it, scaled +-10 %, shifted +-5 %), keypoints and depth combined by the "
-                                        "median (default: the bundle's)."),
+    views: Optional[int] = typer.Option(None, "--views", help="1, 3, 7 or 11 views of the box (it, scaled "
+                                        "+-10 %, shifted +-5 %), keypoints and depth combined by the median; on the "
+                                        "diffusion path their keypoints anchor one denoising (default: the bundle's)."),
 ):
     """6D pose of one known object in a photo, from its box (--bbox, else the installed detector's best
     box of the object) and the camera intrinsics."""
@@ -224,7 +225,8 @@ def models_cmd(model_dir: Optional[Path] = typer.Option(None, "--model-dir", hel
             if (oid, prec) in seen:
                 continue
             seen.add((oid, prec))
-            mode = m.default_mode + (f" ({m.views} views)" if m.default_mode == "heatmap" and m.views > 1 else "")
+            v = m.views if m.default_mode == "heatmap" else m.diffusion_views
+            mode = m.default_mode + (f" ({v} views)" if v > 1 else "")
             t.add_row(escape(name), str(oid), escape(str(m.model_config.get("name", "?"))), prec, mode,
                       m.translation, accuracy_summary(m, name), escape(str(path)))
         console.print(t)
@@ -254,6 +256,9 @@ def configure_cmd(
     default_mode: Optional[str] = typer.Option(None, "--default-mode", help="diffusion or heatmap."),
     translation: Optional[str] = typer.Option(None, "--translation", help="pnp, size_head or fused."),
     accuracy: Optional[Path] = typer.Option(None, "--accuracy", help="JSON accuracy record (measure_accuracy.py)."),
+    diffusion_views: Optional[int] = typer.Option(None, "--diffusion-views",
+                                                  help="Diffusion path's views (median anchor and depth): 1, 3, 7 or 11."),
+    steps: Optional[int] = typer.Option(None, "--steps", help="Diffusion path's DDIM steps."),
 ):
     """Change a bundle's runtime choices (views, default mode, translation, accuracy record) in its
     manifest, in place; the graphs are checked and kept."""
@@ -264,9 +269,11 @@ def configure_cmd(
 
     def go():
         acc = read_json(accuracy, "--accuracy") if accuracy is not None else None
-        m = configure_bundle(bundle, views=views, default_mode=default_mode, translation=translation, accuracy=acc)
+        m = configure_bundle(bundle, views=views, default_mode=default_mode, translation=translation, accuracy=acc,
+                             diffusion_views=diffusion_views, steps=steps)
         console.print(f"{escape(str(bundle))}: default mode {m.default_mode}, translation {m.translation}, "
-                      f"views {m.views}", highlight=False)
+                      f"views {m.views} (diffusion {m.diffusion_views}), {m.diffusion['ddim_steps']} DDIM steps",
+                      highlight=False)
     run_guarded(go)
 
 

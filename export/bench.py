@@ -638,6 +638,7 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
     steps = opt.steps or est.default_steps
     res["bundle"] = {"path": str(bdir), "obj_id": est.obj_id, "obj_name": est.obj_name, "roi_size": est.roi_size,
                      "n_keypoints": len(est.kp3d), "samples": m, "steps": steps, "checkpoint": checkpoint,
+                     "diffusion_views": est.bundle.manifest.diffusion_views,
                      "model_config": est.bundle.manifest.model_config.get("name"),
                      "trained": not est.bundle.manifest.recipe.get("untrained", False),
                      "ort_provider": est.sessions["initializer"].get_providers()[0]}

@@ -158,6 +158,7 @@ class Manifest:
     accuracy: dict = field(default_factory=dict)     # obj_name -> measured figures, commands
     parity: dict = field(default_factory=dict)
     views: int = 1                  # test-time views of the heatmap path (roi.view_boxes); 1: the box alone
+    diffusion_views: int = 1        # the diffusion path's: the views' median anchor and depth, one denoising
     units: str = "mm"
 
     @property
@@ -240,7 +241,10 @@ class Manifest:
         views = d.get("views", 1)
         if views not in VIEWS or isinstance(views, bool):
             raise _bad(where, "views", f"must be one of {', '.join(map(str, VIEWS))}")
-        return cls(views=views, objects=objects, roi_size=roi, heatmap_size=hm,
+        dviews = d.get("diffusion_views", 1)
+        if dviews not in VIEWS or isinstance(dviews, bool):
+            raise _bad(where, "diffusion_views", f"must be one of {', '.join(map(str, VIEWS))}")
+        return cls(views=views, diffusion_views=dviews, objects=objects, roi_size=roi, heatmap_size=hm,
                    pad_ratio=_num(d, "pad_ratio", where, 1.0, 10.0), n_keypoints=n,
                    condition=_choice(d, "condition", where, CONDITIONS),
                    default_mode=_choice(d, "default_mode", where, MODES),
@@ -611,12 +615,16 @@ def bundle_path(spec: str | int | Path, precision: str | None = None, model_dir:
 
 
 def configure_bundle(path: Path | str, *, views: int | None = None, default_mode: str | None = None,
-                     translation: str | None = None, accuracy: dict | None = None) -> Manifest:
+                     translation: str | None = None, accuracy: dict | None = None,
+                     diffusion_views: int | None = None, steps: int | None = None) -> Manifest:
     """Change a bundle's runtime choices in its manifest, in place: the heatmap path's test-time views,
-    the default mode, the translation, the accuracy record (None: kept). The graphs are checked
-    (sha256) and kept; the result is validated as any manifest is."""
-    if views is not None:
-        check_views(views)
+    the diffusion path's views and DDIM steps, the default mode, the translation, the accuracy record
+    (None: kept). The graphs are checked (sha256) and kept; the result is validated as any manifest is."""
+    for v in (views, diffusion_views):
+        if v is not None:
+            check_views(v)
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
+        raise SixdError(f"--steps {steps}: DDIM steps must be a whole number of at least 1")
     if default_mode is not None and default_mode not in MODES:
         raise SixdError(f"default mode {default_mode!r}: use {' or '.join(MODES)}")
     if translation is not None and translation not in TRANSLATIONS:
@@ -625,9 +633,13 @@ def configure_bundle(path: Path | str, *, views: int | None = None, default_mode
     d = json.loads(b.manifest.to_json())
     if translation not in (None, "pnp") and not b.manifest.model_config.get("size_head"):
         raise SixdError(f"bundle {path}: translation {translation!r} needs a size head, which this network has not")
-    changed = {k: v for k, v in (("views", views), ("default_mode", default_mode), ("translation", translation))
-               if v is not None}
+    if steps is not None and steps > d["diffusion"]["K"]:
+        raise SixdError(f"--steps {steps}: more DDIM steps than the schedule's K = {d['diffusion']['K']}")
+    changed = {k: v for k, v in (("views", views), ("diffusion_views", diffusion_views), ("default_mode", default_mode),
+                                 ("translation", translation)) if v is not None}
     d.update(changed)
+    if steps is not None:
+        d["diffusion"]["ddim_steps"] = changed["ddim_steps"] = steps
     if accuracy is not None:
         d["accuracy"] = accuracy
         changed["accuracy"] = "replaced"

@@ -199,10 +199,14 @@ class PoseEstimator:
                             f"{', '.join(TRANSLATIONS) if self.has_size_head else 'pnp only'}")
         return translation
 
-    def encode(self, heatmaps: np.ndarray, f_app: np.ndarray, obj_index: np.ndarray) -> dict:
+    def encode(self, heatmaps: np.ndarray, f_app: np.ndarray, obj_index: np.ndarray,
+               anchor: np.ndarray | None = None) -> dict:
         """The per-ROI inputs of the step graph, by name: the encoder graph's outputs it takes (f_enc
-        and/or cross_kv) [and the heatmap argmax `anchor` (B,N,2) when it starts from it]."""
+        and/or cross_kv) [and the heatmap argmax `anchor` (B,N,2) when it starts from it; `anchor`
+        given (normalised ROI coords) replaces the heatmaps' own]."""
         feed = self.encoder_feed(heatmaps, f_app, obj_index)
+        if anchor is not None and "anchor" in feed:
+            feed["anchor"] = np.asarray(anchor, np.float32)
         out = dict(zip(self.encoder_outputs, self.sessions["encoder"].run(None, feed)))
         step = {name: out[name] for name in self.step_from_encoder}
         if self.step_anchor:
@@ -217,6 +221,36 @@ class PoseEstimator:
         return self.with_obj("encoder", feed, obj_index)
 
     # --- stages -----------------------------------------------------------------------------
+    def initialize(self, rois: np.ndarray, obj_index: np.ndarray, timings: dict | None = None):
+        """(B,R,R,3) uint8 RGB ROIs of objects obj_index (B,) -> heatmaps (B,N,h,h), f_app (B,C,s,s),
+        log_size (B,) or None (the initializer graph)."""
+        t0 = time.perf_counter()
+        out = self.sessions["initializer"].run(None, self.with_obj("initializer", {"roi": to_network_input(rois)},
+                                                                obj_index))
+        if timings is not None:
+            timings["initializer"] = (time.perf_counter() - t0) * 1e3
+        return out[0], out[1], (out[2] if len(out) > 2 else None)
+
+    def denoise(self, heatmaps: np.ndarray, f_app: np.ndarray, obj_index: np.ndarray, *, anchor=None,
+                steps: int | None = None, samples: int | None = None, seed: int = 0, timings: dict | None = None):
+        """The reverse diffusion of B ROIs: heatmaps (B,N,h,h) -> MoC -> M seeded samples -> DDIM
+        (conditioned on f_app and the anchor: the heatmaps' argmax, or `anchor` (B,N,2) when given)
+        -> mean keypoints (B,N,2), samples (B,M,N,2), in normalised ROI coords."""
+        tm = timings if timings is not None else {}
+        t1 = time.perf_counter()
+        moc = fit_moc(heatmaps, n_kernels=self.n_kernels, n_iter=self.moc_iters)
+        d_K, mu = sample_moc(moc, samples or self.default_samples, np.random.default_rng(seed), clip=self.clip)
+        t2 = time.perf_counter()
+        tm["moc"] = (t2 - t1) * 1e3
+        enc = self.encode(heatmaps, f_app, obj_index, anchor)
+        t3 = time.perf_counter()
+        tm["encoder"] = (t3 - t2) * 1e3
+        step = self.sessions["step"]
+        d0 = ddim_sample(lambda d, k: step.run(None, self.with_obj("step", {"d_k": d, "k": k, **enc}, obj_index))[0],
+                         d_K, mu, self.abar, steps or self.default_steps, self.clip)
+        tm["ddim"] = (time.perf_counter() - t3) * 1e3
+        return d0.mean(axis=1), d0
+
     def keypoints(self, rois: np.ndarray, obj_index: np.ndarray | None = None, *, diffusion: bool | None = None,
                   steps: int | None = None, samples: int | None = None, seed: int = 0, timings: dict | None = None):
         """(B,R,R,3) uint8 RGB ROIs of objects obj_index (B,) (indices into the bundle's objects;
@@ -227,29 +261,14 @@ class PoseEstimator:
             obj_index = np.full(len(rois), self.index[self.obj_id], np.int64)
         if diffusion is None:
             diffusion = self.default_mode == "diffusion"
-        t0 = time.perf_counter()
-        out = self.sessions["initializer"].run(None, self.with_obj("initializer", {"roi": to_network_input(rois)},
-                                                                obj_index))
-        hm, f_app = out[0], out[1]
-        log_size = out[2] if len(out) > 2 else None
-        t1 = time.perf_counter()
-        tm["initializer"] = (t1 - t0) * 1e3
+        hm, f_app, log_size = self.initialize(rois, obj_index, tm)
         if not diffusion:
+            t1 = time.perf_counter()
             kp = heatmap_argmax(hm)
             tm["keypoints"] = (time.perf_counter() - t1) * 1e3
             return kp, None, log_size
-        moc = fit_moc(hm, n_kernels=self.n_kernels, n_iter=self.moc_iters)
-        d_K, mu = sample_moc(moc, samples or self.default_samples, np.random.default_rng(seed), clip=self.clip)
-        t2 = time.perf_counter()
-        tm["moc"] = (t2 - t1) * 1e3
-        enc = self.encode(hm, f_app, obj_index)
-        t3 = time.perf_counter()
-        tm["encoder"] = (t3 - t2) * 1e3
-        step = self.sessions["step"]
-        d0 = ddim_sample(lambda d, k: step.run(None, self.with_obj("step", {"d_k": d, "k": k, **enc}, obj_index))[0],
-                         d_K, mu, self.abar, steps or self.default_steps, self.clip)
-        tm["ddim"] = (time.perf_counter() - t3) * 1e3
-        return d0.mean(axis=1), d0, log_size
+        kp, d0 = self.denoise(hm, f_app, obj_index, steps=steps, samples=samples, seed=seed, timings=tm)
+        return kp, d0, log_size
 
     def predict(self, image: np.ndarray, K: np.ndarray, bbox, *, obj: int | str | None = None,
                 diffusion: bool | None = None, steps: int | None = None, samples: int | None = None,
@@ -270,11 +289,11 @@ class PoseEstimator:
         return poses[0]
 
     def check_views(self, views: int | None, diffusion: bool) -> int:
-        """The views to run: the bundle's for the heatmap path, 1 for diffusion; a SixdError for views > 1
-        asked of the diffusion path."""
+        """The views to run: the bundle's for the path (views, diffusion_views) unless told."""
         if views is None:
-            return 1 if diffusion else self.bundle.manifest.views
-        return check_views(views, diffusion)
+            m = self.bundle.manifest
+            return m.diffusion_views if diffusion else m.views
+        return check_views(views)
 
     def predict_batch(self, image: np.ndarray, K: np.ndarray, boxes, objs=None, *, diffusion: bool | None = None,
                       steps: int | None = None, samples: int | None = None, seed: int = 0,
@@ -302,19 +321,33 @@ class PoseEstimator:
                 for vb in (view_boxes(bb, V) if V > 1 else [bb])]
         crops = np.stack([r.crop(image) for r in rois])
         tm["roi"] = (time.perf_counter() - t0) * 1e3
-        kp, smp, ls = self.keypoints(crops, self.object_index([o for o in oids for _ in range(V)]), diffusion=diffusion,
-                                     steps=steps, samples=samples, seed=seed, timings=tm)
+        idx = self.object_index([o for o in oids for _ in range(V)])
+        hm, f_app, ls = self.initialize(crops, idx, tm)
+        t1 = time.perf_counter()
+        kp = heatmap_argmax(hm)                       # (B*V,N,2), each view in its own ROI's coords
+        n, first = len(checked), np.arange(len(checked)) * V
+        kp_img, z = [], []                            # per box: the views' median keypoints px and depth mm
+        for o, f in zip(oids, first):
+            v = slice(f, f + V)
+            zv = None if ls is None else np.array([size_head_depth(float(q), K, self.objects[o].diameter, r.side)
+                                                   for r, q in zip(rois[v], ls[v])])
+            k_med, z_med = combine_views(np.stack([r.norm_to_image(k) for r, k in zip(rois[v], kp[v])]), zv)
+            kp_img.append(k_med)
+            z.append(z_med)
+        smp_img = [None] * n
+        if not diffusion:
+            tm["keypoints"] = (time.perf_counter() - t1) * 1e3
+        else:
+            # one reverse diffusion per box, on its own ROI, anchored at the views' median keypoints
+            anchor = None if V == 1 else np.stack([rois[f].image_to_norm(k) for f, k in zip(first, kp_img)])
+            kp0, d0 = self.denoise(hm[first], f_app[first], idx[first], anchor=anchor, steps=steps,
+                                   samples=samples, seed=seed, timings=tm)
+            kp_img = [rois[f].norm_to_image(k) for f, k in zip(first, kp0)]
+            smp_img = [rois[f].norm_to_image(d) for f, d in zip(first, d0)]
         t1 = time.perf_counter()
         poses = []
         for i, (o, c) in enumerate(zip(oids, checked)):
-            v = slice(i * V, (i + 1) * V)
-            spec = self.objects[o]
-            kp_img = np.stack([r.norm_to_image(k) for r, k in zip(rois[v], kp[v])])
-            z = None if ls is None else np.array([size_head_depth(float(q), K, spec.diameter, r.side)
-                                                  for r, q in zip(rois[v], ls[v])])
-            kp_img, z = combine_views(kp_img, z)
-            smp_img = None if smp is None else rois[i * V].norm_to_image(smp[i * V])
-            poses.append(self._solve(o, kp_img, smp_img, z, K, c[2], {}, t1, translation))
+            poses.append(self._solve(o, kp_img[i], smp_img[i], z[i], K, c[2], {}, t1, translation))
             poses[-1].views = V
         tm["pnp"] = (time.perf_counter() - t1) * 1e3
         tm["total"] = (time.perf_counter() - t0) * 1e3

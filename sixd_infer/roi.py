@@ -86,13 +86,10 @@ VIEWS = (1, 3, 7, 11)
 VIEW_SCALE, VIEW_SHIFT = 0.10, 0.05
 
 
-def check_views(views: int, diffusion: bool = False) -> int:
-    """views itself if it is a test-time view count (VIEWS) the path can take; a SixdError otherwise
-    (the diffusion path takes one view)."""
+def check_views(views: int) -> int:
+    """views itself if it is a test-time view count (VIEWS); a SixdError otherwise."""
     if views not in VIEWS or isinstance(views, bool):
         raise SixdError(f"--views {views}: views must be one of {', '.join(map(str, VIEWS))}")
-    if diffusion and views > 1:
-        raise SixdError(f"--views {views}: test-time views are for the heatmap path; drop --views or add --no-diffusion")
     return int(views)
 
 

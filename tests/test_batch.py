@@ -71,7 +71,7 @@ def test_bad_switch_is_an_error_not_a_run_of_failed_poses(tiny_bundle, lmo_root,
 
 def test_views_reach_the_estimates_and_the_settings(tiny_bundle, lmo_root, dets, tmp_path):
     """--views 3 changes the poses of the heatmap path (the shipped lmo8) and is part of the run's settings
-    (a resume with another --views is refused); views on the diffusion path fail before any row is written."""
+    (a resume with another --views is refused); a bad --views fails before any row is written."""
     from sixd_infer.errors import SixdError
     kw = dict(objects="holepuncher", limit=1, diffusion=False)
     run_bop(lmo_root, dets, tmp_path / "v1.csv", views=1, **kw)
@@ -80,9 +80,9 @@ def test_views_reach_the_estimates_and_the_settings(tiny_bundle, lmo_root, dets,
     assert r1 and len(r1) == len(r3) and any(abs(a.t - b.t).max() > 1e-3 for a, b in zip(r1, r3))
     with pytest.raises(SixdError, match="other settings.*views"):
         run_bop(lmo_root, dets, tmp_path / "v3.csv", views=7, resume=True, **{**kw, "limit": 2})
-    with pytest.raises(SixdError, match="heatmap path"):
+    with pytest.raises(SixdError, match="views must be one of"):
         run_bop(lmo_root, dets, tmp_path / "d.csv", objects="duck", model_dir=tiny_bundle.parent, limit=1,
-                diffusion=True, views=3)
+                diffusion=True, views=5)
     assert not (tmp_path / "d.csv").exists()
 
 

@@ -107,20 +107,26 @@ def test_configure_changes_the_runtime_choices_and_keeps_the_graphs(tmp_path):
     before = json.loads((b / MANIFEST).read_text())
     graphs = {g: (b / f"{g}.onnx").read_bytes() for g in ("initializer", "encoder", "step")}
     (tmp_path / "acc.json").write_text(json.dumps({"duck": {"synthetic": {"heatmap": {"add_s_01d": 9.0}}}}))
+    assert load_bundle(b).manifest.diffusion_views == 1
     r = CliRunner().invoke(app, ["configure", str(b), "--views", "11", "--default-mode", "diffusion",
-                                 "--accuracy", str(tmp_path / "acc.json")])
+                                 "--accuracy", str(tmp_path / "acc.json"), "--diffusion-views", "3", "--steps", "4"])
     assert r.exit_code == 0, r.output
     m = load_bundle(b).manifest
-    assert (m.views, m.default_mode, m.translation) == (11, "diffusion", "pnp")
+    assert (m.views, m.diffusion_views, m.default_mode, m.translation) == (11, 3, "diffusion", "pnp")
+    assert m.diffusion["ddim_steps"] == 4
     assert m.accuracy["duck"]["synthetic"]["heatmap"]["add_s_01d"] == 9.0
-    assert m.recipe["configured"] == [{"views": 11, "default_mode": "diffusion", "accuracy": "replaced"}]
+    assert m.recipe["configured"] == [{"views": 11, "diffusion_views": 3, "default_mode": "diffusion",
+                                       "ddim_steps": 4, "accuracy": "replaced"}]
     after = json.loads((b / MANIFEST).read_text())
-    keep = set(before) - {"default_mode", "accuracy", "recipe"}
+    assert {k: v for k, v in after["diffusion"].items() if k != "ddim_steps"} == \
+        {k: v for k, v in before["diffusion"].items() if k != "ddim_steps"}
+    keep = set(before) - {"default_mode", "accuracy", "recipe", "diffusion"}
     assert {k: after[k] for k in keep} == {k: before[k] for k in keep}
     assert graphs == {g: (b / f"{g}.onnx").read_bytes() for g in graphs}
     text = (b / MANIFEST).read_text()
     for args, needle in ((["--views", "4"], "views 4"), (["--translation", "size_head"], "needs a size head"),
-                         (["--default-mode", "fast"], "default mode")):
+                         (["--default-mode", "fast"], "default mode"), (["--diffusion-views", "5"], "views 5"),
+                         (["--steps", "0"], "--steps 0"), (["--steps", "100000"], "schedule's K")):
         r = CliRunner().invoke(app, ["configure", str(b), *args])
         assert r.exit_code != 0 and needle in r.output and r.output.count("\n") == 1, r.output
         assert (b / MANIFEST).read_text() == text

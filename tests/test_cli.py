@@ -57,7 +57,7 @@ def test_predict_accepts_scene_camera_entry_and_K(tiny_bundle, example):
     (lambda a: a.__setitem__(a.index("--bbox") + 1, "1,2,3"), "--bbox"),
     (lambda a: a.__setitem__(a.index("--model") + 1, "/nonexistent/bundle"), "not found"),
     (lambda a: a.extend(["--views", "4"]), "--views 4"),
-    (lambda a: a.extend(["--views", "3", "--diffusion"]), "heatmap path"),
+    (lambda a: a.extend(["--views", "5", "--diffusion"]), "--views 5"),
 ])
 def test_bad_input_one_line_error(tiny_bundle, example, mutate, needle):
     img, camera, _, bb, tmp = example

@@ -38,6 +38,7 @@ class StubGraphs:
         self.heat = np.zeros((self.n, 2))
         self.d0 = np.zeros((1, self.n, 2))
         self.steps = []
+        self.anchors = []                                            # the encoder's anchor inputs
 
     def session(self, path, *args, **kw):
         name = Path(path).stem
@@ -66,6 +67,8 @@ class StubGraphs:
         return [hm.astype(np.float32), np.zeros((B, 8, 4, 4), np.float32)]
 
     def encoder(self, feed):
+        if "anchor" in feed:
+            self.anchors.append(np.array(feed["anchor"]))
         return [np.zeros((len(feed["f_app"]), 16, 8), np.float32)]
 
     def step(self, feed):
@@ -185,7 +188,7 @@ def test_views_map_each_crop_back_through_its_own_roi_and_take_the_median(stub_b
     if from_manifest:                                   # the manifest's views are the default
         b = tmp_path / "duck3"
         shutil.copytree(stub_bundle, b)
-        assert configure_bundle(b, views=3).views == 3
+        assert configure_bundle(b, views=3, diffusion_views=3).views == 3
     est = estimator.PoseEstimator(load_bundle(b), threads=1)
     uv, box, _, _ = view(est)
     rois = [roi_from_bbox(vb, est.roi_size, est.pad_ratio) for vb in view_boxes(box, 3)]
@@ -199,11 +202,18 @@ def test_views_map_each_crop_back_through_its_own_roi_and_take_the_median(stub_b
     one = est.predict(img, K, box, diffusion=False, views=1)           # the box alone: view 0, the truth
     assert one.views == 1
     assert_pose_is_the_truth(one)
+    # the diffusion path: one denoising, on the box's own ROI, anchored at the views' median
+    stubs.d0 = rois[0].image_to_norm(uv)[None]
+    dif = est.predict(img, K, box, diffusion=True, samples=2, steps=2, **({} if from_manifest else {"views": 3}))
+    assert dif.views == 3 and dif.samples_2d.shape == (2, len(uv), 2) and len(stubs.steps) == 2
+    assert len(stubs.anchors) == 1 and stubs.anchors[0].shape == (1, len(uv), 2)
+    np.testing.assert_allclose(rois[0].norm_to_image(stubs.anchors[0][0]), uv, atol=0.05)
+    assert_pose_is_the_truth(dif)
     stubs.heat = stubs.heat[1:2]                                       # every crop sees the shifted keypoints
     off = est.predict(img, K, box, diffusion=False, views=3)
     assert np.abs(off.keypoints_2d - uv).max() > 5.0
-    with pytest.raises(estimator.SixdError, match="heatmap path"):
-        est.predict(img, K, box, diffusion=True, views=3)
+    est.predict(img, K, box, diffusion=True, views=3, samples=2, steps=2)
+    assert np.abs(rois[0].norm_to_image(stubs.anchors[1][0]) - uv).max() > 5.0   # the anchor is the views'
     with pytest.raises(estimator.SixdError, match="views must be one of"):
         est.predict(img, K, box, diffusion=False, views=4)
 
