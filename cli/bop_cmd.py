@@ -44,6 +44,9 @@ def bop(
     drop_failed: bool = typer.Option(False, "--drop-failed",
                                      help="Write no row for a pose that fails PnP's checks (default: write its "
                                           "best-effort pose with a near-zero score; BOP counts a missing one as wrong)."),
+    verify: bool = typer.Option(True, "--verify/--no-verify",
+                                help="Without --detections: re-score each object's best 3 detector boxes by the "
+                                     "pose network's heatmap peaks (default), or take the detector's best box."),
 ):
     """Estimate every target of a BOP split from detections (a file, or the installed detector run per
     image, its time in the BOP time column); rows are flushed image by image."""
@@ -62,7 +65,7 @@ def bop(
                         limit=limit, resume=resume, vis_dir=vis, diffusion=diffusion, steps=steps,
                         samples=samples, seed=seed, threads=threads, device=device,
                         precision="int8" if int8 else None, translation=translation, drop_failed=drop_failed,
-                        views=views, progress=cb)
+                        views=views, verify=verify, progress=cb)
         for m in s.messages:
             err_console.print(f"[yellow]note:[/] {escape(m)}", highlight=False, soft_wrap=True)
         t = Table(title=escape(f"sixd bop -> {out}"))

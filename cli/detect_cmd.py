@@ -38,7 +38,23 @@ def split_images(root: Path, split: str = "test") -> list[tuple[tuple[int, int],
     return out
 
 
-def _detect(inputs, obj, out, overlay, model, model_dir, threads, device, score_threshold, max_per_obj, split):
+def pose_verifiers(obj_ids, model_dir, threads: int, device: str) -> dict:
+    """{obj_id: PoseEstimator} for the objects that have a pose bundle installed (sixd_infer.verify)."""
+    from sixd_infer.bop.batch import object_estimators
+    from sixd_infer.bundle import find_bundle
+
+    have = []
+    for o in obj_ids:
+        try:
+            find_bundle(o, None, model_dir)
+            have.append(o)
+        except SixdError:
+            pass
+    return object_estimators(have, model_dir, None, threads, device) if have else {}
+
+
+def _detect(inputs, obj, out, overlay, model, model_dir, threads, device, score_threshold, max_per_obj, split,
+            verify=True):
     import cv2
     import numpy as np
 
@@ -64,6 +80,15 @@ def _detect(inputs, obj, out, overlay, model, model_dir, threads, device, score_
     ids = [resolve_obj(o) for o in obj] if obj else None
     det = Detector.from_bundle(model, model_dir, threads=threads, device=device,
                                obj_id=ids[0] if ids and model is None else None)
+    verifiers = pose_verifiers(ids or det.obj_ids, model_dir, threads, device) if verify else {}
+    if verify:
+        unverified = [obj_name(o) for o in (ids or det.obj_ids) if o not in verifiers]
+        if unverified:
+            err_console.print(f"note: no pose bundle for {', '.join(unverified)}: their boxes keep the detector's "
+                              "scores", highlight=False)
+    from sixd_infer.verify import TOP_K, verify_detections
+    if max_per_obj is None and verifiers:
+        max_per_obj = TOP_K
     if overlay is not None:
         overlay.mkdir(parents=True, exist_ok=True)
     found, times, skipped = {}, [], 0
@@ -78,6 +103,8 @@ def _detect(inputs, obj, out, overlay, model, model_dir, threads, device, score_
                 skipped += 1
                 continue
             dets = det.detect(rgb, obj_ids=ids, max_per_obj=max_per_obj, score_threshold=score_threshold)
+            if verifiers and dets:
+                dets = verify_detections(dets, rgb, verifiers, top_k=max_per_obj)
             times.append(dets[0].time if dets else None)
             found[key] = dets
             if overlay is not None:
@@ -113,11 +140,15 @@ def detect(
     score_threshold: Optional[float] = typer.Option(None, "--score-threshold", help="Default: the bundle's."),
     max_per_obj: Optional[int] = typer.Option(None, "--max-per-obj", help="Boxes per object and image (default: the bundle's)."),
     split: str = typer.Option("test", "--split", help="Split folder of a BOP root."),
+    verify: bool = typer.Option(True, "--verify/--no-verify",
+                                help="Re-score each object's best boxes (3 unless --max-per-obj) by its pose "
+                                     "network's heatmap peaks, where a pose bundle is installed (default)."),
 ):
     """2D boxes of the known objects in photos, as a BOP'22 detections file (scene_id, image_id,
     category_id, bbox [x, y, w, h] px, score, time s). For a BOP root the ids come from
     ROOT/test/SCENE/rgb/IM.png; for files, scene_id is SCENE of a .../SCENE/rgb/ path (else 0) and
     image_id the number in the file name when every name has a distinct one, else the position
-    in the argument list."""
+    in the argument list. Scores are the detector's times the pose network's mean heatmap peak
+    (sixd_infer.verify) unless --no-verify; time is the detection's and the verification's."""
     run_guarded(_detect, inputs, obj, out, overlay, model, model_dir, threads, device, score_threshold, max_per_obj,
-                split)
+                split, verify)

@@ -68,21 +68,17 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
     check_options(steps, samples, seed)
     if views is not None:
         check_views(views)   # before the detector runs
-    est = None
+    est = PoseEstimator.from_bundle(Path(model) if model else oid, model_dir, threads=threads, device=device,
+                                    precision="int8" if int8 else None)
     if oid is None:                           # --model without --obj: the bundle's own object
-        est = PoseEstimator.from_bundle(Path(model), model_dir, threads=threads, device=device,
-                                        precision="int8" if int8 else None)
         oid = est.obj_id
-    detection = {"bbox": bb, "score": None, "source": "given"}
-    if bb is None:
-        detection = detect_box(img, image, oid, model_dir, threads, device)
-        bb = detection["bbox"]
-        check_inputs(img, K, bb)
-    if est is None:
-        est = PoseEstimator.from_bundle(Path(model) if model else oid, model_dir, threads=threads, device=device,
-                                        precision="int8" if int8 else None)
     if oid not in est.objects:
         raise SixdError(f"bundle {est.bundle.path} serves objects {sorted(est.objects)}, not {oid}")
+    detection = {"bbox": bb, "score": None, "source": "given"}
+    if bb is None:
+        detection = detect_box(img, image, oid, model_dir, threads, device, est)
+        bb = detection["bbox"]
+        check_inputs(img, K, bb)
     pose = est.predict(img, K, bb, obj=oid, diffusion=diffusion, steps=steps, samples=samples, seed=seed,
                        translation=translation, views=views)
     spec = est.objects[pose.obj_id]
@@ -121,12 +117,14 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
                           highlight=False, soft_wrap=True)
 
 
-def detect_box(img, image: Path, oid: int, model_dir, threads: int, device: str) -> dict:
-    """{bbox, score, source: "detector"} of the best box of object oid in img from the first detector
-    bundle that finds it; a one-line SixdError when none is installed or it finds no such object."""
+def detect_box(img, image: Path, oid: int, model_dir, threads: int, device: str, est) -> dict:
+    """{bbox, score, detector_score, source: "detector"} of the best box of object oid in img: the first
+    detector bundle that finds it gives its best boxes, the pose estimator est re-scores them
+    (sixd_infer.verify); a one-line SixdError when no detector is installed or it finds no such object."""
     from sixd_infer.bundle import find_detector, model_dirs
     from sixd_infer.detector import Detector
     from sixd_infer.objects import obj_name
+    from sixd_infer.verify import TOP_K, verify_detections
 
     try:
         path = find_detector(model_dir, oid)
@@ -135,14 +133,17 @@ def detect_box(img, image: Path, oid: int, model_dir, threads: int, device: str)
                         f"{[str(d) for d in model_dirs(model_dir)]}); give --bbox x,y,w,h in px, or a detector "
                         "bundle from `sixd export-detector` with --model-dir / SIXD_MODEL_DIR") from None
     det = Detector.from_bundle(path, threads=threads, device=device)
-    found = det.detect(img, obj_ids=[oid], max_per_obj=1)
+    found = det.detect(img, obj_ids=[oid], max_per_obj=TOP_K)
     if not found:
         raise SixdError(f"no {obj_name(oid)} found in {image}: the detector {path} has no box of it scoring >= "
                         f"{det.score_threshold}; give --bbox x,y,w,h in px")
-    best = found[0]
-    console.print(f"box from the detector: {', '.join(f'{v:.1f}' for v in best.bbox)} (score {best.score:.3f}, "
-                  f"{best.time * 1e3:.1f} ms)", highlight=False)
-    return {"bbox": [float(v) for v in best.bbox], "score": float(best.score), "source": "detector"}
+    best = verify_detections(found, img, {oid: est})[0]
+    raw = next(d.score for d in found if d.bbox == best.bbox)
+    console.print(f"box from the detector: {', '.join(f'{v:.1f}' for v in best.bbox)} (score {best.score:.3f}: "
+                  f"detector {raw:.3f} x heatmap peaks, best of {len(found)}; {best.time * 1e3:.1f} ms)",
+                  highlight=False)
+    return {"bbox": [float(v) for v in best.bbox], "score": float(best.score), "detector_score": float(raw),
+            "source": "detector"}
 
 
 def show(pose) -> None:

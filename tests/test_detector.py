@@ -22,6 +22,9 @@ from sixd_infer.bundle import (MANIFEST, DetectorManifest, DetectorObject, clear
                                find_bundle, find_detector, load_bundle, load_detector_bundle, read_manifest)
 from sixd_infer.detector import Detector, decode, letterbox
 from sixd_infer.errors import SixdError
+from sixd_infer.estimator import PoseEstimator
+from sixd_infer.images import read_rgb
+from sixd_infer.verify import heatmap_confidence
 
 REPO = Path(__file__).resolve().parents[1]
 DUCK = REPO / "tests" / "data" / "duck_manifest.json"             # a single-object v2 pose manifest
@@ -291,7 +294,7 @@ def test_sixd_detect_on_images_and_on_a_bop_root(scene_bundle, tmp_path, monkeyp
         cv2.imwrite(str(f), img)
     out = tmp_path / "dets.json"
     r = runner.invoke(app, ["detect", *map(str, files), "--out", str(out), "--model-dir", str(scene_bundle.parent),
-                            "--obj", "duck", "--overlay", str(tmp_path / "vis")])
+                            "--obj", "duck", "--overlay", str(tmp_path / "vis"), "--no-verify"])
     assert r.exit_code == 0, r.output
     d = load_detections(out)
     assert sorted(d) == [(0, 3), (0, 11)]
@@ -302,7 +305,7 @@ def test_sixd_detect_on_images_and_on_a_bop_root(scene_bundle, tmp_path, monkeyp
     root = tmp_path / "root"
     (root / "test" / "000002" / "rgb").mkdir(parents=True)
     cv2.imwrite(str(root / "test" / "000002" / "rgb" / "000005.png"), img)
-    r = runner.invoke(app, ["detect", str(root), "--out", str(out), "--model", str(scene_bundle)])
+    r = runner.invoke(app, ["detect", str(root), "--out", str(out), "--model", str(scene_bundle), "--no-verify"])
     assert r.exit_code == 0, r.output
     d = load_detections(out)
     assert list(d) == [(2, 5)] and {x.obj_id for x in d[(2, 5)]} == {9, 10}
@@ -323,6 +326,42 @@ def eggbox_detector(tmp_path_factory) -> Path:
     return write_detector_bundle(tmp_path_factory.mktemp("egg") / "detector", heat, size, off)
 
 
+@pytest.fixture(scope="module")
+def eggbox_decoy_detector(tmp_path_factory) -> Path:
+    """The eggbox's box of eggbox_detector at 0.4, and a box of the same size on the background,
+    around the purple distractor ball (cell i 12, j 24: input [161, 89, 69, 72] -> photo [322, 178,
+    138, 144] px), at 0.6."""
+    heat, size, off = maps()
+    put(heat, size, off, 1, 22, 4, 0.4, (8.625, 9), (0.9375, 0.125))
+    put(heat, size, off, 1, 12, 24, 0.6, (8.625, 9), (0.9375, 0.125))
+    return write_detector_bundle(tmp_path_factory.mktemp("decoy") / "detector", heat, size, off)
+
+
+def test_predict_without_bbox_takes_the_box_the_pose_network_verifies(eggbox_decoy_detector, lmo_root, tmp_path,
+                                                                      monkeypatch):
+    """The detector ranks a background box first; the pose network's heatmap peaks put the eggbox's
+    box ahead, and the pose from it matches the ground truth (ADD-S < 0.1 d)."""
+    monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
+    clear_index()
+    det = Detector.from_bundle(eggbox_decoy_detector)
+    img = read_rgb(EXAMPLE / "000000.png")
+    assert [d.bbox for d in det.detect(img, obj_ids=[10])][0] != (10.0, 282.0, 138.0, 144.0)   # the decoy first
+    r = runner.invoke(app, ["predict", str(EXAMPLE / "000000.png"), "--obj", "eggbox", "--camera",
+                            str(EXAMPLE / "camera.json"), "--model-dir", str(eggbox_decoy_detector.parent),
+                            "--out", str(tmp_path / "p.json")])
+    assert r.exit_code == 0, r.output
+    a = json.loads((tmp_path / "p.json").read_text())
+    assert a["detection"]["bbox"] == [10.0, 282.0, 138.0, 144.0] and a["detection"]["detector_score"] == pytest.approx(0.4)
+    from sixd_infer.bop import load_model_points, load_models_info
+    from sixd_infer.metrics import add_or_adds
+    gt = json.loads((EXAMPLE / "gt.json").read_text())
+    models = lmo_root / "models"
+    info = load_models_info(models / "models_info.json")[10]
+    err = add_or_adds(np.array(a["R"]).reshape(3, 3), np.array(a["t"]), np.array(gt["R"]).reshape(3, 3),
+                      np.array(gt["t"]), load_model_points(models / "obj_000010.ply"), info.symmetric)
+    assert err < 0.1 * info.diameter, f"ADD-S {err:.1f} mm"
+
+
 def test_predict_without_bbox_uses_the_detector_and_bbox_overrides_it(eggbox_detector, tmp_path, monkeypatch):
     monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
     clear_index()
@@ -332,7 +371,10 @@ def test_predict_without_bbox_uses_the_detector_and_bbox_overrides_it(eggbox_det
     assert r.exit_code == 0, r.output
     a = json.loads((tmp_path / "det.json").read_text())
     assert a["detection"]["source"] == "detector" and a["detection"]["bbox"] == [10.0, 282.0, 138.0, 144.0]
-    assert a["detection"]["score"] == pytest.approx(0.8) and a["bbox"] == a["detection"]["bbox"]
+    assert a["detection"]["detector_score"] == pytest.approx(0.8) and a["bbox"] == a["detection"]["bbox"]
+    est = PoseEstimator.from_bundle("eggbox", threads=1)              # the score is verified by the pose network
+    conf = heatmap_confidence(est, read_rgb(EXAMPLE / "000000.png"), [a["bbox"]], [10])[0]
+    assert a["detection"]["score"] == pytest.approx(0.8 * conf, rel=1e-4) and 0.3 < conf < 1
     assert cv2.imread(str(tmp_path / "o.png")).shape == (480, 640, 3)
     r = runner.invoke(app, base + ["--bbox", "10,282,138,144", "--out", str(tmp_path / "given.json")])
     assert r.exit_code == 0, r.output

@@ -18,6 +18,7 @@ from ..bundle import TRANSLATIONS, find_bundle, list_bundles, load_bundle
 from ..errors import SixdError
 from ..images import read_rgb
 from ..objects import obj_name, resolve_obj
+from ..verify import TOP_K, verify_detections
 from .detections import check_detections, load_detections, top_detections
 from .inout import BopDataset, Estimate
 from .results import ResultsWriter
@@ -69,7 +70,7 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
             model_dir=None, limit: int | None = None, resume: bool = False, vis_dir=None, diffusion: bool | None = None,
             steps: int | None = None, samples: int | None = None, seed: int = 0, threads: int = 2,
             device: str = "cpu", precision: str | None = None, translation: str | None = None,
-            drop_failed: bool = False, views: int | None = None,
+            drop_failed: bool = False, views: int | None = None, verify: bool = True,
             progress: Callable[[int, int, BatchSummary], None] | None = None) -> BatchSummary:
     """Run every target of a BOP split; returns a summary. Rows are flushed image by image.
     A detection whose pose fails PnP's checks still gets a row when it has an estimate (R, t in
@@ -77,7 +78,8 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
     BOP counts a missing estimate as wrong (drop_failed: write no row for it). views: test-time
     views of the heatmap path (None: each bundle's).
     detections_path None: the boxes come from the detector bundle found in the lookup dirs
-    (bundle.find_detector), run per image."""
+    (bundle.find_detector), run per image, each object's best boxes verified by its pose bundle
+    (sixd_infer.verify; verify False: the detector's scores alone)."""
     from ..detector import Detector
     from ..estimator import check_inputs, check_options, has_estimate
     from ..overlay import draw_pose
@@ -119,7 +121,8 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
         Path(vis_dir).mkdir(parents=True, exist_ok=True)
     bundles = sorted({str(e.bundle.path) for e in estimators.values()})
     source = {"detections_sha256": hashlib.sha256(Path(detections_path).read_bytes()).hexdigest()} if dets is not None \
-        else {"detector": str(detector.bundle.path), "detector_sha256": detector.bundle.manifest.graph["sha256"]}
+        else {"detector": str(detector.bundle.path), "detector_sha256": detector.bundle.manifest.graph["sha256"],
+              "verify": bool(verify)}
     settings = {**source, "objects": sorted(estimators), "bundles": bundles,
                 "graphs_sha256": sorted({e.bundle.manifest.graphs["initializer"]["sha256"] for e in estimators.values()}),
                 "diffusion": diffusion, "steps": steps, "samples": samples, "seed": seed,
@@ -153,7 +156,10 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
                 wanted = sorted({tg.obj_id for tg in by_image[(scene, im)]} & set(detector.obj_ids))
                 n_max = max(tg.inst_count for tg in by_image[(scene, im)])
                 t_det = time.perf_counter()
-                found = detector.detect(rgb, obj_ids=wanted, max_per_obj=max(n_max, 1)) if wanted else []
+                found = detector.detect(rgb, obj_ids=wanted, max_per_obj=max(n_max, TOP_K if verify else 1)) \
+                    if wanted else []
+                if verify and found:
+                    found = verify_detections(found, rgb, estimators)
                 summary.detector_ms.append((time.perf_counter() - t_det) * 1e3)
                 image_dets = {(scene, im): found}
             jobs: dict[int, list] = defaultdict(list)          # id(estimator) -> [(obj_id, detection)]

@@ -1,0 +1,57 @@
+"""Detections verified by the pose network: each object's best boxes of a photo go through the
+pose bundle's initializer (one view of the box, no PnP), and a box's score becomes
+
+    score = detector score x mean over the N keypoints of the heatmap's peak (each clipped to [0, 1])
+
+so that a box the pose network cannot place keypoints in (another object, background) falls behind
+one it can. The boxes are the detector's; only their scores, and so their order, change.
+
+On the LM-O photographs the shipped detector's best box is somewhere else for 16-72 % of the
+targets while one of its next boxes is right: the network that knows the object's appearance in
+detail tells them apart better than the detector's centre heatmap.
+"""
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from .bop.inout import Detection
+from .roi import roi_from_bbox
+
+TOP_K = 3          # boxes verified per object and photo; the detector's boxes below them are dropped
+
+
+def heatmap_confidence(est, image: np.ndarray, boxes: Sequence, objs: Sequence[int]) -> np.ndarray:
+    """(B,) in [0, 1]: for B boxes [x, y, w, h] px of objects objs (BOP ids) in an (H,W,3) uint8 RGB
+    image, the mean over keypoints of each heatmap's maximum (1: every keypoint found at full
+    strength). est: a PoseEstimator serving those objects."""
+    rois = [roi_from_bbox(b, est.roi_size, est.pad_ratio) for b in boxes]
+    hm, _, _ = est.initialize(np.stack([r.crop(image) for r in rois]), est.object_index(list(objs)))
+    return np.clip(hm.reshape(len(rois), hm.shape[1], -1).max(axis=-1), 0.0, 1.0).mean(axis=1)
+
+
+def verify_detections(detections: Sequence[Detection], image: np.ndarray, estimators: Mapping[int, object],
+                      top_k: int = TOP_K) -> list[Detection]:
+    """Each object's top_k detections (by score) re-scored as the module says, best first; one batch
+    per pose estimator. Objects without an estimator keep their detections as they are. time: the
+    detector's time plus this verification's (s)."""
+    t0 = time.perf_counter()
+    by_obj: dict[int, list[Detection]] = defaultdict(list)
+    for d in sorted(detections, key=lambda d: -d.score):
+        by_obj[d.obj_id].append(d)
+    kept = [d for o, ds in by_obj.items() if o not in estimators for d in ds]
+    jobs: dict[int, list[Detection]] = defaultdict(list)        # id(estimator) -> its objects' top boxes
+    for o, ds in by_obj.items():
+        if o in estimators:
+            jobs[id(estimators[o])] += ds[:top_k]
+    scored = []
+    for job in jobs.values():
+        conf = heatmap_confidence(estimators[job[0].obj_id], image, [d.bbox for d in job], [d.obj_id for d in job])
+        scored += [(d, float(d.score * c)) for d, c in zip(job, conf)]
+    dt = time.perf_counter() - t0
+    out = [Detection(d.obj_id, d.bbox, s, (d.time or 0.0) + dt) for d, s in scored]
+    out += [Detection(d.obj_id, d.bbox, d.score, (d.time or 0.0) + dt) for d in kept]
+    return sorted(out, key=lambda d: -d.score)
