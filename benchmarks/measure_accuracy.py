@@ -12,7 +12,8 @@ Synthetic: GT visible boxes (`detections_gt.json` of `sixd synth --split test`);
 default CosyPose detections of ../shared/data/lmo. The record keeps, per object and split, the
 figures of the bundle's own translation (chosen on the synthetic split, see --choose) under
 "heatmap" / "diffusion", and every translation's under "by_translation"; the heatmap path runs the
-bundle's test-time views (manifest `views`, recorded as "heatmap_views").
+bundle's test-time views (manifest `views`, recorded as "heatmap_views"), the diffusion path its
+`diffusion_views` and DDIM steps (recorded as "diffusion_views", "ddim_steps").
 """
 from __future__ import annotations
 
@@ -75,7 +76,8 @@ def main() -> None:
         for split, (root, dets, desc) in splits.items():
             rec = {"data": desc, "command": f"sixd bop {root} --detections {dets} --out r.csv [--no-diffusion|--diffusion]"
                                             f" --translation {best_tr}{flag}; sixd eval r.csv --dataset {root}",
-                   "translation": best_tr, "heatmap_views": b.manifest.views}
+                   "translation": best_tr, "heatmap_views": b.manifest.views,
+                   "diffusion_views": b.manifest.diffusion_views, "ddim_steps": b.manifest.diffusion["ddim_steps"]}
             for mode in ("heatmap", "diffusion"):
                 if n in figures[(split, mode, best_tr)]:
                     rec[mode] = figures[(split, mode, best_tr)][n]
