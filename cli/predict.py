@@ -234,15 +234,18 @@ def models_cmd(model_dir: Optional[Path] = typer.Option(None, "--model-dir", hel
         dets = list_detectors(model_dir)
         if dets:
             td = Table(title="detector bundles (the first finds the boxes)")
-            for c in ("objects", "input px", "score threshold", "top-1 recall % at IoU 0.5 (real)", "path"):
+            for c in ("objects", "input px", "score threshold", "top-1 recall % at IoU 0.5 (real; verified)", "path"):
                 td.add_column(c)
             for e in dets:
                 m = read_detector_manifest(e.path)
-                rec = [(m.accuracy.get(o.obj_name) or {}).get("real_lmo", {}).get("recall_top1_iou50")
-                       for o in m.objects]
-                rec = [r for r in rec if isinstance(r, (int, float))]
+                cells = []
+                for split in ("real_lmo", "real_lmo_verified"):
+                    rec = [(m.accuracy.get(o.obj_name) or {}).get(split, {}).get("recall_top1_iou50")
+                           for o in m.objects]
+                    rec = [r for r in rec if isinstance(r, (int, float))]
+                    cells.append(f"{sum(rec) / len(rec):.1f}" if rec else "-")
                 td.add_row(escape(", ".join(o.obj_name for o in m.objects)), f"{m.input_width}x{m.input_height}",
-                           f"{m.score_threshold:g}", f"{sum(rec) / len(rec):.1f}" if rec else "-", escape(str(e.path)))
+                           f"{m.score_threshold:g}", "; ".join(cells), escape(str(e.path)))
             console.print(td)
         for d in model_dirs(model_dir):
             for note in dir_index(d)[1]:
