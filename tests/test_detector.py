@@ -420,7 +420,10 @@ def test_bop_without_detections_runs_the_detector(eggbox_detector, lmo_root, tmp
     assert rows[0].obj_id == 10 and rows[0].time >= s.detector_ms[0] / 1e3
     st = json.loads((tmp_path / "r.csv.settings.json").read_text())
     assert st["detector_sha256"] == load_detector_bundle(eggbox_detector).manifest.graph["sha256"]
-    assert "detections_sha256" not in st
+    assert "detections_sha256" not in st and st["verify"] is True
+    with pytest.raises(SixdError, match="other settings.*verify"):       # a resume without verification: refused
+        run_bop(lmo_root, None, out, objects="eggbox", model_dir=eggbox_detector.parent, limit=2, threads=1,
+                resume=True, verify=False)
     r = runner.invoke(app, ["bop", str(lmo_root), "--out", str(tmp_path / "r2.csv"), "--objects", "eggbox",
                             "--model-dir", str(tmp_path), "--limit", "1"])
     _one_line_error(r, "no detector is installed")
