@@ -115,9 +115,15 @@ def render(res: dict, command: str | None = None, out=None) -> None:
                         f"{d['input'][0]}x{d['input'][1]}, {d['boxes_per_image']:.0f} boxes median), over {n} runs")
         for col in ("stage", "median", "p90"):
             t.add_column(col, justify="left" if col == "stage" else "right")
-        for st, label in (("prep", "letterbox"), ("graph", "graph"), ("post", "decode + NMS"), ("total", "total")):
+        rows = [("prep", "letterbox"), ("graph", "graph"), ("post", "decode + NMS"), ("total", "total")]
+        if "verify" in d["stages"]:
+            from sixd_infer.verify import TOP_K
+            rows += [("verify", f"verify (best {TOP_K} boxes of each of {len(d['verified_objects'])} objects)"),
+                     ("verified_total", "total, verified")]
+        for st, label in rows:
             o = d["stages"][st]
-            t.add_row(label, f"{o['median']:.1f}", f"{o['p90']:.1f}", style="bold" if st == "total" else None)
+            t.add_row(label, f"{o['median']:.1f}", f"{o['p90']:.1f}",
+                      style="bold" if st in ("total", "verified_total") else None)
         c.print(t)
     pk = res["matmul"]
     g = Table(title=f"ONNX graphs alone, between samples of a numpy float32 {pk['n']}^2 matmul "

@@ -710,7 +710,7 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
         res["single"]["int8_keypoints_max_diff_px"] = float(max(np.abs(a - b).max()
                                                                 for a, b in zip(kps["ort"], kps["int8"])))
     say("detector")
-    det = _detector(opt, frames, images)
+    det = _detector(opt, frames, images, est)
     if det is not None:
         res["detector"] = det
     elif opt.detector == "auto":
@@ -733,24 +733,39 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
 DETECTOR_STAGES = ("prep", "graph", "post", "total")
 
 
-def detector_timings(det, images: Sequence[np.ndarray], repeats: int) -> dict:
+def detector_timings(det, images: Sequence[np.ndarray], repeats: int, verifiers: dict | None = None) -> dict:
     """Detector.detect on whole photographs, cycled: ms per image of prep (letterbox to the graph's
-    input), graph, post (decode + NMS) and total, median / p90 over ``repeats`` calls after a warm-up."""
-    det.detect(images[0])
+    input), graph, post (decode + NMS) and total, median / p90 over ``repeats`` calls after a warm-up.
+    verifiers ({obj_id: PoseEstimator}): also "verify", the pose network's re-scoring of each object's
+    best boxes (sixd_infer.verify), and "verified_total", detection and verification together."""
+    from sixd_infer.verify import TOP_K, verify_detections
+    keep = TOP_K if verifiers else None
+    found = det.detect(images[0], max_per_obj=keep)
+    if verifiers:
+        verify_detections(found, images[0], verifiers)
     runs, n_boxes = [], []
     for r in range(repeats):
         tm: dict = {}
-        n_boxes.append(len(det.detect(images[r % len(images)], timings=tm)))
+        img = images[r % len(images)]
+        found = det.detect(img, max_per_obj=keep, timings=tm)
+        n_boxes.append(len(found))
+        if verifiers:
+            t0 = time.perf_counter()
+            verify_detections(found, img, verifiers)
+            tm["verify"] = (time.perf_counter() - t0) * 1e3
+            tm["verified_total"] = tm["total"] + tm["verify"]
         runs.append(tm)
     h, w = images[0].shape[:2]
+    stages = DETECTOR_STAGES + (("verify", "verified_total") if verifiers else ())
     return {"path": str(det.bundle.path), "input": [det.width, det.height], "image": [w, h],
             "n_images": min(repeats, len(images)), "boxes_per_image": float(np.median(n_boxes)),
-            "provider": det.session.get_providers()[0],
-            "stages": {s: stats([r[s] for r in runs]) for s in DETECTOR_STAGES}}
+            "provider": det.session.get_providers()[0], "verified_objects": sorted(verifiers or ()),
+            "stages": {s: stats([r[s] for r in runs]) for s in stages}}
 
 
-def _detector(opt: BenchOptions, frames, images) -> dict | None:
-    """detector_timings of opt.detector (None: skipped; "auto": the installed detector, if any)."""
+def _detector(opt: BenchOptions, frames, images, est=None) -> dict | None:
+    """detector_timings of opt.detector (None: skipped; "auto": the installed detector, if any),
+    with est (the benchmarked PoseEstimator) verifying the boxes of the objects it serves."""
     from sixd_infer.bundle import find_detector
     from sixd_infer.detector import Detector
     if opt.detector is None:
@@ -763,7 +778,8 @@ def _detector(opt: BenchOptions, frames, images) -> dict | None:
     else:
         path = opt.detector
     det = Detector.from_bundle(path, threads=opt.threads, device=opt.device)
-    return detector_timings(det, [images[f.path] for f in frames[:max(1, opt.repeats)]], opt.repeats)
+    verifiers = {o: est for o in det.obj_ids if o in est.objects} if est is not None else None
+    return detector_timings(det, [images[f.path] for f in frames[:max(1, opt.repeats)]], opt.repeats, verifiers)
 
 
 def write_json(res: dict, path: Path | str) -> None:

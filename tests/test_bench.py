@@ -92,6 +92,9 @@ def test_benchmark_end_to_end_tiny(tiny_random, lmo_root, tiny_data, tmp_path):
     res = bench.run_benchmark(opt, torch_side=torch_baseline)
     assert res["bundle"]["path"] == str(bdir) and res["bundle"]["checkpoint"] == str(ck)
     assert not res["bundle"]["trained"]
+    d = res["detector"]                          # the shipped detector, its duck boxes verified by this bundle
+    assert d["verified_objects"] == [9] and d["stages"]["verify"]["median"] > 0
+    assert d["stages"]["verified_total"]["median"] >= d["stages"]["total"]["median"]
     for mode in ("single", "batched"):
         for backend in ("ort", "torch", "int8"):
             st = res[mode][backend]["stages"]
