@@ -70,6 +70,10 @@ def main() -> None:
                   figures[("synthetic", "diffusion", t)]["_mean"])
     best_mode = max(("heatmap", "diffusion"), key=lambda m: figures[("synthetic", m, best_tr)]["_mean"])
     flag = " --int8" if a.int8 else ""
+    # int8 kernels differ by CPU (onnxruntime's u8s8 paths without VNNI saturate), so the record says where
+    from sixd_export.bench import machine_info
+    mi = machine_info()
+    cpu = {"model": mi["cpu"], "simd": mi["simd"], "onnxruntime": mi["versions"]["onnxruntime"]}
     acc = {}
     for n in names:
         acc[n] = {}
@@ -77,7 +81,8 @@ def main() -> None:
             rec = {"data": desc, "command": f"sixd bop {root} --detections {dets} --out r.csv [--no-diffusion|--diffusion]"
                                             f" --translation {best_tr}{flag}; sixd eval r.csv --dataset {root}",
                    "translation": best_tr, "heatmap_views": b.manifest.views,
-                   "diffusion_views": b.manifest.diffusion_views, "ddim_steps": b.manifest.diffusion["ddim_steps"]}
+                   "diffusion_views": b.manifest.diffusion_views, "ddim_steps": b.manifest.diffusion["ddim_steps"],
+                   "cpu": cpu}
             for mode in ("heatmap", "diffusion"):
                 if n in figures[(split, mode, best_tr)]:
                     rec[mode] = figures[(split, mode, best_tr)][n]
