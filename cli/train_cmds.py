@@ -363,12 +363,14 @@ def quantize(
                                   help="Also int8 matmuls in the encoder and step graphs (dynamic)."),
     accuracy: Optional[Path] = typer.Option(None, "--accuracy",
                                             help="JSON of the int8 bundle's measured accuracy, keyed by object name."),
+    reduce_range: bool = typer.Option(False, "--reduce-range",
+                                      help="7-bit weights: for CPUs without VNNI (AVX2), whose int8 kernels saturate."),
 ):
     """int8 bundle: static QDQ initializer calibrated on synthetic ROIs; dynamic int8 denoiser matmuls."""
     def go():
         _need_train_extra()
         from sixd_export.quantize import quantize_bundle
         acc = json.loads(accuracy.read_text()) if accuracy else None
-        quantize_bundle(bundle, out, data, n_calib, denoiser, accuracy=acc)
+        quantize_bundle(bundle, out, data, n_calib, denoiser, accuracy=acc, reduce_range=reduce_range)
         console.print(f"int8 bundle written to {out}")
     run_guarded(go)

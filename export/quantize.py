@@ -55,21 +55,25 @@ def calibration_rois(data_roots, bundle, n: int = 64, seed: int = 0) -> tuple[np
     return b["roi"], b["obj"]
 
 
-def quantize_denoiser_graph(src: Path, dst: Path) -> None:
-    """Dynamic int8 (per-tensor uint8 activations, int8 weights) for a graph's MatMul/Gemm nodes."""
+def quantize_denoiser_graph(src: Path, dst: Path, reduce_range: bool = False) -> None:
+    """Dynamic int8 (per-tensor uint8 activations, int8 weights; 7-bit with reduce_range) for a
+    graph's MatMul/Gemm nodes."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
     from onnxruntime.quantization.shape_inference import quant_pre_process
     pre = dst.with_suffix(".pre.onnx")
     quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
-    quantize_dynamic(str(pre), str(dst), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"])
+    quantize_dynamic(str(pre), str(dst), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"],
+                     reduce_range=reduce_range)
     pre.unlink()
 
 
 def quantize_bundle(bundle_dir: Path, out_dir: Path, data_roots, n_calib: int = 64, denoiser: bool = True,
-                    accuracy: dict | None = None):
+                    accuracy: dict | None = None, reduce_range: bool = False):
     """Copy a bundle, replace initializer.onnx by a static QDQ int8 version and (denoiser) the
     encoder and step graphs by dynamic-int8 ones; update the manifest's hashes and precision.
-    accuracy: the int8 bundle's own measured figures {obj_name: ...} (the fp32 record is dropped)."""
+    accuracy: the int8 bundle's own measured figures {obj_name: ...} (the fp32 record is dropped).
+    reduce_range: 7-bit weights, for CPUs without VNNI, whose u8s8 int8 kernels saturate otherwise
+    (onnxruntime's quantizer option of that name)."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
     b = load_bundle(bundle_dir)
@@ -90,20 +94,21 @@ def quantize_bundle(bundle_dir: Path, out_dir: Path, data_roots, n_calib: int = 
     quant_pre_process(str(out_dir / "initializer.onnx"), str(pre), skip_symbolic_shape=True)
     quantize_static(str(pre), str(out_dir / "initializer.onnx"), RoiReader(rois, obj if takes_obj else None), quant_format=QuantFormat.QDQ,
                     activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
-                    calibrate_method=CalibrationMethod.MinMax)
+                    reduce_range=reduce_range, calibrate_method=CalibrationMethod.MinMax)
     pre.unlink()
+    bits = ", 7-bit weights (reduce_range)" if reduce_range else ""
     precision = {"initializer": "int8 static QDQ (per-channel weights, uint8 activations, MinMax calibration "
-                                f"on {len(rois)} synthetic ROIs)", "encoder": "fp32", "step": "fp32"}
+                                f"on {len(rois)} synthetic ROIs{bits})", "encoder": "fp32", "step": "fp32"}
     if denoiser:
         for g in ("encoder", "step"):
-            quantize_denoiser_graph(b.graph(g), out_dir / f"{g}.onnx")
-            precision[g] = "int8 dynamic MatMul (int8 weights, uint8 activations); attention fp32"
+            quantize_denoiser_graph(b.graph(g), out_dir / f"{g}.onnx", reduce_range)
+            precision[g] = f"int8 dynamic MatMul (int8 weights, uint8 activations{bits}); attention fp32"
     from .onnx_export import sha256
     m = b.manifest
     m.graphs = {g: {"file": f"{g}.onnx", "sha256": sha256(out_dir / f"{g}.onnx")} for g in GRAPHS}
     m.precision = precision
     m.recipe = {**m.recipe, "quantize": {"from": str(b.path), "n_calib": len(rois), "denoiser": denoiser,
-                                         "data": [str(d) for d in data_roots]}}
+                                         "reduce_range": reduce_range, "data": [str(d) for d in data_roots]}}
     m.accuracy = accuracy or {}                       # an int8 bundle's accuracy is measured anew
     (out_dir / MANIFEST).write_text(m.to_json())
     clear_index()
