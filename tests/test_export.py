@@ -167,6 +167,26 @@ def test_full_int8_bundle_quantizes_the_denoiser_and_keeps_its_keypoints(tiny_bu
         quantize_bundle(tmp_path / "q", tmp_path / "q3", [tiny_data], n_calib=8)
 
 
+def test_reduce_range_quantizes_the_weights_to_7_bits(tiny_bundle, tiny_data, tmp_path):
+    """--reduce-range (for CPUs without VNNI): every int8 weight of the initializer within [-64, 64]
+    (without it the full [-127, 127] is used), recorded in the recipe and the precision."""
+    import onnx
+    from onnx import numpy_helper
+    from sixd_export.quantize import quantize_bundle
+
+    def int8_weights(path):
+        return [numpy_helper.to_array(t) for t in onnx.load(str(path)).graph.initializer
+                if t.data_type == onnx.TensorProto.INT8 and t.dims and np.prod(t.dims) > 16]
+    quantize_bundle(tiny_bundle, tmp_path / "full", [tiny_data], n_calib=8, denoiser=False)
+    full = int8_weights(tmp_path / "full" / "initializer.onnx")
+    m = quantize_bundle(tiny_bundle, tmp_path / "rr", [tiny_data], n_calib=8, denoiser=False, reduce_range=True)
+    rr = int8_weights(tmp_path / "rr" / "initializer.onnx")
+    assert full and rr and len(full) == len(rr)
+    assert max(int(np.abs(w).max()) for w in full) > 100
+    assert max(int(np.abs(w).max()) for w in rr) <= 64
+    assert m.recipe["quantize"]["reduce_range"] is True and "7-bit" in m.precision["initializer"]
+
+
 def test_int8_bundles_are_found_by_name_beside_fp32(tiny_bundle, tiny_data, tmp_path, monkeypatch):
     """A model dir holding a bundle and its int8 variant: each found by object name and precision."""
     import shutil
