@@ -6,9 +6,9 @@ pose bundle's initializer (one view of the box, no PnP), and a box's score becom
 so that a box the pose network cannot place keypoints in (another object, background) falls behind
 one it can. The boxes are the detector's; only their scores, and so their order, change.
 
-On the LM-O photographs the shipped detector's best box is somewhere else for 16-72 % of the
-targets while one of its next boxes is right: the network that knows the object's appearance in
-detail tells them apart better than the detector's centre heatmap.
+On the LM-O photographs the shipped detector's best box of an object lies elsewhere (IoU < 0.1) for
+16-72 % of the targets, and for 6-53 % one of its lower boxes is right: the network that knows the
+object's appearance in detail tells them apart better than the detector's centre heatmap.
 """
 from __future__ import annotations
 
