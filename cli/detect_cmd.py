@@ -60,6 +60,7 @@ def _detect(inputs, obj, out, overlay, model, model_dir, threads, device, score_
 
     from sixd_infer.bop.detections import write_detections
     from sixd_infer.detector import Detector
+    from sixd_infer.verify import TOP_K, verify_detections
     from sixd_infer.images import read_rgb
     from sixd_infer.objects import obj_name, resolve_obj
     from sixd_infer.overlay import draw_box
@@ -86,7 +87,6 @@ def _detect(inputs, obj, out, overlay, model, model_dir, threads, device, score_
         if unverified:
             err_console.print(f"note: no pose bundle for {', '.join(unverified)}: their boxes keep the detector's "
                               "scores", highlight=False)
-    from sixd_infer.verify import TOP_K, verify_detections
     if max_per_obj is None and verifiers:
         max_per_obj = TOP_K
     if overlay is not None:

@@ -204,20 +204,20 @@ class PoseEstimator:
         """The per-ROI inputs of the step graph, by name: the encoder graph's outputs it takes (f_enc
         and/or cross_kv) [and the heatmap argmax `anchor` (B,N,2) when it starts from it; `anchor`
         given (normalised ROI coords) replaces the heatmaps' own]."""
-        feed = self.encoder_feed(heatmaps, f_app, obj_index)
-        if anchor is not None and "anchor" in feed:
-            feed["anchor"] = np.asarray(anchor, np.float32)
+        feed = self.encoder_feed(heatmaps, f_app, obj_index, anchor)
         out = dict(zip(self.encoder_outputs, self.sessions["encoder"].run(None, feed)))
         step = {name: out[name] for name in self.step_from_encoder}
         if self.step_anchor:
             step["anchor"] = feed["anchor"]
         return step
 
-    def encoder_feed(self, heatmaps: np.ndarray, f_app: np.ndarray, obj_index: np.ndarray) -> dict:
-        """Inputs of the encoder graph: f_app [, the heatmap argmax (B,N,2) when conditioned] [, obj]."""
+    def encoder_feed(self, heatmaps: np.ndarray, f_app: np.ndarray, obj_index: np.ndarray,
+                     anchor: np.ndarray | None = None) -> dict:
+        """Inputs of the encoder graph: f_app [, the anchor (B,N,2) when conditioned: `anchor` if given,
+        else the heatmap argmax] [, obj]."""
         feed = {"f_app": f_app}
         if self.condition == "heatmap_argmax":
-            feed["anchor"] = heatmap_argmax(heatmaps).astype(np.float32)
+            feed["anchor"] = np.asarray(heatmap_argmax(heatmaps) if anchor is None else anchor, np.float32)
         return self.with_obj("encoder", feed, obj_index)
 
     # --- stages -----------------------------------------------------------------------------
@@ -339,7 +339,8 @@ class PoseEstimator:
             tm["keypoints"] = (time.perf_counter() - t1) * 1e3
         else:
             # one reverse diffusion per box, on its own ROI, anchored at the views' median keypoints
-            anchor = None if V == 1 else np.stack([rois[f].image_to_norm(k) for f, k in zip(first, kp_img)])
+            # (one view: its argmax, already computed)
+            anchor = kp[first] if V == 1 else np.stack([rois[f].image_to_norm(k) for f, k in zip(first, kp_img)])
             kp0, d0 = self.denoise(hm[first], f_app[first], idx[first], anchor=anchor, steps=steps,
                                    samples=samples, seed=seed, timings=tm)
             kp_img = [rois[f].norm_to_image(k) for f, k in zip(first, kp0)]
