@@ -142,6 +142,10 @@ def train(
                                                  "its box and the box of the visible rest (default 0)."),
     min_visib: Optional[float] = typer.Option(None, "--min-visib",
                                               help="Train on instances at least this visible (default 0.3)."),
+    stage2_last_fraction: Optional[float] = typer.Option(
+        None, "--stage2-last-fraction",
+        help="Stage 2: fraction of each batch at the last step k = K, the one step of a 1-step DDIM sampler "
+             "(default 0: k uniform in 1..K)."),
 ):
     """Train the initializer (stage 1) and the denoiser (stage 2). A run folder that already holds a
     checkpoint of a stage to train is continued with --resume and refused without it."""
@@ -169,12 +173,14 @@ def train(
         tc = TrainConfig(threads=threads)
         if stage2_loss not in (None, "mse", "l1"):
             raise SixdError(f"--stage2-loss {stage2_loss!r}: use mse or l1")
-        for flag, v in (("--occlude", occlude), ("--min-visib", min_visib)):
+        for flag, v in (("--occlude", occlude), ("--min-visib", min_visib),
+                        ("--stage2-last-fraction", stage2_last_fraction)):
             if v is not None and not 0.0 <= v <= 1.0:
                 raise SixdError(f"{flag} {v}: give a fraction in [0, 1]")
         kw = {k: v for k, v in dict(stage1_iters=stage1_iters, stage2_iters=stage2_iters, batch_size=batch, lr=lr,
                                     stage2_loss=stage2_loss, bf16=bf16, occlude=occlude,
-                                    min_visib_fract=min_visib, seed=seed).items() if v is not None}
+                                    min_visib_fract=min_visib, seed=seed,
+                                    stage2_last_fraction=stage2_last_fraction).items() if v is not None}
         if resume:                              # stage2.pt's settings for --stage 2 when there is one
             src = out / "stage2.pt" if stage == "2" and (out / "stage2.pt").exists() else out / "stage1.pt"
             tc = resumed_config(src, tc) if src.exists() else tc

@@ -102,6 +102,9 @@ class TrainConfig:
     # by a piece of another training image, and the ROI from the box of what stays visible (as a
     # detector sees an occluded object; datasets.occlusion_cut); the targets stay the whole object's
     occlude: float = 0.0
+    # fraction of each stage-2 batch drawn at the last step k = K (pure MoC samples around the heatmap
+    # argmax), the only step a one-step DDIM sampler (ddim_steps 1) runs; the rest k ~ U{1..K}
+    stage2_last_fraction: float = 0.0
 
 
 PRESETS: dict[str, ModelConfig] = {

@@ -411,6 +411,8 @@ def diffusion_batch(init, sampler: RoiSampler, cfg: ModelConfig, tcfg: TrainConf
     d_K, mu = sample_moc(moc, m, rng, clip=cfg.clip)                          # (B,M,N,2)
     eps = d_K - mu
     k = rng.integers(1, cfg.diffusion_steps + 1, size=tcfg.batch_size)
+    if tcfg.stage2_last_fraction > 0:       # (the default draws nothing more: the same stream as before)
+        k[rng.random(tcfg.batch_size) < tcfg.stage2_last_fraction] = cfg.diffusion_steps
     d0 = np.clip(b["keypoints"], -cfg.clip, cfg.clip)[:, None]                 # (B,1,N,2)
     d_k = forward_sample(d0, mu, eps, abar[k][:, None, None, None])
     d_k = np.clip(d_k, -cfg.clip, cfg.clip).astype(np.float32)

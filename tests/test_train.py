@@ -75,6 +75,29 @@ def test_diffusion_batch_at_k_equals_K_is_the_moc_sample(tiny_run, tiny_data):
     assert np.allclose(forward_sample(d0, mu, d_K - mu, abar[0]), np.broadcast_to(d0, d_K.shape), atol=1e-6)
 
 
+def test_stage2_last_fraction_puts_that_share_of_the_batch_at_k_equals_K(tiny_run, tiny_data):
+    """--stage2-last-fraction f: about f of the stage-2 batch at k = K (the one-step sampler's step), the
+    rest uniform; 0 leaves k uniform, 1 puts every ROI at K."""
+    from dataclasses import replace
+    from sixd_infer.diffusion import cosine_alpha_bar
+    from sixd_models.datasets import RoiSampler, load_instances
+    from sixd_models.train import diffusion_batch, load_checkpoint, models_from_checkpoint
+    ck = load_checkpoint(tiny_run / "stage2.pt")
+    cfg, init, _ = models_from_checkpoint(ck)
+    abar = cosine_alpha_bar(cfg.diffusion_steps)
+    K = cfg.diffusion_steps
+
+    def ks(frac, n=8):
+        tc = replace(TrainConfig(), batch_size=16, stage2_last_fraction=frac)
+        s = RoiSampler(load_instances([tiny_data], 9, 0.0), ck["keypoints_3d"], cfg, tc)
+        rng = np.random.default_rng(3)
+        return np.concatenate([diffusion_batch(init, s, cfg, tc, abar, rng)["k"].numpy() for _ in range(n)])
+    assert (ks(1.0) == K).all()
+    k0 = ks(0.0)
+    assert k0.min() >= 1 and k0.max() <= K and (k0 == K).mean() < 2.5 / K and len(np.unique(k0)) > K // 2
+    assert 0.3 < (ks(0.5) == K).mean() < 0.7
+
+
 @pytest.fixture(scope="module")
 def multi_run(tmp_path_factory, lmo_root):
     """One tiny network for two objects (ape 1, duck 9), a few iterations of both stages."""
@@ -415,10 +438,12 @@ def test_cli_occlude_and_min_visib_are_recorded_and_checked(tiny_data, lmo_root,
             "--config", "tiny", "--stage", "1", "--batch", "2", "--stage1-iters", "1", "--obj", "duck"]
     r = CliRunner().invoke(app, base + ["--occlude", "1.5"])
     assert r.exit_code != 0 and "--occlude 1.5" in r.output and "Traceback" not in r.output
-    r = CliRunner().invoke(app, base + ["--occlude", "0.5", "--min-visib", "0.2"])
+    r = CliRunner().invoke(app, base + ["--stage2-last-fraction", "-0.1"])
+    assert r.exit_code != 0 and "--stage2-last-fraction -0.1" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(app, base + ["--occlude", "0.5", "--min-visib", "0.2", "--stage2-last-fraction", "0.5"])
     assert r.exit_code == 0, r.output
     tc = load_checkpoint(tmp_path / "r" / "stage1.pt")["train_cfg"]
-    assert tc["occlude"] == 0.5 and tc["min_visib_fract"] == 0.2
+    assert tc["occlude"] == 0.5 and tc["min_visib_fract"] == 0.2 and tc["stage2_last_fraction"] == 0.5
 
 
 def test_cli_resume_keeps_the_runs_own_settings_unless_given_again(tiny_data, lmo_root, tmp_path):
