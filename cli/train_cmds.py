@@ -85,6 +85,9 @@ def synth(
                                          "photos from --backgrounds."),
     occluders: float = typer.Option(0.0, "--occluders", help="Probability (0-1) that a target gets a photo-textured "
                                     "shape in front of it that hides its lower part, as on a cluttered table."),
+    distractor_meshes: Optional[Path] = typer.Option(None, "--distractor-meshes", help="Folder of mesh files "
+                                                     "(.obj/.stl/.ply, any depth) whose shapes join the primitive "
+                                                     "distractors and clutter (README: pybullet_data's meshes)."),
 ):
     """Render synthetic training images in BOP format (rgb, depth, mask_visib, scene_gt*, camera)."""
     def go():
@@ -99,7 +102,7 @@ def synth(
             generate(models_dir, ids, n, out, seed=seed, scene_id=scene_id, objects_per_image=(1, per_image),
                      n_distractors=(0, distractors), backend=backend, split=split, backgrounds_dir=backgrounds, poses=poses,
                      cluster=cluster, clutter=(0, clutter), photo_fraction=photo_fraction, occluders=occluders,
-                     progress=lambda i, tot: pg.update(task, completed=i))
+                     distractor_meshes=distractor_meshes, progress=lambda i, tot: pg.update(task, completed=i))
         console.print(f"{n} images written under {out}")
         if split == "test":
             from sixd_models.synth import write_test_files

@@ -284,6 +284,45 @@ def distractor_library(rng: np.random.Generator, n: int = 32) -> list[Mesh]:
     return out
 
 
+MESH_SUFFIXES = (".obj", ".stl", ".ply", ".off", ".glb")
+
+
+def mesh_distractor_library(folder, rng: np.random.Generator, n: int = 96, max_faces: int = 60_000) -> list[Mesh]:
+    """Up to n meshes drawn from the mesh files under folder (any depth; .obj .stl .ply .off .glb, read
+    by trimesh): real object shapes as distractors and clutter beside the primitives (for example
+    pybullet_data's 1,000 random_urdfs and its robot links, README). Each is centred, scaled to max
+    extent 1 and painted white, two-tone half the time, as distractor_library does; files that do not
+    read as a non-empty triangle mesh of at most max_faces faces are skipped. Raises SixdError when
+    none is usable."""
+    import trimesh
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise SixdError(f"distractor mesh folder {folder} not found; give a folder of .obj/.stl/.ply files")
+    files = sorted(p for p in folder.rglob("*") if p.suffix.lower() in MESH_SUFFIXES and p.is_file())
+    out = []
+    for i in rng.permutation(len(files)):
+        if len(out) >= n:
+            break
+        try:
+            tm = trimesh.load(files[i], force="mesh", process=True)
+        except Exception:  # noqa: BLE001 - a file trimesh cannot read is skipped, as documented
+            continue
+        if not isinstance(tm, trimesh.Trimesh) or len(tm.faces) == 0 or len(tm.faces) > max_faces \
+                or tm.extents.max() <= 0:
+            continue
+        tm.apply_translation(-tm.bounds.mean(0))
+        tm.apply_scale(1.0 / tm.extents.max())
+        mesh = mesh_from_trimesh(tm, color=(1.0, 1.0, 1.0), name=f"mesh:{files[i].name}")
+        if rng.random() < 0.5:
+            side = mesh.vertices @ rng.standard_normal(3).astype(np.float32) > 0
+            mesh.colors[side] = rng.uniform(0.2, 1.0, 3).astype(np.float32)
+        out.append(mesh)
+    if not out:
+        raise SixdError(f"no usable mesh under {folder} (looked for {', '.join(MESH_SUFFIXES)} files)")
+    return out
+
+
 # ------------------------------------------------------------------------------------- generator
 
 
@@ -356,7 +395,7 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
              n_distractors=(0, 3), backend: str = "auto", scene_id: int = 0, progress=None,
              backgrounds_dir=None, min_visib_fract: float = 0.1, center_margin: float = 0.05,
              split: str = "train", poses: str = "uniform", cluster: float = 0.0, clutter=(0, 0),
-             photo_fraction: float = 0.5, occluders: float = 0.0) -> dict:
+             photo_fraction: float = 0.5, occluders: float = 0.0, distractor_meshes=None) -> dict:
     """Render n_images synthetic BOP images of the objects obj_ids (BOP ids, models_dir/obj_XXXXXX.ply).
 
     K: (3,3) intrinsics (default LM-O), image width x height px. dist_range_mm: (min, max) depth of
@@ -378,6 +417,8 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
     occluders: probability that each target gets a photo-textured shape in front of it, below its centre
     in the image, hiding its lower part as the things in front of an object on a table do
     (`_sample_front_occluders`). 0: none, and the output is as before, byte for byte.
+    distractor_meshes: optional folder of mesh files (`mesh_distractor_library`) whose shapes join the
+    primitives as distractors and clutter; None: primitives only, the output as before, byte for byte.
 
     Writes out_dir/camera.json and out_dir/train/{scene_id:06d}/ (BOP layout; depth uint16 mm,
     depth_scale 1). scene_gt_info: bbox_obj from the full silhouette (may extend past the image),
@@ -425,6 +466,8 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
     g = np.random.default_rng([seed, scene_id, 1_000_003])
     library = distractor_library(g)
     noise_bank = g.standard_normal((H + 64, W + 64, 3)).astype(np.float32)
+    if distractor_meshes is not None:
+        library += mesh_distractor_library(distractor_meshes, np.random.default_rng([seed, scene_id, 2_000_003]))
     backgrounds = BackgroundSampler(W, H, backgrounds_dir, photo_fraction)
 
     scene_camera, scene_gt, scene_gt_info = {}, {}, {}

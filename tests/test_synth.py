@@ -308,3 +308,54 @@ def test_front_occluders_hide_the_lower_part_and_zero_changes_nothing(scene, tmp
     assert np.mean(below) >= 0.75 and np.mean(hidden) >= 0.75, (below, hidden)
     with pytest.raises(SixdError, match="occluders"):
         generate(MODELS, [9], 1, tmp_path / "x", occluders=1.5)
+
+
+def test_distractor_meshes_join_the_library_and_none_changes_nothing(scene, tmp_path, monkeypatch):
+    """A folder of mesh files: each usable one becomes a centred, unit-extent distractor mesh; unreadable
+    and empty files are skipped; the renders change; None leaves the images as before, byte for byte."""
+    import trimesh
+    from sixd_models.synth import mesh_distractor_library
+    d = tmp_path / "meshes" / "sub"
+    d.mkdir(parents=True)
+    trimesh.creation.torus(major_radius=30.0, minor_radius=10.0).apply_translation([500, 0, 0]).export(d / "torus.stl")
+    trimesh.creation.annulus(r_min=5.0, r_max=20.0, height=40.0).export(d.parent / "ring.obj")
+    (d / "broken.ply").write_text("not a mesh")
+    (d / "notes.txt").write_text("ignored")
+    lib = mesh_distractor_library(tmp_path / "meshes", np.random.default_rng(0))
+    assert sorted(m.name for m in lib) == ["mesh:ring.obj", "mesh:torus.stl"]
+    for m in lib:
+        ext = m.vertices.max(0) - m.vertices.min(0)
+        assert abs(ext.max() - 1.0) < 1e-5 and np.abs((m.vertices.max(0) + m.vertices.min(0)) / 2).max() < 1e-5
+    kw = dict(seed=3, objects_per_image=(1, 3), n_distractors=(1, 3))
+    generate(MODELS, [9, 1], 2, tmp_path / "n0", distractor_meshes=None, **kw)
+    ref = (scene[0] / "train/000000/rgb/000001.png").read_bytes()
+    assert (tmp_path / "n0/train/000000/rgb/000001.png").read_bytes() == ref
+    import sixd_models.synth as S
+    seen, orig = [], S._sample_distractors
+
+    def spy(rng, library, *a):
+        out = orig(rng, library, *a)
+        seen.append(({m.name for m in library}, [m.name for m, *_ in out]))
+        return out
+    monkeypatch.setattr(S, "_sample_distractors", spy)
+    generate(MODELS, [9, 1], 2, tmp_path / "m", distractor_meshes=tmp_path / "meshes", **kw)
+    assert all({"mesh:ring.obj", "mesh:torus.stl"} < names for names, _ in seen)   # beside the 32 primitives
+    assert (tmp_path / "m/train/000000/rgb/000001.png").read_bytes() != ref
+    with pytest.raises(SixdError, match="no usable mesh"):
+        mesh_distractor_library(tmp_path / "meshes" / "sub" / "..", np.random.default_rng(0), max_faces=10)
+    with pytest.raises(SixdError, match="not found"):
+        generate(MODELS, [9], 1, tmp_path / "o", distractor_meshes=tmp_path / "missing")
+
+
+def test_cli_synth_distractor_meshes_flag(tmp_path):
+    """`sixd synth --distractor-meshes DIR` renders with the meshes; a missing folder is a one-line error."""
+    import trimesh
+    from typer.testing import CliRunner
+    from sixd_cli.main import app
+    (tmp_path / "m").mkdir()
+    trimesh.creation.torus(major_radius=30.0, minor_radius=10.0).export(tmp_path / "m" / "torus.stl")
+    base = ["synth", MODELS, "--obj", "duck", "--n", "1", "--distractors", "2", "--backend", "numpy"]
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "a"), "--distractor-meshes", str(tmp_path / "m")])
+    assert r.exit_code == 0 and (tmp_path / "a/train/000000/rgb/000000.png").exists(), r.output
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "b"), "--distractor-meshes", str(tmp_path / "nope")])
+    assert r.exit_code != 0 and "not found" in r.output and "Traceback" not in r.output, r.output
