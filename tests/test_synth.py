@@ -349,6 +349,7 @@ def test_distractor_meshes_join_the_library_and_none_changes_nothing(scene, tmp_
 
 def test_cli_synth_distractor_meshes_flag(tmp_path):
     """`sixd synth --distractor-meshes DIR` renders with the meshes; a missing folder is a one-line error."""
+    pytest.importorskip("torch")          # `sixd synth` asks for the training extra, which the torch-free run lacks
     import trimesh
     from typer.testing import CliRunner
     from sixd_cli.main import app
