@@ -273,15 +273,21 @@ def distractor_library(rng: np.random.Generator, n: int = 32) -> list[Mesh]:
             tm = trimesh.creation.capsule(height=rng.uniform(0.2, 0.6), radius=rng.uniform(0.1, 0.25), count=[12, 12])
         else:
             tm = trimesh.creation.cone(radius=rng.uniform(0.2, 0.5), height=rng.uniform(0.4, 1.0), sections=24)
-        tm.apply_translation(-tm.bounds.mean(0))
-        tm.apply_scale(1.0 / tm.extents.max())
-        mesh = mesh_from_trimesh(tm, color=(1.0, 1.0, 1.0), flat=k in (0, 2, 4), name=f"distractor{i}")
-        if rng.random() < 0.5:  # two-tone split by a random plane
-            c2 = rng.uniform(0.2, 1.0, 3).astype(np.float32)
-            side = mesh.vertices @ rng.standard_normal(3).astype(np.float32) > 0
-            mesh.colors[side] = c2
-        out.append(mesh)
+        out.append(_unit_white_mesh(tm, rng, flat=k in (0, 2, 4), name=f"distractor{i}"))
     return out
+
+
+def _unit_white_mesh(tm, rng: np.random.Generator, flat: bool, name: str) -> Mesh:
+    """A distractor Mesh from a trimesh: centred, scaled to max extent 1 (scale it through R), white,
+    two-tone (split by a random plane) half the time; tinted later by Material.color_gain."""
+    tm.apply_translation(-tm.bounds.mean(0))
+    tm.apply_scale(1.0 / tm.extents.max())
+    mesh = mesh_from_trimesh(tm, color=(1.0, 1.0, 1.0), flat=flat, name=name)
+    if rng.random() < 0.5:
+        c2 = rng.uniform(0.2, 1.0, 3).astype(np.float32)
+        side = mesh.vertices @ rng.standard_normal(3).astype(np.float32) > 0
+        mesh.colors[side] = c2
+    return mesh
 
 
 MESH_SUFFIXES = (".obj", ".stl", ".ply", ".off", ".glb")
@@ -290,10 +296,9 @@ MESH_SUFFIXES = (".obj", ".stl", ".ply", ".off", ".glb")
 def mesh_distractor_library(folder, rng: np.random.Generator, n: int = 96, max_faces: int = 60_000) -> list[Mesh]:
     """Up to n meshes drawn from the mesh files under folder (any depth; .obj .stl .ply .off .glb, read
     by trimesh): real object shapes as distractors and clutter beside the primitives (for example
-    pybullet_data's 1,000 random_urdfs and its robot links, README). Each is centred, scaled to max
-    extent 1 and painted white, two-tone half the time, as distractor_library does; files that do not
-    read as a non-empty triangle mesh of at most max_faces faces are skipped. Raises SixdError when
-    none is usable."""
+    pybullet_data's 1,000 random_urdfs and its robot links, README), each made as the primitives are
+    (`_unit_white_mesh`). Files that do not read as a non-empty triangle mesh of at most max_faces
+    faces are skipped. Raises SixdError when none is usable."""
     import trimesh
 
     folder = Path(folder)
@@ -311,13 +316,7 @@ def mesh_distractor_library(folder, rng: np.random.Generator, n: int = 96, max_f
         if not isinstance(tm, trimesh.Trimesh) or len(tm.faces) == 0 or len(tm.faces) > max_faces \
                 or tm.extents.max() <= 0:
             continue
-        tm.apply_translation(-tm.bounds.mean(0))
-        tm.apply_scale(1.0 / tm.extents.max())
-        mesh = mesh_from_trimesh(tm, color=(1.0, 1.0, 1.0), name=f"mesh:{files[i].name}")
-        if rng.random() < 0.5:
-            side = mesh.vertices @ rng.standard_normal(3).astype(np.float32) > 0
-            mesh.colors[side] = rng.uniform(0.2, 1.0, 3).astype(np.float32)
-        out.append(mesh)
+        out.append(_unit_white_mesh(tm, rng, flat=False, name=f"mesh:{files[i].name}"))
     if not out:
         raise SixdError(f"no usable mesh under {folder} (looked for {', '.join(MESH_SUFFIXES)} files)")
     return out

@@ -334,15 +334,14 @@ def test_distractor_meshes_join_the_library_and_none_changes_nothing(scene, tmp_
     seen, orig = [], S._sample_distractors
 
     def spy(rng, library, *a):
-        out = orig(rng, library, *a)
-        seen.append(({m.name for m in library}, [m.name for m, *_ in out]))
-        return out
+        seen.append({m.name for m in library})
+        return orig(rng, library, *a)
     monkeypatch.setattr(S, "_sample_distractors", spy)
     generate(MODELS, [9, 1], 2, tmp_path / "m", distractor_meshes=tmp_path / "meshes", **kw)
-    assert all({"mesh:ring.obj", "mesh:torus.stl"} < names for names, _ in seen)   # beside the 32 primitives
+    assert seen and all({"mesh:ring.obj", "mesh:torus.stl"} < names for names in seen)   # beside the 32 primitives
     assert (tmp_path / "m/train/000000/rgb/000001.png").read_bytes() != ref
     with pytest.raises(SixdError, match="no usable mesh"):
-        mesh_distractor_library(tmp_path / "meshes" / "sub" / "..", np.random.default_rng(0), max_faces=10)
+        mesh_distractor_library(tmp_path / "meshes", np.random.default_rng(0), max_faces=10)
     with pytest.raises(SixdError, match="not found"):
         generate(MODELS, [9], 1, tmp_path / "o", distractor_meshes=tmp_path / "missing")
 
