@@ -6,6 +6,11 @@ pose bundle's initializer (one view of the box, no PnP), and a box's score becom
 so that a box the pose network cannot place keypoints in (another object, background) falls behind
 one it can. The boxes are the detector's; only their scores, and so their order, change.
 
+An object's boxes are verified only when the order is in doubt: its second box scores at least GATE
+times its best. A best box far ahead of the rest, or a lone box, keeps the detector's score, and
+costs nothing. On the held-out renders and the photographs the gate at 0.7 left the top-1 recall as
+it was to within 0.2 points and verified 13 boxes per photograph instead of 24 (README, "Verification").
+
 On the LM-O photographs the shipped detector's best box of an object lies elsewhere (IoU < 0.1) for
 16-72 % of the targets, and for 6-53 % one of its lower boxes is right: the network that knows the
 object's appearance in detail tells them apart better than the detector's centre heatmap.
@@ -22,6 +27,7 @@ from .bop.inout import Detection
 from .roi import roi_from_bbox
 
 TOP_K = 3          # boxes verified per object and photo; the detector's boxes below them are dropped
+GATE = 0.7         # verified only when the second box scores >= GATE x the best
 
 
 def heatmap_confidence(est, image: np.ndarray, boxes: Sequence, objs: Sequence[int]) -> np.ndarray:
@@ -34,10 +40,12 @@ def heatmap_confidence(est, image: np.ndarray, boxes: Sequence, objs: Sequence[i
 
 
 def verify_detections(detections: Sequence[Detection], image: np.ndarray, estimators: Mapping[int, object],
-                      top_k: int = TOP_K) -> list[Detection]:
+                      top_k: int = TOP_K, gate: float = GATE) -> list[Detection]:
     """Each object's top_k detections (by score) re-scored as the module says, best first; one batch
-    per pose estimator. Objects without an estimator keep their detections as they are. time: the
-    detector's time plus this verification's (s)."""
+    per pose estimator. An object whose second box scores below gate x its best (or that has one box)
+    keeps its top_k as the detector scored them (gate 0: every object is verified); objects without
+    an estimator keep all their detections as they are. time: the detector's time plus this
+    verification's (s)."""
     t0 = time.perf_counter()
     by_obj: dict[int, list[Detection]] = defaultdict(list)
     for d in sorted(detections, key=lambda d: -d.score):
@@ -45,8 +53,13 @@ def verify_detections(detections: Sequence[Detection], image: np.ndarray, estima
     kept = [d for o, ds in by_obj.items() if o not in estimators for d in ds]
     jobs: dict[int, list[Detection]] = defaultdict(list)        # id(estimator) -> its objects' top boxes
     for o, ds in by_obj.items():
-        if o in estimators:
+        if o not in estimators:
+            continue
+        second = ds[1].score if len(ds) > 1 else 0.0
+        if gate <= 0 or second >= gate * ds[0].score:
             jobs[id(estimators[o])] += ds[:top_k]
+        else:
+            kept += ds[:top_k]
     scored = []
     for job in jobs.values():
         conf = heatmap_confidence(estimators[job[0].obj_id], image, [d.bbox for d in job], [d.obj_id for d in job])
