@@ -737,19 +737,21 @@ def detector_timings(det, images: Sequence[np.ndarray], repeats: int, verifiers:
     """Detector.detect on whole photographs, cycled: ms per image of prep (letterbox to the graph's
     input), graph, post (decode + NMS) and total, median / p90 over ``repeats`` calls after a warm-up.
     verifiers ({obj_id: PoseEstimator}): also "verify", the pose network's re-scoring of each object's
-    best boxes (sixd_infer.verify), and "verified_total", detection and verification together."""
-    from sixd_infer.verify import TOP_K, verify_detections
+    best boxes (sixd_infer.verify), and "verified_total", detection and verification together;
+    "verified_boxes_per_image": the median of the boxes it verified (those in doubt)."""
+    from sixd_infer.verify import TOP_K, in_doubt, verify_detections
     keep = TOP_K if verifiers else None
     found = det.detect(images[0], max_per_obj=keep)
     if verifiers:
         verify_detections(found, images[0], verifiers)
-    runs, n_boxes = [], []
+    runs, n_boxes, n_verified = [], [], []
     for r in range(repeats):
         tm: dict = {}
         img = images[r % len(images)]
         found = det.detect(img, max_per_obj=keep, timings=tm)
         n_boxes.append(len(found))
         if verifiers:
+            n_verified.append(len(in_doubt(found, verifiers)[0]))
             t0 = time.perf_counter()
             verify_detections(found, img, verifiers)
             tm["verify"] = (time.perf_counter() - t0) * 1e3
@@ -760,6 +762,7 @@ def detector_timings(det, images: Sequence[np.ndarray], repeats: int, verifiers:
     return {"path": str(det.bundle.path), "input": [det.width, det.height], "image": [w, h],
             "n_images": min(repeats, len(images)), "boxes_per_image": float(np.median(n_boxes)),
             "provider": det.session.get_providers()[0], "verified_objects": sorted(verifiers or ()),
+            "verified_boxes_per_image": float(np.median(n_verified)) if n_verified else None,
             "stages": {s: stats([r[s] for r in runs]) for s in stages}}
 
 

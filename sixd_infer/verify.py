@@ -39,27 +39,35 @@ def heatmap_confidence(est, image: np.ndarray, boxes: Sequence, objs: Sequence[i
     return np.clip(hm.reshape(len(rois), hm.shape[1], -1).max(axis=-1), 0.0, 1.0).mean(axis=1)
 
 
-def verify_detections(detections: Sequence[Detection], image: np.ndarray, estimators: Mapping[int, object],
-                      top_k: int = TOP_K, gate: float = GATE) -> list[Detection]:
-    """Each object's top_k detections (by score) re-scored as the module says, best first; one batch
-    per pose estimator. An object whose second box scores below gate x its best (or that has one box)
-    keeps its top_k as the detector scored them (gate 0: every object is verified); objects without
-    an estimator keep all their detections as they are. time: the detector's time plus this
-    verification's (s)."""
-    t0 = time.perf_counter()
+def in_doubt(detections: Sequence[Detection], verified_ids, top_k: int = TOP_K,
+             gate: float = GATE) -> tuple[list[Detection], list[Detection]]:
+    """(boxes to verify, boxes kept as the detector scored them): per object of verified_ids, its top_k
+    detections go to verification when its second box scores >= gate x its best (gate 0: always);
+    otherwise they are kept, as are all the detections of the other objects."""
     by_obj: dict[int, list[Detection]] = defaultdict(list)
     for d in sorted(detections, key=lambda d: -d.score):
         by_obj[d.obj_id].append(d)
-    kept = [d for o, ds in by_obj.items() if o not in estimators for d in ds]
-    jobs: dict[int, list[Detection]] = defaultdict(list)        # id(estimator) -> its objects' top boxes
+    todo, kept = [], []
     for o, ds in by_obj.items():
-        if o not in estimators:
+        if o not in verified_ids:
+            kept += ds
             continue
         second = ds[1].score if len(ds) > 1 else 0.0
-        if gate <= 0 or second >= gate * ds[0].score:
-            jobs[id(estimators[o])] += ds[:top_k]
-        else:
-            kept += ds[:top_k]
+        (todo if gate <= 0 or second >= gate * ds[0].score else kept).extend(ds[:top_k])
+    return todo, kept
+
+
+def verify_detections(detections: Sequence[Detection], image: np.ndarray, estimators: Mapping[int, object],
+                      top_k: int = TOP_K, gate: float = GATE) -> list[Detection]:
+    """Each object's top_k detections (by score) re-scored as the module says when they are in doubt
+    (`in_doubt`), best first; one batch per pose estimator. The others keep the detector's scores
+    (objects without an estimator: all their detections). time: the detector's time plus this
+    verification's (s)."""
+    t0 = time.perf_counter()
+    todo, kept = in_doubt(detections, estimators, top_k, gate)
+    jobs: dict[int, list[Detection]] = defaultdict(list)        # id(estimator) -> its objects' boxes
+    for d in todo:
+        jobs[id(estimators[d.obj_id])].append(d)
     scored = []
     for job in jobs.values():
         conf = heatmap_confidence(estimators[job[0].obj_id], image, [d.bbox for d in job], [d.obj_id for d in job])

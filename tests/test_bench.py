@@ -94,6 +94,7 @@ def test_benchmark_end_to_end_tiny(tiny_random, lmo_root, tiny_data, tmp_path):
     assert not res["bundle"]["trained"]
     d = res["detector"]                          # the shipped detector, its duck boxes verified by this bundle
     assert d["verified_objects"] == [9] and d["stages"]["verify"]["median"] > 0
+    assert d["verified_boxes_per_image"] in (0, 1, 2, 3)     # the duck's best 3 boxes, when in doubt
     assert d["stages"]["verified_total"]["median"] >= d["stages"]["total"]["median"]
     for mode in ("single", "batched"):
         for backend in ("ort", "torch", "int8"):

@@ -9,7 +9,7 @@ import pytest
 from sixd_infer import PoseEstimator
 from sixd_infer.bop.inout import Detection
 from sixd_infer.images import read_rgb
-from sixd_infer.verify import GATE, heatmap_confidence, verify_detections
+from sixd_infer.verify import GATE, heatmap_confidence, in_doubt, verify_detections
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "eggbox"
 DECOY = (322.0, 178.0, 138.0, 144.0)        # the GT box's size, around the purple distractor ball
@@ -63,3 +63,16 @@ def test_gate_verifies_only_an_object_whose_order_is_in_doubt(scene):
     assert [d.bbox for d in close] == [gt, DECOY] and close[0].score == pytest.approx(0.45 * on, rel=1e-4)
     every = verify_detections([Detection(10, gt, 0.3, 0.01)], img, {10: est}, gate=0.0)
     assert every[0].score == pytest.approx(0.3 * on, rel=1e-4)
+
+
+def test_in_doubt_splits_boxes_by_the_gate_and_keeps_other_objects():
+    """Per verified object: its top_k go to verification when the second box is within the gate, else
+    they are kept; an object that is not verified keeps all its boxes, and nothing is lost."""
+    box = (0.0, 0.0, 10.0, 10.0)
+    dets = [Detection(1, box, 0.9), Detection(1, box, 0.2), Detection(1, box, 0.1),        # far ahead: kept
+            Detection(5, box, 0.5), Detection(5, box, 0.4), Detection(5, box, 0.39), Detection(5, box, 0.3),
+            Detection(3, box, 0.8), Detection(3, box, 0.7)]                                # not verified
+    todo, kept = in_doubt(dets, {1, 5}, top_k=3, gate=0.7)
+    assert [(d.obj_id, d.score) for d in todo] == [(5, 0.5), (5, 0.4), (5, 0.39)]
+    assert sorted((d.obj_id, d.score) for d in kept) == [(1, 0.1), (1, 0.2), (1, 0.9), (3, 0.7), (3, 0.8)]
+    assert len(in_doubt(dets, {1, 5}, top_k=3, gate=0.0)[0]) == 6
