@@ -299,6 +299,7 @@ def average_initializers(paths, weights, out_dir: Path) -> Path:
                             "only fine-tunes of one network can be averaged")
         if not np.allclose(np.asarray(ck["keypoints_3d"]), np.asarray(first["keypoints_3d"]), atol=1e-3):
             raise SixdError(f"{p} has other keypoints than {paths[0]}: only fine-tunes of one network can be averaged")
+    _check_same_frozen_part(paths, cks)
     sd = {}
     for k, v in last["initializer"].items():
         if v.is_floating_point():
@@ -317,6 +318,32 @@ def average_initializers(paths, weights, out_dir: Path) -> Path:
     path = out_dir / "stage1.pt"
     save_checkpoint(path, **{**last, "initializer": sd, "recipe": recipe})
     return path
+
+
+def frozen_keys(state: dict, n_blocks: int) -> list[str]:
+    """The initializer tensors that `_freeze_early` holds fixed: an EfficientNet-Lite backbone's stem
+    and first n_blocks blocks (none for other backbones, or n_blocks < 0)."""
+    if n_blocks < 0:
+        return []
+    pre = ("backbone._conv_stem.", "backbone._bn0.") + tuple(f"backbone._blocks.{i}." for i in range(n_blocks))
+    return [k for k in state if k.startswith(pre)]
+
+
+def _check_same_frozen_part(paths, cks) -> None:
+    """Fine-tunes of one start share the frozen stem and blocks exactly. They differ when a start was
+    imported from a bundle with other data or another seed: the import recalibrates every BatchNorm
+    on the run's first batches (same function, other parameters), and averaging two such
+    parameterisations is not averaging the networks."""
+    n = min(int((ck.get("train_cfg") or {}).get("freeze_blocks", -1)) for ck in cks)
+    first = cks[0]["initializer"]
+    keys = [k for k in frozen_keys(first, n) if first[k].is_floating_point()]
+    for p, ck in zip(paths[1:], cks[1:]):
+        bad = [k for k in keys if not torch.allclose(first[k].double(), ck["initializer"][k].double(), atol=1e-6)]
+        if bad:
+            raise SixdError(f"{p} and {paths[0]} differ in the frozen stem and first {n} blocks ({bad[0]}): they are "
+                            "not fine-tunes of one start. A bundle imported with `sixd train --init-from B --lr 0 "
+                            "--stage1-iters 1` gets its BatchNorms recalibrated on its data: import it with the same "
+                            "data and --seed as the fine-tune")
 
 
 def check_resumable(ck: dict, ids: list[int], cfg: ModelConfig, path: Path) -> None:

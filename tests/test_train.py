@@ -503,3 +503,28 @@ def test_average_initializers_is_the_weighted_mean_and_stage2_takes_it(tiny_run,
     assert r.exit_code != 0 and "--weights" in r.output and "Traceback" not in r.output
     r = CliRunner().invoke(app, ["average", str(a), str(b), "--weights", "1", "--out", str(tmp_path / "z")])
     assert r.exit_code != 0 and "one weight" in r.output
+
+
+def test_average_refuses_checkpoints_whose_frozen_part_differs(tiny_run, tmp_path):
+    """Two checkpoints that differ in the frozen stem (as a bundle imported with other data gets other
+    BatchNorm parameters) are refused in one line; equal frozen parts average, and tensors outside
+    the frozen blocks may differ."""
+    from sixd_infer.errors import SixdError
+    from sixd_models import train as tr
+    ck = tr.load_checkpoint(tiny_run / "stage1.pt")
+    stem = {"backbone._conv_stem.weight": torch.ones(4, 3, 3, 3), "backbone._blocks.0._bn1.running_mean": torch.zeros(4),
+            "backbone._blocks.5._bn1.running_mean": torch.zeros(4)}
+    paths = []
+    for name, shift in (("a", 0.0), ("b", 0.0), ("c", 0.5)):
+        init = {**ck["initializer"], **{k: v.clone() for k, v in stem.items()}}
+        init["backbone._blocks.0._bn1.running_mean"] += shift
+        init["backbone._blocks.5._bn1.running_mean"] += 1.0 if name == "b" else 0.0      # block 5: trained, not frozen
+        tr.save_checkpoint(tmp_path / f"{name}.pt", **{**ck, "initializer": init,
+                                                       "train_cfg": {**ck["train_cfg"], "freeze_blocks": 3}})
+        paths.append(tmp_path / f"{name}.pt")
+    assert tr.frozen_keys(stem, 3) == ["backbone._conv_stem.weight", "backbone._blocks.0._bn1.running_mean"]
+    assert tr.frozen_keys(stem, -1) == []
+    out = tr.average_initializers(paths[:2], [1, 1], tmp_path / "ok")
+    assert torch.allclose(tr.load_checkpoint(out)["initializer"]["backbone._blocks.5._bn1.running_mean"], torch.full((4,), 0.5))
+    with pytest.raises(SixdError, match="frozen stem and first 3 blocks.*_blocks.0._bn1.running_mean.*same data and --seed"):
+        tr.average_initializers([paths[0], paths[2]], [1, 1], tmp_path / "bad")
