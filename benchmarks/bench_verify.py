@@ -1,8 +1,8 @@
 """Time of the detector and of the pose network's verification of its boxes (sixd_infer.verify) per
-photograph, with the gate (GATE: only objects whose second box is close to the best) against
-verifying every object (gate 0), interleaved in one process on the same photographs.
+photograph, with a gate (only objects whose second box scores >= GATE x the best) against verifying
+every object (gate 0, the default), interleaved in one process on the same photographs.
 
-    python benchmarks/bench_verify.py [--dataset ../shared/data/lmo] [--images 100] [--threads 2]
+    python benchmarks/bench_verify.py [--gate 0.7] [--dataset ../shared/data/lmo] [--images 100] [--threads 2]
 
 Prints ms per photograph (median / p90) and the boxes verified, and the ratio of the two.
 """
@@ -18,7 +18,7 @@ from sixd_infer.bop import BopDataset
 from sixd_infer.bop.batch import object_estimators
 from sixd_infer.detector import Detector
 from sixd_infer.images import read_rgb
-from sixd_infer.verify import GATE, TOP_K, in_doubt, verify_detections
+from sixd_infer.verify import TOP_K, in_doubt, verify_detections
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo"
 
@@ -28,7 +28,9 @@ def main() -> None:
     ap.add_argument("--dataset", type=Path, default=REAL)
     ap.add_argument("--images", type=int, default=100)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--gate", type=float, default=0.7)
     a = ap.parse_args()
+    GATE = a.gate
     ds = BopDataset(a.dataset)
     paths = [ds.image_path(s, i) for s in ds.scene_ids() for i in ds.image_ids(s)][:a.images]
     images = [read_rgb(p) for p in paths]

@@ -117,9 +117,9 @@ def render(res: dict, command: str | None = None, out=None) -> None:
             t.add_column(col, justify="left" if col == "stage" else "right")
         rows = [("prep", "letterbox"), ("graph", "graph"), ("post", "decode + NMS"), ("total", "total")]
         if "verify" in d["stages"]:
-            from sixd_infer.verify import GATE, TOP_K
+            from sixd_infer.verify import TOP_K
             rows += [("verify", f"verify ({d['verified_boxes_per_image']:.0f} boxes median: the best {TOP_K} of each of "
-                                f"{len(d['verified_objects'])} objects whose 2nd box scores >= {GATE} x its best)"),
+                                f"{len(d['verified_objects'])} objects)"),
                      ("verified_total", "total, verified")]
         for st, label in rows:
             o = d["stages"][st]

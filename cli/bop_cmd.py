@@ -46,8 +46,7 @@ def bop(
                                           "best-effort pose with a near-zero score; BOP counts a missing one as wrong)."),
     verify: bool = typer.Option(True, "--verify/--no-verify",
                                 help="Without --detections: re-score each object's best 3 detector boxes by the "
-                                     "pose network's heatmap peaks when the second is close to the best (default), "
-                                     "or take the detector's best box."),
+                                     "pose network's heatmap peaks (default), or take the detector's best box."),
 ):
     """Estimate every target of a BOP split from detections (a file, or the installed detector run per
     image, its time in the BOP time column); rows are flushed image by image."""

@@ -142,14 +142,13 @@ def detect(
     split: str = typer.Option("test", "--split", help="Split folder of a BOP root."),
     verify: bool = typer.Option(True, "--verify/--no-verify",
                                 help="Re-score each object's best boxes (3 unless --max-per-obj) by its pose "
-                                     "network's heatmap peaks when its second box scores >= 0.7 x its best, where "
-                                     "a pose bundle is installed (default)."),
+                                     "network's heatmap peaks, where a pose bundle is installed (default)."),
 ):
     """2D boxes of the known objects in photos, as a BOP'22 detections file (scene_id, image_id,
     category_id, bbox [x, y, w, h] px, score, time s). For a BOP root the ids come from
     ROOT/test/SCENE/rgb/IM.png; for files, scene_id is SCENE of a .../SCENE/rgb/ path (else 0) and
     image_id the number in the file name when every name has a distinct one, else the position
     in the argument list. Scores are the detector's times the pose network's mean heatmap peak
-    for the objects whose best boxes are close (sixd_infer.verify) unless --no-verify; time is the detection's and the verification's."""
+    (sixd_infer.verify) unless --no-verify; time is the detection's and the verification's."""
     run_guarded(_detect, inputs, obj, out, overlay, model, model_dir, threads, device, score_threshold, max_per_obj,
                 split, verify)

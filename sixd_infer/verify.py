@@ -6,10 +6,12 @@ pose bundle's initializer (one view of the box, no PnP), and a box's score becom
 so that a box the pose network cannot place keypoints in (another object, background) falls behind
 one it can. The boxes are the detector's; only their scores, and so their order, change.
 
-An object's boxes are verified only when the order is in doubt: its second box scores at least GATE
-times its best. A best box far ahead of the rest, or a lone box, keeps the detector's score, and
-costs nothing. On the held-out renders and the photographs the gate at 0.7 left the top-1 recall as
-it was to within 0.2 points and verified 13 boxes per photograph instead of 24 (README, "Verification").
+With a gate g > 0 an object's boxes are verified only when the order is in doubt: its second box
+scores at least g times its best; a best box far ahead of the rest, or a lone box, keeps the
+detector's score and costs nothing. Measured at g = 0.7 on the photographs (README, "The
+verification gate"): 13 boxes verified instead of 24, top-1 recall 61.3 -> 61.1 %, but AP 58.0 ->
+45.5 %, because the kept boxes' scores are not on the verified ones' scale. So the default is 0:
+every object is verified.
 
 On the LM-O photographs the shipped detector's best box of an object lies elsewhere (IoU < 0.1) for
 16-72 % of the targets, and for 6-53 % one of its lower boxes is right: the network that knows the
@@ -27,7 +29,6 @@ from .bop.inout import Detection
 from .roi import roi_from_bbox
 
 TOP_K = 3          # boxes verified per object and photo; the detector's boxes below them are dropped
-GATE = 0.7         # verified only when the second box scores >= GATE x the best
 
 
 def heatmap_confidence(est, image: np.ndarray, boxes: Sequence, objs: Sequence[int]) -> np.ndarray:
@@ -40,7 +41,7 @@ def heatmap_confidence(est, image: np.ndarray, boxes: Sequence, objs: Sequence[i
 
 
 def in_doubt(detections: Sequence[Detection], verified_ids, top_k: int = TOP_K,
-             gate: float = GATE) -> tuple[list[Detection], list[Detection]]:
+             gate: float = 0.0) -> tuple[list[Detection], list[Detection]]:
     """(boxes to verify, boxes kept as the detector scored them): per object of verified_ids, its top_k
     detections go to verification when its second box scores >= gate x its best (gate 0: always);
     otherwise they are kept, as are all the detections of the other objects."""
@@ -58,7 +59,7 @@ def in_doubt(detections: Sequence[Detection], verified_ids, top_k: int = TOP_K,
 
 
 def verify_detections(detections: Sequence[Detection], image: np.ndarray, estimators: Mapping[int, object],
-                      top_k: int = TOP_K, gate: float = GATE) -> list[Detection]:
+                      top_k: int = TOP_K, gate: float = 0.0) -> list[Detection]:
     """Each object's top_k detections (by score) re-scored as the module says when they are in doubt
     (`in_doubt`), best first; one batch per pose estimator. The others keep the detector's scores
     (objects without an estimator: all their detections). time: the detector's time plus this

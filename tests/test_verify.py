@@ -9,7 +9,7 @@ import pytest
 from sixd_infer import PoseEstimator
 from sixd_infer.bop.inout import Detection
 from sixd_infer.images import read_rgb
-from sixd_infer.verify import GATE, heatmap_confidence, in_doubt, verify_detections
+from sixd_infer.verify import heatmap_confidence, in_doubt, verify_detections
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "eggbox"
 DECOY = (322.0, 178.0, 138.0, 144.0)        # the GT box's size, around the purple distractor ball
@@ -36,7 +36,7 @@ def test_verify_puts_the_object_ahead_of_a_higher_scored_decoy(scene):
     img, gt, est = scene
     dets = [Detection(10, DECOY, 0.6, 0.01), Detection(10, gt, 0.35, 0.01), Detection(10, (0.0, 0.0, 50.0, 50.0), 0.2, 0.01),
             Detection(3, (100.0, 100.0, 40.0, 40.0), 0.5, 0.01)]
-    out = verify_detections(dets, img, {10: est}, top_k=2, gate=0.5)      # 0.35 >= 0.5 x 0.6: in doubt
+    out = verify_detections(dets, img, {10: est}, top_k=2)
     on, off = heatmap_confidence(est, img, [gt, DECOY], [10, 10])
     eggs = [d for d in out if d.obj_id == 10]
     assert [d.bbox for d in eggs] == [gt, DECOY]                       # the third eggbox box: dropped
@@ -49,19 +49,19 @@ def test_verify_puts_the_object_ahead_of_a_higher_scored_decoy(scene):
 
 
 def test_gate_verifies_only_an_object_whose_order_is_in_doubt(scene):
-    """With the default gate (0.7), a best box far ahead of the second (0.35 < 0.7 x 0.6) and a lone
-    box keep the detector's order and scores; a close second (0.45 >= 0.7 x 0.6) is verified, and then
-    the eggbox's own box goes first. gate 0 verifies every object."""
+    """With a gate of 0.7, a best box far ahead of the second (0.35 < 0.7 x 0.6) and a lone box keep
+    the detector's order and scores; a close second (0.45 >= 0.7 x 0.6) is verified, and then the
+    eggbox's own box goes first. The default (gate 0) verifies every object."""
     img, gt, est = scene
-    assert GATE == 0.7
-    far = verify_detections([Detection(10, DECOY, 0.6, 0.01), Detection(10, gt, 0.35, 0.01)], img, {10: est})
+    far = verify_detections([Detection(10, DECOY, 0.6, 0.01), Detection(10, gt, 0.35, 0.01)], img, {10: est}, gate=0.7)
     assert [(d.bbox, d.score) for d in far] == [(DECOY, 0.6), (gt, 0.35)]
-    lone = verify_detections([Detection(10, gt, 0.3, 0.01)], img, {10: est})
+    lone = verify_detections([Detection(10, gt, 0.3, 0.01)], img, {10: est}, gate=0.7)
     assert [(d.bbox, d.score) for d in lone] == [(gt, 0.3)]
-    close = verify_detections([Detection(10, DECOY, 0.6, 0.01), Detection(10, gt, 0.45, 0.01)], img, {10: est})
+    close = verify_detections([Detection(10, DECOY, 0.6, 0.01), Detection(10, gt, 0.45, 0.01)], img, {10: est},
+                              gate=0.7)
     on, off = heatmap_confidence(est, img, [gt, DECOY], [10, 10])
     assert [d.bbox for d in close] == [gt, DECOY] and close[0].score == pytest.approx(0.45 * on, rel=1e-4)
-    every = verify_detections([Detection(10, gt, 0.3, 0.01)], img, {10: est}, gate=0.0)
+    every = verify_detections([Detection(10, gt, 0.3, 0.01)], img, {10: est})
     assert every[0].score == pytest.approx(0.3 * on, rel=1e-4)
 
 
@@ -75,4 +75,4 @@ def test_in_doubt_splits_boxes_by_the_gate_and_keeps_other_objects():
     todo, kept = in_doubt(dets, {1, 5}, top_k=3, gate=0.7)
     assert [(d.obj_id, d.score) for d in todo] == [(5, 0.5), (5, 0.4), (5, 0.39)]
     assert sorted((d.obj_id, d.score) for d in kept) == [(1, 0.1), (1, 0.2), (1, 0.9), (3, 0.7), (3, 0.8)]
-    assert len(in_doubt(dets, {1, 5}, top_k=3, gate=0.0)[0]) == 6
+    assert len(in_doubt(dets, {1, 5}, top_k=3)[0]) == 6                        # default: every object
