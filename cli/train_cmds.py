@@ -225,8 +225,8 @@ def _hardware() -> str:
 def average(
     checkpoints: List[Path] = typer.Argument(..., help="stage1.pt (or stage2.pt) files of fine-tunes of one network, "
                                                        "and the network itself (`sixd train DATA --init-from B --lr 0 "
-                                                       "--stage1-iters 1`, with the fine-tunes' DATA and --seed, gives "
-                                                       "a bundle's)."),
+                                                       "--stage1-iters 1`, with the fine-tunes' DATA, --seed, "
+                                                       "--occlude and --min-visib, gives a bundle's)."),
     out: Path = typer.Option(..., "--out", help="Run folder to write: stage1.pt, keypoints.json."),
     weights: Optional[str] = typer.Option(None, "--weights", help="Comma-separated weight per checkpoint "
                                           "(default: equal)."),

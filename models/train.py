@@ -343,7 +343,7 @@ def _check_same_frozen_part(paths, cks) -> None:
             raise SixdError(f"{p} and {paths[0]} differ in the frozen stem and first {n} blocks ({bad[0]}): they are "
                             "not fine-tunes of one start. A bundle imported with `sixd train --init-from B --lr 0 "
                             "--stage1-iters 1` gets its BatchNorms recalibrated on its data: import it with the same "
-                            "data and --seed as the fine-tune")
+                            "data, --seed, --occlude and --min-visib as the fine-tune")
 
 
 def check_resumable(ck: dict, ids: list[int], cfg: ModelConfig, path: Path) -> None:

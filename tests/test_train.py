@@ -526,5 +526,5 @@ def test_average_refuses_checkpoints_whose_frozen_part_differs(tiny_run, tmp_pat
     assert tr.frozen_keys(stem, -1) == []
     out = tr.average_initializers(paths[:2], [1, 1], tmp_path / "ok")
     assert torch.allclose(tr.load_checkpoint(out)["initializer"]["backbone._blocks.5._bn1.running_mean"], torch.full((4,), 0.5))
-    with pytest.raises(SixdError, match="frozen stem and first 3 blocks.*_blocks.0._bn1.running_mean.*same data and --seed"):
+    with pytest.raises(SixdError, match="frozen stem and first 3 blocks.*_blocks.0._bn1.running_mean.*same data, --seed"):
         tr.average_initializers([paths[0], paths[2]], [1, 1], tmp_path / "bad")
