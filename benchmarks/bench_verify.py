@@ -1,5 +1,5 @@
 """Time of the detector and of the pose network's verification of its boxes (sixd_infer.verify) per
-photograph, with a gate (only objects whose second box scores >= GATE x the best) against verifying
+photograph, with a gate (only objects whose second box scores >= gate x the best) against verifying
 every object (gate 0, the default), interleaved in one process on the same photographs.
 
     python benchmarks/bench_verify.py [--gate 0.7] [--dataset ../shared/data/lmo] [--images 100] [--threads 2]
@@ -30,20 +30,20 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--gate", type=float, default=0.7)
     a = ap.parse_args()
-    GATE = a.gate
+    g = a.gate
     ds = BopDataset(a.dataset)
     paths = [ds.image_path(s, i) for s in ds.scene_ids() for i in ds.image_ids(s)][:a.images]
     images = [read_rgb(p) for p in paths]
     det = Detector.from_bundle(None, threads=a.threads)
     est = object_estimators(det.obj_ids, None, None, a.threads, "cpu")
     verify_detections(det.detect(images[0], max_per_obj=TOP_K), images[0], est, gate=0.0)   # warm-up
-    t = {"detector": [], "verify, every object": [], f"verify, gate {GATE}": []}
-    n = {"verify, every object": [], f"verify, gate {GATE}": []}
+    t = {"detector": [], "verify, every object": [], f"verify, gate {g}": []}
+    n = {"verify, every object": [], f"verify, gate {g}": []}
     for img in images:
         t0 = time.perf_counter()
         found = det.detect(img, max_per_obj=TOP_K)
         t["detector"].append((time.perf_counter() - t0) * 1e3)
-        for name, gate in (("verify, every object", 0.0), (f"verify, gate {GATE}", GATE)):
+        for name, gate in (("verify, every object", 0.0), (f"verify, gate {g}", g)):
             n[name].append(len(in_doubt(found, est, TOP_K, gate)[0]))
             t0 = time.perf_counter()
             verify_detections(found, img, est, gate=gate)
@@ -54,7 +54,7 @@ def main() -> None:
         tot = "" if name == "detector" else f"{np.median(np.add(t['detector'], v)):22.1f}"
         nb = f"{np.mean(n[name]):22.1f}" if name in n else " " * 22
         print(f"{name:28s} {np.median(v):8.1f} {np.percentile(v, 90):8.1f} {nb} {tot}")
-    every, gated = np.median(t["verify, every object"]), np.median(t[f"verify, gate {GATE}"])
+    every, gated = np.median(t["verify, every object"]), np.median(t[f"verify, gate {g}"])
     print(f"verification time, every object / gated: {every / max(gated, 1e-9):.2f}x")
 
 

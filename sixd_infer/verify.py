@@ -8,8 +8,8 @@ one it can. The boxes are the detector's; only their scores, and so their order,
 
 With a gate g > 0 an object's boxes are verified only when the order is in doubt: its second box
 scores at least g times its best; a best box far ahead of the rest, or a lone box, keeps the
-detector's score and costs nothing. Measured at g = 0.7 on the photographs (README, "The
-verification gate"): 13 boxes verified instead of 24, top-1 recall 61.3 -> 61.1 %, but AP 58.0 ->
+detector's score and costs nothing. Measured at g = 0.7 on the photographs (README, "Tried, not
+made the default: a verification gate"): 13 boxes verified instead of 24, top-1 recall 61.3 -> 61.1 %, but AP 58.0 ->
 45.5 %, because the kept boxes' scores are not on the verified ones' scale. So the default is 0:
 every object is verified.
 

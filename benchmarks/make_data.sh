@@ -1,0 +1,46 @@
+#!/bin/bash
+# The renders the shipped models were chosen on (splits) and trained on (train), rebuilt from their
+# commands: every image depends only on (seed, scene id, image id), so a new machine gets the same
+# images. Rebuilt on a fresh machine this way, the shipped lmo8 measured 27.77 % on ttc_test
+# (diffusion path; 27.8 in its record) and the detector's verified top-1 recall 82.9 / 80.1 on
+# ttc_test / tl_test, as recorded.
+#
+#   bash benchmarks/make_data.sh splits OUT_DIR [MODELS_DIR]   # the 5 held-out splits, about 6 min on 2 cores
+#   bash benchmarks/make_data.sh train OUT_DIR [MODELS_DIR]    # lmo8's and the detector's training renders, about 1.5 h
+#   DRY=1 bash benchmarks/make_data.sh train OUT_DIR           # print the commands only
+#
+# Needs the `train` extra (sixd synth), OUT_DIR/bg (`python -m sixd_models.backgrounds`, README) and,
+# for tm_test / tm, OUT_DIR/meshes (pybullet_data's meshes, README "Distractor meshes"). A split or
+# scene already written (its test_targets_bop19.json / scene_gt.json) is skipped, so it can be rerun.
+set -euo pipefail
+WHAT=${1:-}; D=${2:-}
+[ "$WHAT" = splits ] || [ "$WHAT" = train ] && [ -n "$D" ] || { echo "usage: make_data.sh splits|train OUT_DIR [MODELS_DIR]"; exit 2; }
+M=${3:-$(dirname "$0")/../../shared/data/lmo/models}
+[ -d "$D/bg" ] || { echo "error: $D/bg missing: build it first (python -m sixd_models.backgrounds --out $D/bg --from ...)"; exit 2; }
+O="--obj 1 --obj 5 --obj 6 --obj 8 --obj 9 --obj 10 --obj 11 --obj 12"
+C="--per-image 6 --distractors 5 --backgrounds $D/bg --poses tabletop"
+synth() {   # synth DONE_FILE OUT ARGS...: one sixd synth run unless DONE_FILE exists
+  local done=$1 out=$2; shift 2
+  [ -f "$done" ] && return
+  if [ -n "${DRY:-}" ]; then echo sixd synth "$M" $O $C --out "$D/$out" "$@"; return; fi
+  sixd synth "$M" $O $C --out "$D/$out" "$@"
+}
+split() { local out=$1; shift; synth "$D/$out/test_targets_bop19.json" "$out" --split test "$@"; }
+scene() { local out=$1 s=$2; shift 2; synth "$D/$out/train/$(printf %06d "$s")/scene_gt.json" "$out" --scene-id "$s" "$@"; }
+MESH=$([ -d "$D/meshes" ] && echo yes || { echo "note: $D/meshes missing: the mesh-distractor renders are not built" >&2; echo; })
+if [ "$WHAT" = splits ]; then
+  split tt_test  --n 300 --seed 779                                      # clean tabletop
+  split ttc_test --n 200 --seed 997 --cluster 0.7                        # targets hiding each other
+  split tto_test --n 200 --seed 991 --cluster 0.7 --clutter 12 --photo-fraction 0.8 --occluders 0.7   # front occlusion
+  split tl_test  --n 200 --seed 787 --cluster 0.5 --clutter 12 --photo-fraction 0.8                  # cluttered
+  [ -n "$MESH" ] && split tm_test --n 200 --seed 983 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --distractor-meshes "$D/meshes"
+else
+  for s in 0 1 2; do scene tt9 $s --n 3000 --seed 61; done                                 # tabletop
+  scene tt9c 0 --n 2500 --seed 63 --cluster 0.7                                            # targets hiding each other
+  for s in 0 1; do scene tl $s --n 1500 --seed 71 --cluster 0.5 --clutter 12 --photo-fraction 0.8; done      # cluttered
+  for s in 0 1; do scene tto $s --n 1500 --seed 73 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.5; done
+  if [ -n "$MESH" ]; then                                                                  # the detector's mesh renders
+    for s in 0 1; do scene tm $s --n 1000 --seed 81 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --distractor-meshes "$D/meshes"; done
+  fi
+fi
+echo "$WHAT renders in $D"
