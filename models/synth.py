@@ -25,7 +25,7 @@ import numpy as np
 from sixd_infer.errors import SixdError
 from sixd_infer.objects import LMO_K
 
-from .render import Light, Material, Mesh, load_mesh, make_renderer, mask_bbox, mesh_from_trimesh
+from .render import Light, Material, Mesh, RenderOutput, load_mesh, make_renderer, mask_bbox, mesh_from_trimesh
 
 
 # Fast PNG settings (zlib level 1, SUB filter; Huffman-only for the noisy RGB): ~3x faster than defaults.
@@ -394,7 +394,8 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
              n_distractors=(0, 3), backend: str = "auto", scene_id: int = 0, progress=None,
              backgrounds_dir=None, min_visib_fract: float = 0.1, center_margin: float = 0.05,
              split: str = "train", poses: str = "uniform", cluster: float = 0.0, clutter=(0, 0),
-             photo_fraction: float = 0.5, occluders: float = 0.0, distractor_meshes=None) -> dict:
+             photo_fraction: float = 0.5, occluders: float = 0.0, distractor_meshes=None,
+             table: float = 0.0) -> dict:
     """Render n_images synthetic BOP images of the objects obj_ids (BOP ids, models_dir/obj_XXXXXX.ply).
 
     K: (3,3) intrinsics (default LM-O), image width x height px. dist_range_mm: (min, max) depth of
@@ -418,6 +419,11 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
     (`_sample_front_occluders`). 0: none, and the output is as before, byte for byte.
     distractor_meshes: optional folder of mesh files (`mesh_distractor_library`) whose shapes join the
     primitives as distractors and clutter; None: primitives only, the output as before, byte for byte.
+    table: probability (needs poses='tabletop') that an image's targets rest on one table plane, drawn in
+    perspective under them with a photo, procedural or marker-board texture (`_table_plane`; the
+    background photo stays above its horizon and beyond 4 m): the targets move along their rays until
+    each one's lowest point touches the plane (`_rest_on_table`; about 9 in 10 can), and the plane
+    hides what other shapes it cuts. 0: no table, and the output is as before, byte for byte.
 
     Writes out_dir/camera.json and out_dir/train/{scene_id:06d}/ (BOP layout; depth uint16 mm,
     depth_scale 1). scene_gt_info: bbox_obj from the full silhouette (may extend past the image),
@@ -444,6 +450,10 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
         raise SixdError(f"photo_fraction must be in [0, 1], got {photo_fraction}")
     if not 0.0 <= float(occluders) <= 1.0:
         raise SixdError(f"occluders must be a probability in [0, 1], got {occluders}")
+    if not 0.0 <= float(table) <= 1.0:
+        raise SixdError(f"table must be a probability in [0, 1], got {table}")
+    if table > 0 and poses != "tabletop":
+        raise SixdError("a table plane needs --poses tabletop (the camera must look down at a table)")
     zmin, zmax = (float(x) for x in dist_range_mm)
     if not (0 < zmin <= zmax):
         raise SixdError(f"bad dist_range_mm {dist_range_mm}; give (min, max) in mm, min > 0")
@@ -468,6 +478,9 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
     if distractor_meshes is not None:
         library += mesh_distractor_library(distractor_meshes, np.random.default_rng([seed, scene_id, 2_000_003]))
     backgrounds = BackgroundSampler(W, H, backgrounds_dir, photo_fraction)
+    if table > 0:
+        vs, us = np.mgrid[0:H, 0:W].astype(np.float64)
+        rays = np.stack([us, vs, np.ones_like(us)], -1) @ np.linalg.inv(K).T
 
     scene_camera, scene_gt, scene_gt_info = {}, {}, {}
     n_inst = 0
@@ -481,6 +494,9 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
                 cam = prior.camera(rng) if prior is not None else None
                 targets = _sample_targets(rng, meshes, obj_ids, lo, hi, K, W, H, zmin, zmax, center_margin,
                                           prior, cam, cluster)
+                plane_d = None
+                if table > 0 and rng.random() < table:
+                    targets, plane_d = _rest_on_table(targets, meshes, cam[:, 2])
                 distractors = _sample_distractors(rng, library, targets, dlo, dhi, K, W, H, zmin, zmax)
                 clutter_objs = _sample_clutter(rng, library, meshes, targets, clo, chi, K) if chi > 0 else []
                 if occluders > 0:
@@ -499,6 +515,14 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
                 if min(x["visib_fract"] for x in infos) >= min_visib_fract:
                     break
             img = backgrounds(rng)
+            if plane_d is not None:
+                prgb, pz = _table_plane(rng, rays, cam[:, 2], cam[:, 0], cam[:, 1], plane_d,
+                                        _table_texture(rng, backgrounds), light)
+                hidden = (out.inst >= len(targets)) & (pz > 0) & (pz < out.depth)    # shapes the table cuts
+                out = RenderOutput(out.rgb, np.where(hidden | (out.inst < 0), pz, out.depth).astype(np.float32),
+                                   np.where(hidden, -1, out.inst).astype(out.inst.dtype))
+                bg = (out.inst < 0) & (pz > 0)
+                img[bg] = prgb[bg]
             fg = out.inst >= 0
             img[fg] = out.rgb[fg]
             if clutter_objs:
@@ -632,6 +656,78 @@ def _sample_front_occluders(rng, library, meshes, targets, p: float, K):
         out.append((mesh, s * random_rotation(rng), t, Material(color_gain=(g, g, g), specular=float(rng.uniform(0, 0.3)),
                                                                shininess=float(rng.uniform(5, 60)))))
     return out
+
+
+def _rest_on_table(targets, meshes, up: np.ndarray):
+    """(targets moved along their camera rays so that each one's lowest point touches one table plane,
+    the plane's offset d mm), or (targets, None) when the targets' median height is not below the camera.
+    The plane is {X : up . X = d}, up (3,) the table normal in the camera frame (towards the camera), d the
+    median over the targets of their lowest points' heights up . X (mm, < 0: the camera is above the
+    table). A target's centre keeps its pixel; its depth scales by lam = (d - min_v up . R v) / (up . t),
+    clipped to [0.6, 1.6] (a target that cannot rest within that floats or stands in front of the plane,
+    which is drawn behind every target)."""
+    lows = [float(np.min((meshes[o].vertices @ R.T) @ up)) for o, R, _t, _m in targets]
+    d = float(np.median([lo + float(up @ t) for lo, (_o, _R, t, _m) in zip(lows, targets)]))
+    if d >= 0:
+        return targets, None
+    out = []
+    for lo, (o, R, t, m) in zip(lows, targets):
+        h = float(up @ t)
+        lam = float(np.clip((d - lo) / h, 0.6, 1.6)) if h < 0 else 1.0
+        out.append((o, R, lam * t, m))
+    return out, d
+
+
+def _marker_board(rng, size: int = 512) -> np.ndarray:
+    """(size,size,3) uint8: a board of random black and white square cells, the look of the
+    fiducial boards that LINEMOD-style objects are photographed on (5-16 px cells), in a random grey range."""
+    cell = int(rng.integers(5, 17))
+    n = size // cell + 1
+    bits = rng.random((n, n)) < 0.5
+    lo, hi = float(rng.uniform(0, 60)), float(rng.uniform(170, 255))
+    img = np.where(np.kron(bits, np.ones((cell, cell), bool))[:size, :size], hi, lo).astype(np.uint8)
+    return np.repeat(img[:, :, None], 3, axis=2)
+
+
+def _table_texture(rng, backgrounds: "BackgroundSampler") -> np.ndarray:
+    """(h,w,3) uint8 RGB texture for a table plane: a photo crop, a procedural background or a marker board."""
+    u = rng.random()
+    if u < 0.3:
+        return _marker_board(rng)
+    if u < 0.75 and backgrounds.files:
+        return backgrounds.texture(rng, 512, 512)
+    return backgrounds.procedural(rng)
+
+
+def _table_plane(rng, rays: np.ndarray, up: np.ndarray, ex: np.ndarray, ey: np.ndarray, d: float,
+                 tex: np.ndarray, light: Light, far_mm: float = 4000.0):
+    """The table plane {X : up . X = d} seen through the camera: (rgb (H,W,3) uint8, depth (H,W) float32 mm,
+    0 where no plane), textured in table coordinates (ex, ey: the table's axes in the camera frame),
+    at 1-4 mm a texel, mirrored tiles, under the scene's light (Lambert, no shadows). rays (H,W,3):
+    K^-1 [u, v, 1] for every pixel. Pixels whose ray meets the plane beyond far_mm (or never) get none."""
+    den = rays @ up
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where(den < -1e-9, d / den, 0.0)
+    z[(z <= 0) | (z > far_mm)] = 0.0
+    X = rays * z[..., None]
+    th, tw = tex.shape[:2]
+    mm = float(rng.uniform(1.0, 4.0))
+    a = float(rng.uniform(0, 2 * np.pi))
+    ca, sa = np.cos(a), np.sin(a)
+    tx, ty = X @ ex, X @ ey
+    px = (ca * tx - sa * ty) / mm + rng.uniform(0, 2 * tw)
+    py = (sa * tx + ca * ty) / mm + rng.uniform(0, 2 * th)
+
+    def mirror(q, n):
+        q = np.mod(q, 2 * n)
+        return np.where(q < n, q, 2 * n - 1 - q).astype(np.float32)
+
+    rgb = cv2.remap(tex, mirror(px, tw), mirror(py, th), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    L = np.asarray(light.direction, np.float64)
+    L = L / max(np.linalg.norm(L), 1e-12)
+    shade = (light.ambient + light.diffuse * max(float(up @ L), 0.0)) * rng.uniform(0.8, 1.2, 3)
+    rgb = np.clip(rgb.astype(np.float32) * shade.astype(np.float32), 0, 255).astype(np.uint8)
+    return rgb, z.astype(np.float32)
 
 
 def _texture_clutter(rng, img: np.ndarray, out, backgrounds: "BackgroundSampler", indices) -> None:

@@ -8,10 +8,12 @@ one it can. The boxes are the detector's; only their scores, and so their order,
 
 With a gate g > 0 an object's boxes are verified only when the order is in doubt: its second box
 scores at least g times its best; a best box far ahead of the rest, or a lone box, keeps the
-detector's score and costs nothing. Measured at g = 0.7 on the photographs (README, "Tried, not
-made the default: a verification gate"): 13 boxes verified instead of 24, top-1 recall 61.3 -> 61.1 %, but AP 58.0 ->
-45.5 %, because the kept boxes' scores are not on the verified ones' scale. So the default is 0:
-every object is verified.
+detector's score times KEPT_SCALE and costs nothing. The scale puts a kept box on the verified
+boxes' scale (detector x peak, the peak about 0.34 on the held-out renders), so that the boxes of all
+objects and photographs rank together for AP. Measured at g = 0.7 on the photographs (README, "Tried,
+not made the default: a verification gate"): 13 boxes verified instead of 24, top-1 recall 61.3 ->
+61.1 %, AP 58.0 -> 55.5 % (45.5 with the kept scores unscaled). So the default is 0: every object is
+verified.
 
 On the LM-O photographs the shipped detector's best box of an object lies elsewhere (IoU < 0.1) for
 16-72 % of the targets, and for 6-53 % one of its lower boxes is right: the network that knows the
@@ -29,6 +31,8 @@ from .bop.inout import Detection
 from .roi import roi_from_bbox
 
 TOP_K = 3          # boxes verified per object and photo; the detector's boxes below them are dropped
+KEPT_SCALE = 0.4   # a gated (kept) box's score x this: chosen on the mean AP of three held-out render splits
+                   # (ttc_test, tl_test, tm_test; gate 0.7): 0.3 79.0, 0.4 79.5, 0.5 79.5, unscaled 77.4 %
 
 
 def heatmap_confidence(est, image: np.ndarray, boxes: Sequence, objs: Sequence[int]) -> np.ndarray:
@@ -59,11 +63,11 @@ def in_doubt(detections: Sequence[Detection], verified_ids, top_k: int = TOP_K,
 
 
 def verify_detections(detections: Sequence[Detection], image: np.ndarray, estimators: Mapping[int, object],
-                      top_k: int = TOP_K, gate: float = 0.0) -> list[Detection]:
+                      top_k: int = TOP_K, gate: float = 0.0, kept_scale: float = KEPT_SCALE) -> list[Detection]:
     """Each object's top_k detections (by score) re-scored as the module says when they are in doubt
-    (`in_doubt`), best first; one batch per pose estimator. The others keep the detector's scores
-    (objects without an estimator: all their detections). time: the detector's time plus this
-    verification's (s)."""
+    (`in_doubt`), best first; one batch per pose estimator. The boxes the gate keeps score the
+    detector's x kept_scale; objects without an estimator keep the detector's scores. time: the
+    detector's time plus this verification's (s)."""
     t0 = time.perf_counter()
     todo, kept = in_doubt(detections, estimators, top_k, gate)
     jobs: dict[int, list[Detection]] = defaultdict(list)        # id(estimator) -> its objects' boxes
@@ -75,5 +79,6 @@ def verify_detections(detections: Sequence[Detection], image: np.ndarray, estima
         scored += [(d, float(d.score * c)) for d, c in zip(job, conf)]
     dt = time.perf_counter() - t0
     out = [Detection(d.obj_id, d.bbox, s, (d.time or 0.0) + dt) for d, s in scored]
-    out += [Detection(d.obj_id, d.bbox, d.score, (d.time or 0.0) + dt) for d in kept]
+    out += [Detection(d.obj_id, d.bbox, d.score * (kept_scale if d.obj_id in estimators else 1.0), (d.time or 0.0) + dt)
+            for d in kept]
     return sorted(out, key=lambda d: -d.score)

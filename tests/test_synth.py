@@ -359,3 +359,44 @@ def test_cli_synth_distractor_meshes_flag(tmp_path):
     assert r.exit_code == 0 and (tmp_path / "a/train/000000/rgb/000000.png").exists(), r.output
     r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "b"), "--distractor-meshes", str(tmp_path / "nope")])
     assert r.exit_code != 0 and "not found" in r.output and "Traceback" not in r.output, r.output
+
+
+def test_table_plane_carries_the_targets_and_zero_changes_nothing(scene, tmp_path):
+    """table=1: the background pixels' depths back-project onto one plane (fitted here), most targets'
+    lowest model points lie on it (they rest, they do not float or sink), and a marker board is black and
+    white cells; table=0: the images as before."""
+    from sixd_models.synth import _marker_board
+    kw = dict(seed=3, objects_per_image=(1, 3), n_distractors=(1, 3))
+    generate(MODELS, [9, 1], 2, tmp_path / "t0", table=0.0, poses="uniform", **kw)
+    assert (tmp_path / "t0/train/000000/rgb/000001.png").read_bytes() == \
+        (scene[0] / "train/000000/rgb/000001.png").read_bytes()
+    generate(MODELS, [9, 1, 5], 4, tmp_path / "t", seed=6, objects_per_image=(3, 3), n_distractors=(0, 0),
+             poses="tabletop", table=1.0, min_visib_fract=0.0)
+    d = tmp_path / "t/train/000000"
+    gt, cam = load(d / "scene_gt.json"), load(tmp_path / "t/camera.json")
+    Kinv = np.linalg.inv(np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1.0]]))
+    meshes = {o: load_mesh(f"{MODELS}/obj_{o:06d}.ply") for o in (1, 5, 9)}
+    rested, lows = 0, []
+    for im in gt:
+        depth = cv2.imread(str(d / f"depth/{int(im):06d}.png"), cv2.IMREAD_UNCHANGED).astype(float)
+        masks = [cv2.imread(str(d / f"mask_visib/{int(im):06d}_{i:06d}.png"), 0) > 0 for i in range(len(gt[im]))]
+        bg = (depth > 0) & ~np.any(masks, axis=0)
+        vs, us = np.nonzero(bg)
+        if len(us) < 1000:                      # no table in this image (a target could not rest on it)
+            continue
+        P = (np.stack([us, vs, np.ones_like(us)], 1) @ Kinv.T) * depth[vs, us][:, None]
+        c = P.mean(0)
+        n = np.linalg.svd(P - c, full_matrices=False)[2][-1]          # the fitted plane's normal
+        n = n if n @ c < 0 else -n                                     # pointing towards the camera
+        assert np.percentile(np.abs((P - c) @ n), 90) < 3.0           # one plane (depths rounded to mm)
+        for g, m in zip(gt[im], masks):
+            R, t = np.array(g["cam_R_m2c"]).reshape(3, 3), np.array(g["cam_t_m2c"])
+            lows.append(np.min((meshes[g["obj_id"]].vertices @ R.T + t - c) @ n))
+        rested += 1
+    assert rested >= 3 and np.mean(np.abs(lows) < 4.0) >= 0.75, lows       # most rest on the plane
+    board = _marker_board(np.random.default_rng(0))
+    assert board.shape == (512, 512, 3) and len(np.unique(board)) == 2
+    with pytest.raises(SixdError, match="tabletop"):
+        generate(MODELS, [9], 1, tmp_path / "x", table=0.5, poses="uniform")
+    with pytest.raises(SixdError, match="table"):
+        generate(MODELS, [9], 1, tmp_path / "y", table=2.0, poses="tabletop")

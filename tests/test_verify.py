@@ -9,7 +9,7 @@ import pytest
 from sixd_infer import PoseEstimator
 from sixd_infer.bop.inout import Detection
 from sixd_infer.images import read_rgb
-from sixd_infer.verify import heatmap_confidence, in_doubt, verify_detections
+from sixd_infer.verify import KEPT_SCALE, heatmap_confidence, in_doubt, verify_detections
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "eggbox"
 DECOY = (322.0, 178.0, 138.0, 144.0)        # the GT box's size, around the purple distractor ball
@@ -50,12 +50,12 @@ def test_verify_puts_the_object_ahead_of_a_higher_scored_decoy(scene):
 
 def test_gate_verifies_only_an_object_whose_order_is_in_doubt(scene):
     """With a gate of 0.7, a best box far ahead of the second (0.35 < 0.7 x 0.6) and a lone box keep
-    the detector's order and scores; a close second (0.45 >= 0.7 x 0.6) is verified, and then the
-    eggbox's own box goes first. The default (gate 0) verifies every object."""
+    the detector's order, their scores scaled by KEPT_SCALE; a close second (0.45 >= 0.7 x 0.6) is
+    verified, and then the eggbox's own box goes first. The default (gate 0) verifies every object."""
     img, gt, est = scene
     far = verify_detections([Detection(10, DECOY, 0.6, 0.01), Detection(10, gt, 0.35, 0.01)], img, {10: est}, gate=0.7)
-    assert [(d.bbox, d.score) for d in far] == [(DECOY, 0.6), (gt, 0.35)]
-    lone = verify_detections([Detection(10, gt, 0.3, 0.01)], img, {10: est}, gate=0.7)
+    assert [(d.bbox, d.score) for d in far] == [(DECOY, pytest.approx(0.6 * KEPT_SCALE)), (gt, pytest.approx(0.35 * KEPT_SCALE))]
+    lone = verify_detections([Detection(10, gt, 0.3, 0.01)], img, {10: est}, gate=0.7, kept_scale=1.0)
     assert [(d.bbox, d.score) for d in lone] == [(gt, 0.3)]
     close = verify_detections([Detection(10, DECOY, 0.6, 0.01), Detection(10, gt, 0.45, 0.01)], img, {10: est},
                               gate=0.7)
