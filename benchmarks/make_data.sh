@@ -7,6 +7,7 @@
 #
 #   bash benchmarks/make_data.sh splits OUT_DIR [MODELS_DIR]   # the 5 held-out splits, about 6 min on 2 cores
 #   bash benchmarks/make_data.sh train OUT_DIR [MODELS_DIR]    # lmo8's and the detector's training renders, about 1.5 h
+#   bash benchmarks/make_data.sh study OUT_DIR [MODELS_DIR]    # the renders of the stops' studies not shipped (tp, tq, tq_test)
 #   DRY=1 bash benchmarks/make_data.sh train OUT_DIR           # print the commands only
 #
 # Needs the `train` extra (sixd synth), OUT_DIR/bg (`python -m sixd_models.backgrounds`, README) and,
@@ -14,7 +15,8 @@
 # scene already written (its test_targets_bop19.json / scene_gt.json) is skipped, so it can be rerun.
 set -euo pipefail
 WHAT=${1:-}; D=${2:-}
-[ "$WHAT" = splits ] || [ "$WHAT" = train ] && [ -n "$D" ] || { echo "usage: make_data.sh splits|train OUT_DIR [MODELS_DIR]"; exit 2; }
+case "$WHAT" in splits|train|study) ;; *) WHAT=;; esac
+[ -n "$WHAT" ] && [ -n "$D" ] || { echo "usage: make_data.sh splits|train|study OUT_DIR [MODELS_DIR]"; exit 2; }
 M=${3:-$(dirname "$0")/../../shared/data/lmo/models}
 [ -d "$D/bg" ] || { echo "error: $D/bg missing: build it first (python -m sixd_models.backgrounds --out $D/bg --from ...)"; exit 2; }
 O="--obj 1 --obj 5 --obj 6 --obj 8 --obj 9 --obj 10 --obj 11 --obj 12"
@@ -34,6 +36,13 @@ if [ "$WHAT" = splits ]; then
   split tto_test --n 200 --seed 991 --cluster 0.7 --clutter 12 --photo-fraction 0.8 --occluders 0.7   # front occlusion
   split tl_test  --n 200 --seed 787 --cluster 0.5 --clutter 12 --photo-fraction 0.8                  # cluttered
   [ -n "$MESH" ] && split tm_test --n 200 --seed 983 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --distractor-meshes "$D/meshes"
+elif [ "$WHAT" = study ]; then
+  [ -n "$MESH" ] || { echo "error: study renders need $D/meshes"; exit 2; }
+  P="--cluster 0.9 --clutter 12 --photo-fraction 0.8 --occluders 0.3 --distractor-meshes $D/meshes"
+  for s in 0 1; do scene tp $s --n 1000 --seed 91 --per-image 8 $P; done                 # dense piles of all 8
+  Q="--per-image 8 --cluster 0.7 --clutter 12 --photo-fraction 0.8 --occluders 0.3 --distractor-meshes $D/meshes --table 0.8"
+  for s in 0 1; do scene tq $s --n 600 --seed 93 $Q; done                                 # on a table plane
+  split tq_test --n 200 --seed 995 $Q
 else
   for s in 0 1 2; do scene tt9 $s --n 3000 --seed 61; done                                 # tabletop
   scene tt9c 0 --n 2500 --seed 63 --cluster 0.7                                            # targets hiding each other
