@@ -152,6 +152,10 @@ def train(
         None, "--stage2-last-fraction",
         help="Stage 2: fraction of each batch at the last step k = K, the one step of a 1-step DDIM sampler "
              "(default 0: k uniform in 1..K)."),
+    train_part: Optional[str] = typer.Option(
+        None, "--train-part",
+        help="Stage 1: all (default), or size-head: train the depth head alone on the frozen network's "
+             "features, so its heatmaps stay the start's (with --init-from)."),
 ):
     """Train the initializer (stage 1) and the denoiser (stage 2). A run folder that already holds a
     checkpoint of a stage to train is continued with --resume and refused without it."""
@@ -179,6 +183,8 @@ def train(
         tc = TrainConfig(threads=threads)
         if stage2_loss not in (None, "mse", "l1"):
             raise SixdError(f"--stage2-loss {stage2_loss!r}: use mse or l1")
+        if train_part not in (None, "all", "size-head"):
+            raise SixdError(f"--train-part {train_part!r}: use all or size-head")
         for flag, v in (("--occlude", occlude), ("--min-visib", min_visib),
                         ("--stage2-last-fraction", stage2_last_fraction)):
             if v is not None and not 0.0 <= v <= 1.0:
@@ -186,7 +192,8 @@ def train(
         kw = {k: v for k, v in dict(stage1_iters=stage1_iters, stage2_iters=stage2_iters, batch_size=batch, lr=lr,
                                     stage2_loss=stage2_loss, bf16=bf16, occlude=occlude,
                                     min_visib_fract=min_visib, seed=seed,
-                                    stage2_last_fraction=stage2_last_fraction).items() if v is not None}
+                                    stage2_last_fraction=stage2_last_fraction,
+                                    train_part=train_part).items() if v is not None}
         if resume:                              # stage2.pt's settings for --stage 2 when there is one
             src = out / "stage2.pt" if stage == "2" and (out / "stage2.pt").exists() else out / "stage1.pt"
             tc = resumed_config(src, tc) if src.exists() else tc

@@ -105,6 +105,9 @@ class TrainConfig:
     # fraction of each stage-2 batch drawn at the last step k = K (pure MoC samples around the heatmap
     # argmax), the only step a one-step DDIM sampler (ddim_steps 1) runs; the rest k ~ U{1..K}
     stage2_last_fraction: float = 0.0
+    # stage 1's trainable part: "all", or "size-head" (the depth head alone, on the frozen backbone's
+    # features: the heatmaps, hence the keypoints and rotations, stay those of the start exactly)
+    train_part: str = "all"
 
 
 PRESETS: dict[str, ModelConfig] = {

@@ -133,9 +133,18 @@ def prepare_training(net, tcfg, recipe: dict):
     """Freeze the pretrained backbone's first tcfg.freeze_blocks blocks (noted in recipe), go
     channels-last (faster in fp32 too: 1.2-1.6x a training step on a 2-core AVX2 EPYC), and build
     AdamW over the trainable parameters -> (net, frozen, opt)."""
-    frozen = _freeze_early(net, tcfg.freeze_blocks)
-    if frozen:
-        recipe["frozen"] = f"stem + blocks 0-{tcfg.freeze_blocks - 1}"
+    if tcfg.train_part == "size-head":
+        if getattr(net, "size_head", None) is None:
+            raise SixdError("--train-part size-head: this config has no size head (use --config lite)")
+        frozen = [m for name, m in net.named_children() if name != "size_head"]
+        for m in frozen:
+            for p in m.parameters():
+                p.requires_grad_(False)
+        recipe["frozen"] = "all but the size head"
+    else:
+        frozen = _freeze_early(net, tcfg.freeze_blocks)
+        if frozen:
+            recipe["frozen"] = f"stem + blocks 0-{tcfg.freeze_blocks - 1}"
     net = net.to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=tcfg.lr,
                             weight_decay=tcfg.weight_decay)
@@ -407,10 +416,7 @@ def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: Mo
         obj = torch.from_numpy(b["obj"])
         x = torch.from_numpy(b["roi"])
         with _autocast(tcfg):
-            hm, _, ls = initializer_forward(init, x.contiguous(memory_format=torch.channels_last), obj)
-            loss = heatmap_loss(hm.float(), torch.from_numpy(b["heatmaps"]))
-            if ls is not None:
-                loss = loss + tcfg.size_weight * size_loss(ls, torch.from_numpy(b["log_size"]))
+            loss = stage1_loss(init, x.contiguous(memory_format=torch.channels_last), obj, b, tcfg)
         _optimise(opt, loss)
         _report(run_dir, 1, it + 1, total, loss.item(), opt, wall0 + time.time() - t0, tcfg, progress)
         if (it + 1) % tcfg.checkpoint_every == 0 or it + 1 == total:
@@ -420,6 +426,20 @@ def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: Mo
                             init_from=str(init_from) if init_from else None, wall_s=wall0 + time.time() - t0,
                             n_instances=[len(p) for p in sampler.by_obj])
     return ck_path
+
+
+def stage1_loss(init, x, obj, b: dict, tcfg: TrainConfig):
+    """Heatmap loss + size_weight * size loss on one batch (x (B,3,R,R), obj (B,)); with train_part
+    "size-head" the size loss alone, the frozen backbone run without gradients."""
+    if tcfg.train_part == "size-head":
+        with torch.no_grad():
+            f_app = init.backbone((x - init.mean) / init.std)
+        return tcfg.size_weight * size_loss(init.log_size(f_app, obj), torch.from_numpy(b["log_size"]))
+    hm, _, ls = initializer_forward(init, x, obj)
+    loss = heatmap_loss(hm.float(), torch.from_numpy(b["heatmaps"]))
+    if ls is not None:
+        loss = loss + tcfg.size_weight * size_loss(ls, torch.from_numpy(b["log_size"]))
+    return loss
 
 
 def diffusion_batch(init, sampler: RoiSampler, cfg: ModelConfig, tcfg: TrainConfig, abar: np.ndarray,

@@ -528,3 +528,30 @@ def test_average_refuses_checkpoints_whose_frozen_part_differs(tiny_run, tmp_pat
     assert torch.allclose(tr.load_checkpoint(out)["initializer"]["backbone._blocks.5._bn1.running_mean"], torch.full((4,), 0.5))
     with pytest.raises(SixdError, match="frozen stem and first 3 blocks.*_blocks.0._bn1.running_mean.*same data, --seed"):
         tr.average_initializers([paths[0], paths[2]], [1, 1], tmp_path / "bad")
+
+
+def test_train_part_size_head_changes_the_size_head_alone(tiny_run, tiny_data, tmp_path, lmo_root):
+    """--train-part size-head: from a start with a size head, the backbone and heatmap head (weights and
+    BatchNorm statistics) stay the start's exactly and the size head's weights move; the CLI refuses
+    an unknown part and a config without a size head in one line."""
+    from typer.testing import CliRunner
+    from sixd_cli.main import app
+    from sixd_models import train as tr
+    src = tr.load_checkpoint(tiny_run / "stage1.pt")
+    cfg = replace(PRESETS["tiny"], size_head=True)
+    tc = replace(TrainConfig(**src["train_cfg"]), stage1_iters=2, lr=1e-3)
+    tr.stage1(tmp_path / "a", [tiny_data], 9, src["keypoints_3d"], cfg, tc, src["metas"])
+    start = tr.load_checkpoint(tmp_path / "a" / "stage1.pt")["initializer"]
+    tr.stage1(tmp_path / "b", [tiny_data], 9, src["keypoints_3d"], cfg, replace(tc, train_part="size-head"),
+              src["metas"], init_from=tmp_path / "a" / "stage1.pt")
+    ck = tr.load_checkpoint(tmp_path / "b" / "stage1.pt")
+    assert ck["recipe"]["frozen"] == "all but the size head" and ck["train_cfg"]["train_part"] == "size-head"
+    moved = [k for k, v in start.items() if v.dtype.is_floating_point and not torch.equal(ck["initializer"][k], v)]
+    assert moved and all(k.startswith("size_head.") for k in moved), moved
+    assert any(k.startswith("size_head.") and k.endswith("weight") for k in moved)
+    base = ["train", str(tiny_data), "--models-dir", str(lmo_root / "models"), "--out", str(tmp_path / "c"),
+            "--config", "tiny", "--stage", "1", "--batch", "2", "--stage1-iters", "1", "--obj", "duck"]
+    r = CliRunner().invoke(app, base + ["--train-part", "heads"])
+    assert r.exit_code != 0 and "--train-part 'heads'" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(app, base + ["--train-part", "size-head"])
+    assert r.exit_code != 0 and "no size head" in r.output and "Traceback" not in r.output
