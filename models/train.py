@@ -129,11 +129,12 @@ def _freeze_early(init, n_blocks: int) -> list:
     return frozen
 
 
-def prepare_training(net, tcfg, recipe: dict):
-    """Freeze the pretrained backbone's first tcfg.freeze_blocks blocks (noted in recipe), go
+def prepare_training(net, tcfg, recipe: dict, train_part: str = "all"):
+    """Freeze the pretrained backbone's first tcfg.freeze_blocks blocks, or with train_part
+    "size-head" every module but the size head (noted in recipe), go
     channels-last (faster in fp32 too: 1.2-1.6x a training step on a 2-core AVX2 EPYC), and build
     AdamW over the trainable parameters -> (net, frozen, opt)."""
-    if tcfg.train_part == "size-head":
+    if train_part == "size-head":
         if getattr(net, "size_head", None) is None:
             raise SixdError("--train-part size-head: this config has no size head (use --config lite)")
         frozen = [m for name, m in net.named_children() if name != "size_head"]
@@ -391,7 +392,7 @@ def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: Mo
         recipe["init_from_recipe"] = _warm_start(init, init_from, ids, cfg, keypoints_3d)
     elif ck is None and init.load_pretrained():
         recipe["pretrained"] = f"{cfg.backbone} ImageNet ({cfg.backbone.replace('_', '-')}-pytorch-model)"
-    init, frozen, opt = prepare_training(init, tcfg, recipe)
+    init, frozen, opt = prepare_training(init, tcfg, recipe, tcfg.train_part)
     if ck is not None:
         check_resumable(ck, ids, cfg, ck_path)
         init.load_state_dict(ck["initializer"])
