@@ -365,6 +365,7 @@ def test_table_plane_carries_the_targets_and_zero_changes_nothing(scene, tmp_pat
     """table=1: the background pixels' depths back-project onto one plane (fitted here), most targets'
     lowest model points lie on it (they rest, they do not float or sink), and a marker board is black and
     white cells; table=0: the images as before."""
+    pytest.importorskip("networkx")            # trimesh's stable poses (tabletop): a training extra
     from sixd_models.synth import _marker_board
     kw = dict(seed=3, objects_per_image=(1, 3), n_distractors=(1, 3))
     generate(MODELS, [9, 1], 2, tmp_path / "t0", table=0.0, poses="uniform", **kw)
