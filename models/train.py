@@ -141,7 +141,10 @@ def prepare_training(net, tcfg, recipe: dict, train_part: str = "all"):
         for m in frozen:
             for p in m.parameters():
                 p.requires_grad_(False)
-        recipe["frozen"] = "all but the size head"
+        # the head's BatchNorms keep the start's statistics (eval mode; their affine parameters train):
+        # updated by momentum from the last few batches they are noise that the frozen part never sees
+        frozen += [m for m in net.size_head.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+        recipe["frozen"] = "all but the size head (its BatchNorm statistics too)"
     else:
         frozen = _freeze_early(net, tcfg.freeze_blocks)
         if frozen:

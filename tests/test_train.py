@@ -545,10 +545,11 @@ def test_train_part_size_head_changes_the_size_head_alone(tiny_run, tiny_data, t
     tr.stage1(tmp_path / "b", [tiny_data], 9, src["keypoints_3d"], cfg, replace(tc, train_part="size-head"),
               src["metas"], init_from=tmp_path / "a" / "stage1.pt")
     ck = tr.load_checkpoint(tmp_path / "b" / "stage1.pt")
-    assert ck["recipe"]["frozen"] == "all but the size head" and ck["train_cfg"]["train_part"] == "size-head"
+    assert ck["recipe"]["frozen"].startswith("all but the size head") and ck["train_cfg"]["train_part"] == "size-head"
     moved = [k for k, v in start.items() if v.dtype.is_floating_point and not torch.equal(ck["initializer"][k], v)]
     assert moved and all(k.startswith("size_head.") for k in moved), moved
     assert any(k.startswith("size_head.") and k.endswith("weight") for k in moved)
+    assert not any(k.endswith(("running_mean", "running_var")) for k in moved), moved   # the head's BN stats kept
     base = ["train", str(tiny_data), "--models-dir", str(lmo_root / "models"), "--out", str(tmp_path / "c"),
             "--config", "tiny", "--stage", "1", "--batch", "2", "--stage1-iters", "1", "--obj", "duck"]
     r = CliRunner().invoke(app, base + ["--train-part", "heads"])
