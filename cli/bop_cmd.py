@@ -47,6 +47,10 @@ def bop(
     verify: bool = typer.Option(True, "--verify/--no-verify",
                                 help="Without --detections: re-score each object's best 3 detector boxes by the "
                                      "pose network's heatmap peaks (default), or take the detector's best box."),
+    verify_gate: float = typer.Option(0.0, "--verify-gate",
+                                      help="Verify an object's boxes only when its second scores at least this "
+                                           "times its best; the others keep the detector's score x 0.4 (0: every "
+                                           "object, the default; 0.7: 1.6x faster, AP -2.5 on the LM-O photographs)."),
 ):
     """Estimate every target of a BOP split from detections (a file, or the installed detector run per
     image, its time in the BOP time column); rows are flushed image by image."""
@@ -65,7 +69,7 @@ def bop(
                         limit=limit, resume=resume, vis_dir=vis, diffusion=diffusion, steps=steps,
                         samples=samples, seed=seed, threads=threads, device=device,
                         precision="int8" if int8 else None, translation=translation, drop_failed=drop_failed,
-                        views=views, verify=verify, progress=cb)
+                        views=views, verify=verify, verify_gate=verify_gate, progress=cb)
         for m in s.messages:
             err_console.print(f"[yellow]note:[/] {escape(m)}", highlight=False, soft_wrap=True)
         t = Table(title=escape(f"sixd bop -> {out}"))

@@ -54,13 +54,13 @@ def pose_verifiers(obj_ids, model_dir, threads: int, device: str) -> dict:
 
 
 def _detect(inputs, obj, out, overlay, model, model_dir, threads, device, score_threshold, max_per_obj, split,
-            verify=True):
+            verify=True, verify_gate=0.0):
     import cv2
     import numpy as np
 
     from sixd_infer.bop.detections import write_detections
     from sixd_infer.detector import Detector
-    from sixd_infer.verify import TOP_K, verify_detections
+    from sixd_infer.verify import TOP_K, check_gate, verify_detections
     from sixd_infer.images import read_rgb
     from sixd_infer.objects import obj_name, resolve_obj
     from sixd_infer.overlay import draw_box
@@ -78,6 +78,7 @@ def _detect(inputs, obj, out, overlay, model, model_dir, threads, device, score_
         raise SixdError(f"--score-threshold must be in [0, 1], got {score_threshold}")
     if max_per_obj is not None and max_per_obj < 1:
         raise SixdError(f"--max-per-obj must be >= 1, got {max_per_obj}")
+    check_gate(verify_gate)
     ids = [resolve_obj(o) for o in obj] if obj else None
     det = Detector.from_bundle(model, model_dir, threads=threads, device=device,
                                obj_id=ids[0] if ids and model is None else None)
@@ -104,7 +105,7 @@ def _detect(inputs, obj, out, overlay, model, model_dir, threads, device, score_
                 continue
             dets = det.detect(rgb, obj_ids=ids, max_per_obj=max_per_obj, score_threshold=score_threshold)
             if verifiers and dets:
-                dets = verify_detections(dets, rgb, verifiers, top_k=max_per_obj)
+                dets = verify_detections(dets, rgb, verifiers, top_k=max_per_obj, gate=verify_gate)
             times.append(dets[0].time if dets else None)
             found[key] = dets
             if overlay is not None:
@@ -143,6 +144,10 @@ def detect(
     verify: bool = typer.Option(True, "--verify/--no-verify",
                                 help="Re-score each object's best boxes (3 unless --max-per-obj) by its pose "
                                      "network's heatmap peaks, where a pose bundle is installed (default)."),
+    verify_gate: float = typer.Option(0.0, "--verify-gate",
+                                      help="Verify an object's boxes only when its second scores at least this "
+                                           "times its best; the others keep the detector's score x 0.4 (0: every "
+                                           "object, the default; 0.7: 1.6x faster, AP -2.5 on the LM-O photographs)."),
 ):
     """2D boxes of the known objects in photos, as a BOP'22 detections file (scene_id, image_id,
     category_id, bbox [x, y, w, h] px, score, time s). For a BOP root the ids come from
@@ -151,4 +156,4 @@ def detect(
     in the argument list. Scores are the detector's times the pose network's mean heatmap peak
     (sixd_infer.verify) unless --no-verify; time is the detection's and the verification's."""
     run_guarded(_detect, inputs, obj, out, overlay, model, model_dir, threads, device, score_threshold, max_per_obj,
-                split, verify)
+                split, verify, verify_gate)

@@ -28,11 +28,18 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from .bop.inout import Detection
+from .errors import SixdError
 from .roi import roi_from_bbox
 
 TOP_K = 3          # boxes verified per object and photo; the detector's boxes below them are dropped
 KEPT_SCALE = 0.4   # a gated (kept) box's score x this: chosen on the mean AP of three held-out render splits
                    # (ttc_test, tl_test, tm_test; gate 0.7): 0.3 79.0, 0.4 79.5, 0.5 79.5, unscaled 77.4 %
+
+
+def check_gate(gate: float) -> None:
+    """SixdError unless 0 <= gate <= 1 (0: verify every object; 1: only exact ties)."""
+    if not (isinstance(gate, (int, float)) and 0.0 <= gate <= 1.0):
+        raise SixdError(f"--verify-gate must be in [0, 1] (0: verify every object, 0.7: the measured gate), got {gate}")
 
 
 def heatmap_confidence(est, image: np.ndarray, boxes: Sequence, objs: Sequence[int]) -> np.ndarray:

@@ -650,3 +650,36 @@ def test_train_detector_resume_keeps_the_runs_own_settings(multi_data, lmo_root,
     assert r.exit_code == 0, r.output
     tc = load_checkpoint(run / "detector.pt")["train_cfg"]
     assert (tc["lr"], tc["seed"], tc["box"]) == (0.0002, 3, "obj")
+
+
+def test_verify_gate_flag_reaches_detect_and_bop(eggbox_decoy_detector, lmo_root, tmp_path, monkeypatch,
+                                                 no_shipped_detector):
+    """`--verify-gate`: the decoy (0.6) and the eggbox (0.4) are 0.67 apart, so a gate of 0.7 keeps the
+    detector's order (scores x KEPT_SCALE, the decoy first) while 0.6 and the default (0) verify them and
+    put the eggbox first; `sixd bop` records the gate in its settings; a gate outside [0, 1] is a
+    one-line error."""
+    from sixd_infer.verify import KEPT_SCALE
+    monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
+    clear_index()
+    gt = (10.0, 282.0, 138.0, 144.0)
+    base = ["detect", str(EXAMPLE / "000000.png"), "--obj", "eggbox", "--model-dir", str(eggbox_decoy_detector.parent)]
+    firsts = {}
+    for gate in (None, "0.6", "0.7"):
+        out = tmp_path / f"d{gate}.json"
+        r = runner.invoke(app, base + ["--out", str(out)] + (["--verify-gate", gate] if gate else []))
+        assert r.exit_code == 0, r.output
+        ds = sorted(next(iter(load_detections(out).values())), key=lambda d: -d.score)
+        firsts[gate] = ds
+    assert tuple(firsts[None][0].bbox) == gt and tuple(firsts["0.6"][0].bbox) == gt
+    kept = firsts["0.7"]                                  # not verified: the decoy first, both scores x KEPT_SCALE
+    assert tuple(kept[0].bbox) != gt and tuple(kept[1].bbox) == gt
+    assert [d.score for d in kept[:2]] == [pytest.approx(0.6 * KEPT_SCALE, abs=2e-3), pytest.approx(0.4 * KEPT_SCALE, abs=2e-3)]
+    _one_line_error(runner.invoke(app, base + ["--out", str(tmp_path / "x.json"), "--verify-gate", "1.5"]),
+                    "--verify-gate must be in [0, 1]")
+    r = runner.invoke(app, ["bop", str(lmo_root), "--out", str(tmp_path / "r.csv"), "--objects", "eggbox",
+                            "--model-dir", str(eggbox_decoy_detector.parent), "--limit", "1", "--verify-gate", "0.7"])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "r.csv.settings.json").read_text())["verify_gate"] == 0.7
+    _one_line_error(runner.invoke(app, ["bop", str(lmo_root), "--out", str(tmp_path / "r3.csv"), "--objects", "eggbox",
+                                        "--model-dir", str(eggbox_decoy_detector.parent), "--verify-gate", "-1"]),
+                    "--verify-gate must be in [0, 1]")

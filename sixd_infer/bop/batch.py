@@ -18,7 +18,7 @@ from ..bundle import TRANSLATIONS, find_bundle, list_bundles, load_bundle
 from ..errors import SixdError
 from ..images import read_rgb
 from ..objects import obj_name, resolve_obj
-from ..verify import TOP_K, verify_detections
+from ..verify import TOP_K, check_gate, verify_detections
 from .detections import check_detections, load_detections, top_detections
 from .inout import BopDataset, Estimate
 from .results import ResultsWriter
@@ -70,7 +70,7 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
             model_dir=None, limit: int | None = None, resume: bool = False, vis_dir=None, diffusion: bool | None = None,
             steps: int | None = None, samples: int | None = None, seed: int = 0, threads: int = 2,
             device: str = "cpu", precision: str | None = None, translation: str | None = None,
-            drop_failed: bool = False, views: int | None = None, verify: bool = True,
+            drop_failed: bool = False, views: int | None = None, verify: bool = True, verify_gate: float = 0.0,
             progress: Callable[[int, int, BatchSummary], None] | None = None) -> BatchSummary:
     """Run every target of a BOP split; returns a summary. Rows are flushed image by image.
     A detection whose pose fails PnP's checks still gets a row when it has an estimate (R, t in
@@ -79,12 +79,14 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
     views of the heatmap path (None: each bundle's).
     detections_path None: the boxes come from the detector bundle found in the lookup dirs
     (bundle.find_detector), run per image, each object's best boxes verified by its pose bundle
-    (sixd_infer.verify; verify False: the detector's scores alone)."""
+    (sixd_infer.verify; verify False: the detector's scores alone; verify_gate g: only the objects
+    whose second box scores >= g x their best, `verify.in_doubt`)."""
     from ..detector import Detector
     from ..estimator import check_inputs, check_options, has_estimate
     from ..overlay import draw_pose
 
     check_options(steps, samples, seed)    # once here: inside the loop a SixdError means a bad detection box
+    check_gate(verify_gate)
     if translation is not None and translation not in TRANSLATIONS:
         raise SixdError(f"--translation {translation!r}: use one of {', '.join(TRANSLATIONS)}")
     ds = BopDataset(dataset_root)
@@ -122,7 +124,7 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
     bundles = sorted({str(e.bundle.path) for e in estimators.values()})
     source = {"detections_sha256": hashlib.sha256(Path(detections_path).read_bytes()).hexdigest()} if dets is not None \
         else {"detector": str(detector.bundle.path), "detector_sha256": detector.bundle.manifest.graph["sha256"],
-              "verify": bool(verify)}
+              "verify": bool(verify), **({"verify_gate": float(verify_gate)} if verify and verify_gate > 0 else {})}
     settings = {**source, "objects": sorted(estimators), "bundles": bundles,
                 "graphs_sha256": sorted({e.bundle.manifest.graphs["initializer"]["sha256"] for e in estimators.values()}),
                 "diffusion": diffusion, "steps": steps, "samples": samples, "seed": seed,
@@ -159,7 +161,7 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
                 found = detector.detect(rgb, obj_ids=wanted, max_per_obj=max(n_max, TOP_K if verify else 1)) \
                     if wanted else []
                 if verify and found:
-                    found = verify_detections(found, rgb, estimators)
+                    found = verify_detections(found, rgb, estimators, gate=verify_gate)
                 summary.detector_ms.append((time.perf_counter() - t_det) * 1e3)
                 image_dets = {(scene, im): found}
             jobs: dict[int, list] = defaultdict(list)          # id(estimator) -> [(obj_id, detection)]
