@@ -11,6 +11,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
+from .detect_cmd import VERIFY_GATE_HELP
 from .main import app, console, err_console, run_guarded
 
 
@@ -47,10 +48,7 @@ def bop(
     verify: bool = typer.Option(True, "--verify/--no-verify",
                                 help="Without --detections: re-score each object's best 3 detector boxes by the "
                                      "pose network's heatmap peaks (default), or take the detector's best box."),
-    verify_gate: float = typer.Option(0.0, "--verify-gate",
-                                      help="Verify an object's boxes only when its second scores at least this "
-                                           "times its best; the others keep the detector's score x 0.4 (0: every "
-                                           "object, the default; 0.7: 1.6x faster, AP -2.5 on the LM-O photographs)."),
+    verify_gate: float = typer.Option(0.0, "--verify-gate", help=VERIFY_GATE_HELP),
 ):
     """Estimate every target of a BOP split from detections (a file, or the installed detector run per
     image, its time in the BOP time column); rows are flushed image by image."""

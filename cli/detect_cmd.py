@@ -11,8 +11,13 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from sixd_infer.errors import SixdError
+from sixd_infer.verify import KEPT_SCALE
 
 from .main import app, console, err_console, run_guarded
+
+VERIFY_GATE_HELP = ("Verify an object's boxes only when its second scores at least this times its best; the "
+                    f"others keep the detector's score x {KEPT_SCALE} (0: every object, the default; 0.7: 1.6x "
+                    "faster, AP -2.5 on the LM-O photographs).")
 
 
 def image_keys(paths: list[Path]) -> list[tuple[tuple[int, int], Path]]:
@@ -144,10 +149,7 @@ def detect(
     verify: bool = typer.Option(True, "--verify/--no-verify",
                                 help="Re-score each object's best boxes (3 unless --max-per-obj) by its pose "
                                      "network's heatmap peaks, where a pose bundle is installed (default)."),
-    verify_gate: float = typer.Option(0.0, "--verify-gate",
-                                      help="Verify an object's boxes only when its second scores at least this "
-                                           "times its best; the others keep the detector's score x 0.4 (0: every "
-                                           "object, the default; 0.7: 1.6x faster, AP -2.5 on the LM-O photographs)."),
+    verify_gate: float = typer.Option(0.0, "--verify-gate", help=VERIFY_GATE_HELP),
 ):
     """2D boxes of the known objects in photos, as a BOP'22 detections file (scene_id, image_id,
     category_id, bbox [x, y, w, h] px, score, time s). For a BOP root the ids come from

@@ -10,7 +10,7 @@ With a gate g > 0 an object's boxes are verified only when the order is in doubt
 scores at least g times its best; a best box far ahead of the rest, or a lone box, keeps the
 detector's score times KEPT_SCALE and costs nothing. The scale puts a kept box on the verified
 boxes' scale (detector x peak, the peak about 0.34 on the held-out renders), so that the boxes of all
-objects and photographs rank together for AP. Measured at g = 0.7 on the photographs (README, "Tried,
+objects and photographs rank together for AP. Measured at g = 0.7 on the photographs (docs/EXPERIMENTS.md, "Tried,
 not made the default: a verification gate"): 13 boxes verified instead of 24, top-1 recall 61.3 ->
 61.1 %, AP 58.0 -> 55.5 % (45.5 with the kept scores unscaled). So the default is 0: every object is
 verified.

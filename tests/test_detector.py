@@ -663,15 +663,14 @@ def test_verify_gate_flag_reaches_detect_and_bop(eggbox_decoy_detector, lmo_root
     clear_index()
     gt = (10.0, 282.0, 138.0, 144.0)
     base = ["detect", str(EXAMPLE / "000000.png"), "--obj", "eggbox", "--model-dir", str(eggbox_decoy_detector.parent)]
-    firsts = {}
+    ranked = {}
     for gate in (None, "0.6", "0.7"):
         out = tmp_path / f"d{gate}.json"
         r = runner.invoke(app, base + ["--out", str(out)] + (["--verify-gate", gate] if gate else []))
         assert r.exit_code == 0, r.output
-        ds = sorted(next(iter(load_detections(out).values())), key=lambda d: -d.score)
-        firsts[gate] = ds
-    assert tuple(firsts[None][0].bbox) == gt and tuple(firsts["0.6"][0].bbox) == gt
-    kept = firsts["0.7"]                                  # not verified: the decoy first, both scores x KEPT_SCALE
+        ranked[gate] = sorted(next(iter(load_detections(out).values())), key=lambda d: -d.score)
+    assert tuple(ranked[None][0].bbox) == gt and tuple(ranked["0.6"][0].bbox) == gt
+    kept = ranked["0.7"]                                  # not verified: the decoy first, both scores x KEPT_SCALE
     assert tuple(kept[0].bbox) != gt and tuple(kept[1].bbox) == gt
     assert [d.score for d in kept[:2]] == [pytest.approx(0.6 * KEPT_SCALE, abs=2e-3), pytest.approx(0.4 * KEPT_SCALE, abs=2e-3)]
     _one_line_error(runner.invoke(app, base + ["--out", str(tmp_path / "x.json"), "--verify-gate", "1.5"]),
