@@ -534,6 +534,34 @@ def test_sampler_without_augmentation_is_the_runtime_letterbox(multi_data):
     assert b["image"].dtype == np.float32 and 0.0 <= b["image"].min() and b["image"].max() <= 1.0
 
 
+def test_whole_object_boxes_are_the_projected_models_and_hold_the_visible_part(multi_data, lmo_root):
+    """`--box obj` (the shipped detector's training boxes) trains on the box of the whole projected model,
+    the box the detector is measured against, not the visible part's."""
+    from sixd_infer.bop import load_model_points
+    from sixd_infer.bop.diagnose import projected_box
+    from sixd_models.detector_train import load_image_boxes
+    vis = load_image_boxes([multi_data], [9, 10], min_visib=0.0)
+    whole = load_image_boxes([multi_data], [9, 10], min_visib=0.0, box="obj")
+    sd = next(p.parent for p in multi_data.rglob("scene_gt.json"))
+    gt, cam = (json.loads((sd / f).read_text()) for f in ("scene_gt.json", "scene_camera.json"))
+    pts = {o: load_model_points(lmo_root / "models" / f"obj_{o:06d}.ply") for o in (9, 10)}
+    n_hidden = 0
+    for v, w in zip(vis, whole):
+        assert v.image == w.image and list(v.labels) == list(w.labels)
+        im = str(int(v.image.stem))
+        K = np.array(cam[im]["cam_K"], float).reshape(3, 3)
+        anns = [a for a in gt[im] if a["obj_id"] in (9, 10)]
+        for a, bv, bw in zip(anns, v.boxes, w.boxes):
+            ref = projected_box(pts[a["obj_id"]], np.array(a["cam_R_m2c"]).reshape(3, 3), np.array(a["cam_t_m2c"]),
+                                K, 160, 120)
+            edges = lambda b: np.array([b[0], b[1], min(b[0] + b[2], 160), min(b[1] + b[3], 120)])
+            assert np.abs(edges(bw) - edges(ref)).max() <= 1.5, (bw, ref)           # pixel-edged, so within 1.5 px
+            assert bw[0] <= bv[0] + 1 and bw[1] <= bv[1] + 1                          # it holds the visible box
+            assert bw[0] + bw[2] >= bv[0] + bv[2] - 1 and bw[1] + bw[3] >= bv[1] + bv[3] - 1
+            n_hidden += bool(bw[2] * bw[3] > 1.2 * bv[2] * bv[3])
+    assert n_hidden >= 1, "no hidden object in the fixture: the test would not tell the two boxes apart"
+
+
 def test_tiny_train_resume_export_and_runtime_parity(multi_data, lmo_root, tmp_path, monkeypatch):
     import torch
     from sixd_export.detector_export import torch_outputs
