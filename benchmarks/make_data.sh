@@ -50,6 +50,9 @@ else
   for s in 0 1; do scene tto $s --n 1500 --seed 73 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.5; done
   if [ -n "$MESH" ]; then                                                                  # the detector's mesh renders
     for s in 0 1; do scene tm $s --n 1000 --seed 81 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --distractor-meshes "$D/meshes"; done
+    # the shipped detector's last round (--box obj): mesh-distractor and front-occluder cluttered renders
+    scene tv 0 --n 1000 --seed 85 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --distractor-meshes "$D/meshes"
   fi
+  scene tv 1 --n 1000 --seed 75 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.3
 fi
 echo "$WHAT renders in $D"
