@@ -6,7 +6,7 @@
 # ttc_test / tl_test, as recorded.
 #
 #   bash benchmarks/make_data.sh splits OUT_DIR [MODELS_DIR]   # the 5 held-out splits, about 6 min on 2 cores
-#   bash benchmarks/make_data.sh train OUT_DIR [MODELS_DIR]    # lmo8's and the detector's training renders, about 1.5 h
+#   bash benchmarks/make_data.sh train OUT_DIR [MODELS_DIR]    # lmo8's and the detector's training renders, about 2 h
 #   bash benchmarks/make_data.sh study OUT_DIR [MODELS_DIR]    # the renders of the stops' studies not shipped (tp, tq, tq_test)
 #   DRY=1 bash benchmarks/make_data.sh train OUT_DIR           # print the commands only
 #
@@ -50,9 +50,9 @@ else
   for s in 0 1; do scene tto $s --n 1500 --seed 73 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.5; done
   if [ -n "$MESH" ]; then                                                                  # the detector's mesh renders
     for s in 0 1; do scene tm $s --n 1000 --seed 81 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --distractor-meshes "$D/meshes"; done
-    # the shipped detector's last round (--box obj): mesh-distractor and front-occluder cluttered renders
     scene tv 0 --n 1000 --seed 85 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --distractor-meshes "$D/meshes"
   fi
+  # tv: the shipped detector's --box obj rounds (scene 0 with mesh distractors above, scene 1 with front occluders)
   scene tv 1 --n 1000 --seed 75 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.3
 fi
 echo "$WHAT renders in $D"
