@@ -350,6 +350,16 @@ def train_detector_cmd(
     run_guarded(go)
 
 
+def _input_size(text: str | None) -> tuple[int, int] | None:
+    """'WxH' -> (W, H) px, or None; a SixdError naming the form otherwise."""
+    if text is None:
+        return None
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        raise SixdError(f"--input-size must be WIDTHxHEIGHT in px, e.g. 448x336, got {text!r}")
+    return int(parts[0]), int(parts[1])
+
+
 @app.command("export-detector")
 def export_detector_cmd(
     checkpoint: Path = typer.Argument(..., help="detector.pt from `sixd train-detector`."),
@@ -359,6 +369,9 @@ def export_detector_cmd(
     score_threshold: float = typer.Option(0.1, "--score-threshold", help="Lowest score the runtime reports."),
     nms_iou: float = typer.Option(0.5, "--nms-iou", help="Overlap above which NMS drops the lower box."),
     max_per_object: int = typer.Option(10, "--max-per-object", help="Boxes per object and image."),
+    input_size: Optional[str] = typer.Option(None, "--input-size",
+                                             help="WxH px of the graph's input (multiples of 16) if not the trained "
+                                                  "one, e.g. 448x336: the same weights see the photo larger."),
 ):
     """Export detector.onnx + manifest (a detector bundle); fails if onnxruntime does not reproduce torch (1e-4)."""
     def go():
@@ -366,7 +379,7 @@ def export_detector_cmd(
         from sixd_export.detector_export import export_detector
         acc = json.loads(accuracy.read_text()) if accuracy else None
         m = export_detector(checkpoint, out, accuracy=acc, score_threshold=score_threshold, nms_iou=nms_iou,
-                            max_per_object=max_per_object)
+                            max_per_object=max_per_object, input_size=_input_size(input_size))
         worst = max(v for r in m.parity.values() for k, v in r.items() if k != "peak_mismatch")
         names = ", ".join(o.obj_name for o in m.objects)
         console.print(f"detector for {names} written to {out} (parity max abs diff {worst:.1e})")

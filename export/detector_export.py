@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -75,10 +76,15 @@ def write_graph(net, cfg, path: Path, export_batch: int = 2) -> None:
 
 
 def export_detector(checkpoint: Path, out_dir: Path, accuracy: dict | None = None, score_threshold: float = 0.1,
-                    nms_iou: float = 0.5, max_per_object: int = 10, export_batch: int = 2) -> DetectorManifest:
+                    nms_iou: float = 0.5, max_per_object: int = 10, export_batch: int = 2,
+                    input_size: tuple[int, int] | None = None) -> DetectorManifest:
     """Write detector.onnx and manifest.json of a detector checkpoint (`sixd train-detector`);
     fail if onnxruntime differs from torch by more than 1e-4 (or flags other peaks than 0.1 % of
-    the cells, ties at the 3x3 maximum). accuracy: {obj_name: measured figures}."""
+    the cells, ties at the 3x3 maximum). accuracy: {obj_name: measured figures}. input_size:
+    (width, height) px of the graph's input if not the trained one (the network is fully
+    convolutional, so the same weights run at any multiple of 16; a larger input sees the photo's
+    objects larger, which the training's scale augmentation covers up to its upper bound); the
+    recipe records the trained input."""
     checkpoint, out_dir = Path(checkpoint), Path(out_dir)
     if not checkpoint.is_file():
         raise SixdError(f"checkpoint {checkpoint} not found: train with `sixd train-detector` first")
@@ -88,6 +94,9 @@ def export_detector(checkpoint: Path, out_dir: Path, accuracy: dict | None = Non
     if not (0.0 <= score_threshold <= 1.0 and 0.0 <= nms_iou <= 1.0 and 1 <= max_per_object <= 1000):
         raise SixdError("score threshold and NMS IoU must lie in [0, 1], boxes per object in 1..1000")
     cfg, net = detector_from_checkpoint(ck)
+    trained = (cfg.input_width, cfg.input_height)
+    if input_size is not None:
+        cfg = replace(cfg, input_width=int(input_size[0]), input_height=int(input_size[1]))
     net = net.float().to(memory_format=torch.contiguous_format)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / GRAPH_FILE
@@ -104,10 +113,11 @@ def export_detector(checkpoint: Path, out_dir: Path, accuracy: dict | None = Non
         objects=[DetectorObject(int(o), str(n)) for o, n in zip(ck["obj_ids"], ck["obj_names"])],
         input_width=cfg.input_width, input_height=cfg.input_height, stride=cfg.stride,
         score_threshold=float(score_threshold), nms_iou=float(nms_iou), max_per_object=int(max_per_object),
-        graph={"file": GRAPH_FILE, "sha256": sha256(path)}, precision="fp32", model_config=dict(ck["model_cfg"]),
+        graph={"file": GRAPH_FILE, "sha256": sha256(path)}, precision="fp32",
+        model_config={**ck["model_cfg"], "input_width": cfg.input_width, "input_height": cfg.input_height},
         recipe={"train_cfg": ck["train_cfg"], "iters": ck["iteration"], "wall_s": round(ck.get("wall_s", 0.0), 1),
                 "n_train_images": ck.get("n_images"), "n_train_boxes": ck.get("n_boxes"),
-                "checkpoint": str(checkpoint), **recipe},
+                "checkpoint": str(checkpoint), **recipe, "trained_input": list(trained)},
         accuracy=accuracy or {}, parity=rep)
     (out_dir / MANIFEST).write_text(manifest.to_json())
     clear_index()

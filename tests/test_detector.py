@@ -710,3 +710,37 @@ def test_verify_gate_flag_reaches_detect_and_bop(eggbox_decoy_detector, lmo_root
     _one_line_error(runner.invoke(app, ["bop", str(lmo_root), "--out", str(tmp_path / "r3.csv"), "--objects", "eggbox",
                                         "--model-dir", str(eggbox_decoy_detector.parent), "--verify-gate", "-1"]),
                     "--verify-gate must be in [0, 1]")
+
+
+def test_export_at_a_larger_input_runs_the_same_weights_on_the_photo_seen_larger(multi_data, lmo_root, tmp_path,
+                                                                                  monkeypatch):
+    """`sixd export-detector --input-size WxH`: the trained weights at another input (the shipped
+    detector runs at 448 x 336 what was trained at 320 x 240); the graph is torch's function at that
+    size, the manifest says the size and the recipe the trained one, and bad sizes are one-line errors."""
+    from sixd_export.detector_export import torch_outputs
+    from sixd_models.detector_train import detector_from_checkpoint
+    from sixd_models.train import load_checkpoint
+    monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
+    run = tmp_path / "run"
+    r = runner.invoke(app, ["train-detector", str(multi_data), "--obj", "duck", "--obj", "eggbox", "--models-dir",
+                            str(lmo_root / "models"), "--out", str(run), "--config", "tiny", "--batch", "2",
+                            "--iters", "2"])
+    assert r.exit_code == 0, r.output
+    bundle = tmp_path / "models" / "det96"
+    r = runner.invoke(app, ["export-detector", str(run / "detector.pt"), "--out", str(bundle), "--input-size", "96x80"])
+    assert r.exit_code == 0, r.output
+    m = load_detector_bundle(bundle).manifest
+    assert (m.input_width, m.input_height) == (96, 80) and m.recipe["trained_input"] == [64, 48]
+    assert (m.model_config["input_width"], m.model_config["input_height"]) == (96, 80)
+    det = Detector.from_bundle(bundle, threads=1)
+    img = cv2.cvtColor(cv2.imread(str(next((multi_data / "train" / "000000" / "rgb").glob("*.png")))), cv2.COLOR_BGR2RGB)
+    got, sx, sy = det.outputs(img)
+    assert got["heatmap"].shape == (2, 10, 12) and (sx, sy) == (0.6, 0.6)         # 160 x 120 photo -> 96 x 72 px
+    _, net = detector_from_checkpoint(load_checkpoint(run / "detector.pt"))
+    canvas, _, _ = letterbox(img, 96, 80)
+    ref = torch_outputs(net.float(), np.ascontiguousarray(canvas.transpose(2, 0, 1)[None], np.float32) / 255.0)
+    for k in ("heatmap", "size", "offset"):
+        assert np.abs(got[k] - ref[k][0]).max() < 1e-4, k
+    base = ["export-detector", str(run / "detector.pt"), "--out", str(tmp_path / "bad"), "--input-size"]
+    _one_line_error(runner.invoke(app, base + ["96x60"]), "multiples of 16")
+    _one_line_error(runner.invoke(app, base + ["96"]), "WIDTHxHEIGHT")
