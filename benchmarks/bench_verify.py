@@ -1,10 +1,13 @@
 """Time of the detector and of the pose network's verification of its boxes (sixd_infer.verify) per
 photograph, with a gate (only objects whose second box scores >= gate x the best) against verifying
-every object (gate 0, the default), interleaved in one process on the same photographs.
+every object (gate 0, the default), interleaved in one process on the same photographs; with several
+--detector bundles (e.g. the same weights exported at two input sizes), each on every photograph in turn,
+the first the baseline of the ratios.
 
-    python benchmarks/bench_verify.py [--gate 0.7] [--dataset ../shared/data/lmo] [--images 100] [--threads 2]
+    python benchmarks/bench_verify.py [--detector DIR ...] [--gate 0.7] [--dataset ../shared/data/lmo]
+                                      [--images 100] [--threads 2]
 
-Prints ms per photograph (median / p90) and the boxes verified, and the ratio of the two.
+Prints ms per photograph (median / p90), the boxes verified, and the ratios.
 """
 from __future__ import annotations
 
@@ -26,6 +29,8 @@ REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo"
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataset", type=Path, default=REAL)
+    ap.add_argument("--detector", type=Path, action="append", default=None,
+                    help="detector bundle folder (repeat to compare; default: the shipped one)")
     ap.add_argument("--images", type=int, default=100)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--gate", type=float, default=0.7)
@@ -34,28 +39,38 @@ def main() -> None:
     ds = BopDataset(a.dataset)
     paths = [ds.image_path(s, i) for s in ds.scene_ids() for i in ds.image_ids(s)][:a.images]
     images = [read_rgb(p) for p in paths]
-    det = Detector.from_bundle(None, threads=a.threads)
-    est = object_estimators(det.obj_ids, None, None, a.threads, "cpu")
-    verify_detections(det.detect(images[0], max_per_obj=TOP_K), images[0], est, gate=0.0)   # warm-up
-    t = {"detector": [], "verify, every object": [], f"verify, gate {g}": []}
-    n = {"verify, every object": [], f"verify, gate {g}": []}
+    dets = [Detector.from_bundle(p, threads=a.threads) for p in (a.detector or [None])]
+    est = object_estimators(dets[0].obj_ids, None, None, a.threads, "cpu")
+    stages = ("detector", "verify, every object", f"verify, gate {g}")
+    t = {(k, s): [] for k in range(len(dets)) for s in stages}
+    n = {(k, s): [] for k in range(len(dets)) for s in stages[1:]}
+    for det in dets:                                                         # warm-up
+        verify_detections(det.detect(images[0], max_per_obj=TOP_K), images[0], est, gate=0.0)
     for img in images:
-        t0 = time.perf_counter()
-        found = det.detect(img, max_per_obj=TOP_K)
-        t["detector"].append((time.perf_counter() - t0) * 1e3)
-        for name, gate in (("verify, every object", 0.0), (f"verify, gate {g}", g)):
-            n[name].append(len(in_doubt(found, est, TOP_K, gate)[0]))
+        for k, det in enumerate(dets):
             t0 = time.perf_counter()
-            verify_detections(found, img, est, gate=gate)
-            t[name].append((time.perf_counter() - t0) * 1e3)
+            found = det.detect(img, max_per_obj=TOP_K)
+            t[k, "detector"].append((time.perf_counter() - t0) * 1e3)
+            for name, gate in zip(stages[1:], (0.0, g)):
+                n[k, name].append(len(in_doubt(found, est, TOP_K, gate)[0]))
+                t0 = time.perf_counter()
+                verify_detections(found, img, est, gate=gate)
+                t[k, name].append((time.perf_counter() - t0) * 1e3)
     print(f"{len(images)} photographs of {a.dataset}, {a.threads} threads; ms per photograph")
-    print(f"{'stage':28s} {'median':>8s} {'p90':>8s} {'boxes verified (mean)':>22s} {'detector + it, median':>22s}")
-    for name, v in t.items():
-        tot = "" if name == "detector" else f"{np.median(np.add(t['detector'], v)):22.1f}"
-        nb = f"{np.mean(n[name]):22.1f}" if name in n else " " * 22
-        print(f"{name:28s} {np.median(v):8.1f} {np.percentile(v, 90):8.1f} {nb} {tot}")
-    every, gated = np.median(t["verify, every object"]), np.median(t[f"verify, gate {g}"])
-    print(f"verification time, every object / gated: {every / max(gated, 1e-9):.2f}x")
+    print(f"{'detector (input px)':34s} {'stage':22s} {'median':>8s} {'p90':>8s} {'boxes verified':>15s} "
+          f"{'detector + it':>14s} {'x baseline':>11s}")
+    for k, det in enumerate(dets):
+        label = f"{det.bundle.path.name} ({det.width}x{det.height})"
+        for name in stages:
+            v = np.asarray(t[k, name]) + (0 if name == "detector" else np.asarray(t[k, "detector"]))
+            nb = f"{np.mean(n[k, name]):15.1f}" if name in stages[1:] else " " * 15
+            ratio = np.median(v) / max(np.median(np.asarray(t[0, name]) + (0 if name == "detector" else
+                                                                            np.asarray(t[0, "detector"]))), 1e-9)
+            tot = f"{np.median(v):14.1f}" if name != "detector" else " " * 14
+            print(f"{label:34s} {name:22s} {np.median(t[k, name]):8.1f} {np.percentile(t[k, name], 90):8.1f} {nb} "
+                  f"{tot} {ratio:10.2f}x")
+    every, gated = np.median(t[0, stages[1]]), np.median(t[0, stages[2]])
+    print(f"verification time, every object / gated ({dets[0].bundle.path.name}): {every / max(gated, 1e-9):.2f}x")
 
 
 if __name__ == "__main__":
