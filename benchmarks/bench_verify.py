@@ -59,14 +59,14 @@ def main() -> None:
     print(f"{len(images)} photographs of {a.dataset}, {a.threads} threads; ms per photograph")
     print(f"{'detector (input px)':34s} {'stage':22s} {'median':>8s} {'p90':>8s} {'boxes verified':>15s} "
           f"{'detector + it':>14s} {'x baseline':>11s}")
+    # per photograph: the detector's time, and the detector's plus each verification's
+    total = {(k, s): np.add(t[k, "detector"], 0 if s == "detector" else t[k, s]) for k, s in t}
     for k, det in enumerate(dets):
         label = f"{det.bundle.path.name} ({det.width}x{det.height})"
         for name in stages:
-            v = np.asarray(t[k, name]) + (0 if name == "detector" else np.asarray(t[k, "detector"]))
             nb = f"{np.mean(n[k, name]):15.1f}" if name in stages[1:] else " " * 15
-            ratio = np.median(v) / max(np.median(np.asarray(t[0, name]) + (0 if name == "detector" else
-                                                                            np.asarray(t[0, "detector"]))), 1e-9)
-            tot = f"{np.median(v):14.1f}" if name != "detector" else " " * 14
+            tot = f"{np.median(total[k, name]):14.1f}" if name != "detector" else " " * 14
+            ratio = np.median(total[k, name]) / max(np.median(total[0, name]), 1e-9)
             print(f"{label:34s} {name:22s} {np.median(t[k, name]):8.1f} {np.percentile(t[k, name], 90):8.1f} {nb} "
                   f"{tot} {ratio:10.2f}x")
     every, gated = np.median(t[0, stages[1]]), np.median(t[0, stages[2]])
