@@ -36,7 +36,8 @@ def bop(
     samples: Optional[int] = typer.Option(None, "--samples"),
     device: str = typer.Option("cpu", "--device"),
     threads: int = typer.Option(2, "--threads"),
-    int8: bool = typer.Option(False, "--int8", help="Use the objects' int8 bundles (sixd quantize variants)."),
+    int8: bool = typer.Option(False, "--int8", help="Use the objects' int8 bundles and, with no --detections, the int8 "
+                                                    "detector (sixd quantize variants)."),
     translation: Optional[str] = typer.Option(None, "--translation",
                                               help="pnp, size_head or fused (default: the bundle's choice)."),
     views: Optional[int] = typer.Option(None, "--views", help="1, 3, 7 or 11 views of each box, keypoints and "

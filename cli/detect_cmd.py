@@ -59,7 +59,7 @@ def pose_verifiers(obj_ids, model_dir, threads: int, device: str) -> dict:
 
 
 def _detect(inputs, obj, out, overlay, model, model_dir, threads, device, score_threshold, max_per_obj, split,
-            verify=True, verify_gate=0.0):
+            verify=True, verify_gate=0.0, int8=False):
     import cv2
     import numpy as np
 
@@ -84,9 +84,13 @@ def _detect(inputs, obj, out, overlay, model, model_dir, threads, device, score_
     if max_per_obj is not None and max_per_obj < 1:
         raise SixdError(f"--max-per-obj must be >= 1, got {max_per_obj}")
     check_gate(verify_gate)
+    if int8 and model is not None:
+        raise SixdError("--int8 picks the int8 detector in the lookup dirs; with --model give that bundle's folder "
+                        "and leave out --int8")
     ids = [resolve_obj(o) for o in obj] if obj else None
     det = Detector.from_bundle(model, model_dir, threads=threads, device=device,
-                               obj_id=ids[0] if ids and model is None else None)
+                               obj_id=ids[0] if ids and model is None else None,
+                               precision="int8" if int8 else None)
     verifiers = pose_verifiers(ids or det.obj_ids, model_dir, threads, device) if verify else {}
     if verify:
         unverified = [obj_name(o) for o in (ids or det.obj_ids) if o not in verifiers]
@@ -150,6 +154,8 @@ def detect(
                                 help="Re-score each object's best boxes (3 unless --max-per-obj) by its pose "
                                      "network's heatmap peaks, where a pose bundle is installed (default)."),
     verify_gate: float = typer.Option(0.0, "--verify-gate", help=VERIFY_GATE_HELP),
+    int8: bool = typer.Option(False, "--int8", help="Use the int8 detector found in the lookup dirs (`sixd quantize "
+                                                    "DETECTOR`; faster, accuracy in its manifest)."),
 ):
     """2D boxes of the known objects in photos, as a BOP'22 detections file (scene_id, image_id,
     category_id, bbox [x, y, w, h] px, score, time s). For a BOP root the ids come from
@@ -158,4 +164,4 @@ def detect(
     in the argument list. Scores are the detector's times the pose network's mean heatmap peak
     (sixd_infer.verify) unless --no-verify; time is the detection's and the verification's."""
     run_guarded(_detect, inputs, obj, out, overlay, model, model_dir, threads, device, score_threshold, max_per_obj,
-                split, verify, verify_gate)
+                split, verify, verify_gate, int8)

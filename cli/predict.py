@@ -76,7 +76,7 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
         raise SixdError(f"bundle {est.bundle.path} serves objects {sorted(est.objects)}, not {oid}")
     detection = {"bbox": bb, "score": None, "source": "given"}
     if bb is None:
-        detection = detect_box(img, image, oid, model_dir, threads, device, est)
+        detection = detect_box(img, image, oid, model_dir, threads, device, est, "int8" if int8 else None)
         bb = detection["bbox"]
         check_inputs(img, K, bb)
     pose = est.predict(img, K, bb, obj=oid, diffusion=diffusion, steps=steps, samples=samples, seed=seed,
@@ -117,18 +117,24 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
                           highlight=False, soft_wrap=True)
 
 
-def detect_box(img, image: Path, oid: int, model_dir, threads: int, device: str, est) -> dict:
-    """{bbox, score, detector_score, source: "detector"} of the best box of object oid in img: the first
-    detector bundle that finds it gives its best boxes, the pose estimator est re-scores them
-    (sixd_infer.verify); a one-line SixdError when no detector is installed or it finds no such object."""
+def detect_box(img, image: Path, oid: int, model_dir, threads: int, device: str, est,
+               precision: str | None = None) -> dict:
+    """{bbox, score, detector_score, source: "detector", detector: its folder} of the best box of object
+    oid in img: the first detector bundle [of that precision] that finds it gives its best boxes, the
+    pose estimator est re-scores them (sixd_infer.verify); a one-line SixdError when no detector is
+    installed or it finds no such object."""
     from sixd_infer.bundle import find_detector, model_dirs
     from sixd_infer.detector import Detector
     from sixd_infer.objects import obj_name
     from sixd_infer.verify import TOP_K, verify_detections
 
     try:
-        path = find_detector(model_dir, oid)
+        path = find_detector(model_dir, oid, precision)
     except SixdError:
+        if precision == "int8":
+            raise SixdError(f"no box: no int8 detector is installed for {obj_name(oid)} (no int8 detector bundle in "
+                            f"{[str(d) for d in model_dirs(model_dir)]}); give --bbox x,y,w,h in px, leave out "
+                            "--int8, or build one with `sixd quantize DETECTOR --out DIR --data SYNTH`") from None
         raise SixdError(f"no box: no detector is installed for {obj_name(oid)} (no detector bundle in "
                         f"{[str(d) for d in model_dirs(model_dir)]}); give --bbox x,y,w,h in px, or a detector "
                         "bundle from `sixd export-detector` with --model-dir / SIXD_MODEL_DIR") from None
@@ -143,7 +149,7 @@ def detect_box(img, image: Path, oid: int, model_dir, threads: int, device: str,
                   f"detector {raw:.3f} x heatmap peaks, best of {len(found)}; {best.time * 1e3:.1f} ms)",
                   highlight=False)
     return {"bbox": [float(v) for v in best.bbox], "score": float(best.score), "detector_score": float(raw),
-            "source": "detector"}
+            "source": "detector", "detector": str(path)}
 
 
 def show(pose) -> None:
@@ -182,7 +188,8 @@ def predict(
     samples: Optional[int] = typer.Option(None, "--samples", help="Sample sets M (default: bundle's)."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
     threads: int = typer.Option(2, "--threads", help="onnxruntime threads."),
-    int8: bool = typer.Option(False, "--int8", help="Use the object's int8 bundle (faster; accuracy in `sixd models`)."),
+    int8: bool = typer.Option(False, "--int8", help="Use the object's int8 bundle and, with no --bbox, the int8 detector "
+                                                    "(faster; accuracy in `sixd models` and the manifests)."),
     translation: Optional[str] = typer.Option(None, "--translation",
                                               help="pnp, size_head or fused (default: the bundle's choice)."),
     views: Optional[int] = typer.Option(None, "--views", help="1, 3, 7 or 11 views of the box (it, scaled "
@@ -233,8 +240,9 @@ def models_cmd(model_dir: Optional[Path] = typer.Option(None, "--model-dir", hel
         console.print(t)
         dets = list_detectors(model_dir)
         if dets:
-            td = Table(title="detector bundles (the first finds the boxes)")
-            for c in ("objects", "input px", "score threshold", "top-1 recall % at IoU 0.5 (real; verified)", "path"):
+            td = Table(title="detector bundles (the first finds the boxes, fp32 before int8 in a folder; --int8: the first int8 one)")
+            for c in ("objects", "input px", "precision", "score threshold", "top-1 recall % at IoU 0.5 (real; verified)",
+                      "path"):
                 td.add_column(c)
             for e in dets:
                 m = read_detector_manifest(e.path)
@@ -245,7 +253,7 @@ def models_cmd(model_dir: Optional[Path] = typer.Option(None, "--model-dir", hel
                     rec = [r for r in rec if isinstance(r, (int, float))]
                     cells.append(f"{sum(rec) / len(rec):.1f}" if rec else "-")
                 td.add_row(escape(", ".join(o.obj_name for o in m.objects)), f"{m.input_width}x{m.input_height}",
-                           f"{m.score_threshold:g}", "; ".join(cells), escape(str(e.path)))
+                           m.precision, f"{m.score_threshold:g}", "; ".join(cells), escape(str(e.path)))
             console.print(td)
         for d in model_dirs(model_dir):
             for note in dir_index(d)[1]:

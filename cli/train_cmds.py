@@ -388,10 +388,10 @@ def export_detector_cmd(
 
 @app.command()
 def quantize(
-    bundle: Path = typer.Argument(..., help="fp32 bundle folder."),
+    bundle: Path = typer.Argument(..., help="fp32 bundle folder (a pose bundle or a detector)."),
     out: Path = typer.Option(..., "--out", help="int8 bundle folder to write."),
     data: List[Path] = typer.Option(..., "--data", help="Synthetic BOP data for calibration (from `sixd synth`)."),
-    n_calib: int = typer.Option(64, "--n-calib", help="Calibration ROIs."),
+    n_calib: int = typer.Option(64, "--n-calib", help="Calibration ROIs (a detector: photos)."),
     denoiser: bool = typer.Option(True, "--denoiser/--initializer-only",
                                   help="Also int8 matmuls in the encoder and step graphs (dynamic)."),
     accuracy: Optional[Path] = typer.Option(None, "--accuracy",
@@ -399,11 +399,17 @@ def quantize(
     reduce_range: bool = typer.Option(False, "--reduce-range",
                                       help="7-bit weights: for CPUs without VNNI (AVX2), whose int8 kernels saturate."),
 ):
-    """int8 bundle: static QDQ initializer calibrated on synthetic ROIs; dynamic int8 denoiser matmuls."""
+    """int8 bundle: static QDQ initializer calibrated on synthetic ROIs; dynamic int8 denoiser matmuls.
+    A detector bundle: static QDQ detector graph calibrated on --n-calib synthetic photos."""
     def go():
         _need_train_extra()
-        from sixd_export.quantize import quantize_bundle
+        from sixd_export.quantize import quantize_bundle, quantize_detector
+        from sixd_infer.bundle import is_detector_bundle
         acc = json.loads(accuracy.read_text()) if accuracy else None
+        if is_detector_bundle(bundle):
+            quantize_detector(bundle, out, data, n_calib, accuracy=acc, reduce_range=reduce_range)
+            console.print(f"int8 detector written to {out}")
+            return
         quantize_bundle(bundle, out, data, n_calib, denoiser, accuracy=acc, reduce_range=reduce_range)
         console.print(f"int8 bundle written to {out}")
     run_guarded(go)

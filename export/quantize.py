@@ -113,3 +113,77 @@ def quantize_bundle(bundle_dir: Path, out_dir: Path, data_roots, n_calib: int = 
     (out_dir / MANIFEST).write_text(m.to_json())
     clear_index()
     return m
+
+
+class ImageReader(RoiReader):
+    """onnxruntime CalibrationDataReader over letterboxed photos (B,3,H,W) float32 in [0,1]."""
+
+    def __init__(self, images: np.ndarray, batch: int = 1):
+        self.batches = [{"image": images[i:i + batch]} for i in range(0, len(images), batch)]
+        self.i = 0
+
+
+def calibration_images(data_roots, width: int, height: int, n: int = 64) -> np.ndarray:
+    """n photos (B,3,H,W) float32 in [0,1], evenly spaced over the sorted rgb images of BOP scenes
+    under data_roots (their train/ or test/ splits), letterboxed to the detector's input as the
+    runtime does (sixd_infer.detector.letterbox)."""
+    from sixd_infer.detector import letterbox
+    from sixd_infer.images import read_rgb
+    paths = sorted(p for r in data_roots for p in Path(r).glob("*/*/rgb/*") if p.suffix.lower() in (".png", ".jpg"))
+    if not paths:
+        raise SixdError(f"no calibration images under {[str(r) for r in data_roots]} (expected ROOT/train/SCENE/rgb/*.png "
+                        "from `sixd synth`)")
+    pick = [paths[int(i)] for i in np.linspace(0, len(paths) - 1, min(n, len(paths)))]
+    return np.stack([letterbox(read_rgb(p), width, height)[0].transpose(2, 0, 1) for p in pick]).astype(np.float32) / 255.0
+
+
+def quantize_detector(bundle_dir: Path, out_dir: Path, data_roots, n_calib: int = 64, accuracy: dict | None = None,
+                      reduce_range: bool = False):
+    """int8 variant of a detector bundle: detector.onnx as static QDQ (per-channel int8 weights, uint8
+    activations, MinMax calibration on n_calib letterboxed synthetic photos); the manifest's hash,
+    precision, recipe and parity (the int8 graph's heatmaps against the fp32 graph's on 8 of the
+    calibration photos) updated. accuracy: the int8 bundle's own measured figures (the fp32 record is
+    dropped). reduce_range: 7-bit weights, for CPUs without VNNI."""
+    import onnxruntime as ort
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    from sixd_infer.bundle import load_detector_bundle
+
+    from .onnx_export import sha256
+    b = load_detector_bundle(bundle_dir)
+    m = b.manifest
+    if m.precision == "int8":
+        raise SixdError(f"{b.path} is already an int8 detector: quantize its fp32 bundle")
+    out_dir = Path(out_dir)
+    if out_dir.resolve() == Path(bundle_dir).resolve():
+        raise SixdError("--out must differ from the source bundle")
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    shutil.copytree(b.path, out_dir)
+    images = calibration_images(data_roots, m.input_width, m.input_height, n_calib)
+    graph = out_dir / m.graph["file"]
+    pre = out_dir / "detector.pre.onnx"
+    quant_pre_process(str(graph), str(pre), skip_symbolic_shape=True)
+    quantize_static(str(pre), str(graph), ImageReader(images), quant_format=QuantFormat.QDQ,
+                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
+                    reduce_range=reduce_range, calibrate_method=CalibrationMethod.MinMax)
+    pre.unlink()
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 2
+    ref, q = (ort.InferenceSession(str(p), so, providers=["CPUExecutionProvider"]) for p in (b.graph, graph))
+    x = images[np.linspace(0, len(images) - 1, min(8, len(images))).astype(int)]
+    diff = np.concatenate([np.abs(ref.run(["heatmap"], {"image": x[i:i + 1]})[0] - q.run(["heatmap"], {"image": x[i:i + 1]})[0]).ravel()
+                           for i in range(len(x))])
+    bits = ", 7-bit weights (reduce_range)" if reduce_range else ""
+    m.graph = {"file": m.graph["file"], "sha256": sha256(graph)}
+    m.precision = "int8"
+    m.recipe = {**m.recipe, "quantize": {"from": str(b.path), "from_sha256": sha256(b.graph),
+                                         "n_calib": len(images), "reduce_range": reduce_range,
+                                         "scheme": f"static QDQ, per-channel int8 weights, uint8 activations, MinMax{bits}",
+                                         "data": [str(d) for d in data_roots]}}
+    m.parity = {"int8_vs_fp32_heatmap": {"max_abs": float(diff.max()), "mean_abs": float(diff.mean()), "images": len(x)}}
+    m.accuracy = accuracy or {}
+    (out_dir / MANIFEST).write_text(m.to_json())
+    clear_index()
+    return m

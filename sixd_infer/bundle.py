@@ -431,6 +431,12 @@ def _is_detector(text: str) -> bool:
     return isinstance(d, dict) and d.get("format") == DETECTOR_FORMAT
 
 
+def is_detector_bundle(path: Path | str) -> bool:
+    """Whether the folder holds a detector bundle (its manifest declares the detector format); a
+    SixdError when it holds no readable manifest."""
+    return _is_detector(_manifest_text(Path(path)))
+
+
 def load_bundle(path: Path | str, verify: bool = True) -> Bundle:
     """Read and check a bundle folder: the manifest, and each graph a regular file inside the
     folder whose sha256 matches the manifest (verify)."""
@@ -581,13 +587,23 @@ def list_detectors(model_dir: Path | str | None = None) -> list[IndexEntry]:
     return [e for d in model_dirs(model_dir) for e in detector_index(d)]
 
 
-def find_detector(model_dir: Path | str | None = None, obj_id: int | None = None) -> Path:
-    """The detector bundle folder found with no path given: the first in the lookup dirs (the given
-    dir, $SIXD_MODEL_DIR, the shipped dir) [that finds object obj_id]."""
-    for e in list_detectors(model_dir):
-        if obj_id is None or obj_id in e.obj_ids:
-            return e.path
+def find_detector(model_dir: Path | str | None = None, obj_id: int | None = None,
+                  precision: str | None = None) -> Path:
+    """The detector bundle folder found with no path given: the first lookup dir (the given dir,
+    $SIXD_MODEL_DIR, the shipped dir) that has a detector [finding object obj_id] [of that
+    precision] wins, and its fp32 detector when it holds both and no precision is asked for."""
+    if precision is not None:
+        check_precision(precision)
+    for d in model_dirs(model_dir):
+        here = [e for e in detector_index(d) if (obj_id is None or obj_id in e.obj_ids)
+                and precision in (None, e.precision)]
+        if here:
+            return min(here, key=lambda e: e.precision != "fp32").path
     what = "" if obj_id is None else f" for object {obj_name(obj_id)} ({obj_id})"
+    if precision == "int8":
+        raise SixdError(f"no int8 detector is installed{what} (no int8 detector bundle in "
+                        f"{[str(d) for d in model_dirs(model_dir)]}): build one with `sixd quantize DETECTOR "
+                        "--out DIR --data SYNTH` and pass --model-dir, or leave out --int8")
     raise SixdError(f"no detector is installed{what} (no detector bundle in "
                     f"{[str(d) for d in model_dirs(model_dir)]}): pass --model-dir with one from "
                     "`sixd export-detector`, or set SIXD_MODEL_DIR")

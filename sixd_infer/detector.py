@@ -100,10 +100,11 @@ class Detector:
 
     @classmethod
     def from_bundle(cls, path: str | Path | None = None, model_dir: str | Path | None = None, threads: int = 2,
-                    device: str = "cpu", obj_id: int | None = None) -> "Detector":
-        """By detector bundle folder, or (path None) the first detector bundle [finding obj_id] in
-        the lookup dirs: model_dir, $SIXD_MODEL_DIR, the shipped dir (bundle.find_detector)."""
-        path = Path(path) if path is not None else find_detector(model_dir, obj_id)
+                    device: str = "cpu", obj_id: int | None = None, precision: str | None = None) -> "Detector":
+        """By detector bundle folder, or (path None) the first detector bundle [finding obj_id] [of
+        that precision, "fp32" or "int8"] in the lookup dirs: model_dir, $SIXD_MODEL_DIR, the shipped
+        dir (bundle.find_detector)."""
+        path = Path(path) if path is not None else find_detector(model_dir, obj_id, precision)
         return cls(load_detector_bundle(path), threads=threads, device=device)
 
     def _check_graph(self) -> None:

@@ -427,6 +427,19 @@ def test_bop_without_detections_runs_the_detector(eggbox_detector, lmo_root, tmp
     r = runner.invoke(app, ["bop", str(lmo_root), "--out", str(tmp_path / "r2.csv"), "--objects", "eggbox",
                             "--model-dir", str(tmp_path), "--limit", "1"])
     _one_line_error(r, "no detector is installed")
+    # --int8: the int8 pose bundle and the int8 detector, never the fp32 detector beside it
+    import shutil
+    both = tmp_path / "both"
+    shutil.copytree(eggbox_detector, both / "fp32_det")
+    _mark_int8(shutil.copytree(eggbox_detector, both / "int8_det"))
+    r = runner.invoke(app, ["bop", str(lmo_root), "--out", str(tmp_path / "r3.csv"), "--objects", "eggbox",
+                            "--model-dir", str(both), "--limit", "1", "--int8"])
+    assert r.exit_code == 0, r.output
+    st = json.loads((tmp_path / "r3.csv.settings.json").read_text())
+    assert Path(st["detector"]) == both / "int8_det" and st["precision"] == "int8"
+    r = runner.invoke(app, ["bop", str(lmo_root), "--out", str(tmp_path / "r4.csv"), "--objects", "eggbox",
+                            "--model-dir", str(eggbox_detector.parent), "--limit", "1", "--int8"])
+    _one_line_error(r, "no int8 detector is installed")
 
 
 # ----------------------------------------------------------------------------- recall and AP
@@ -744,3 +757,86 @@ def test_export_at_a_larger_input_runs_the_same_weights_on_the_photo_seen_larger
     base = ["export-detector", str(run / "detector.pt"), "--out", str(tmp_path / "bad"), "--input-size"]
     _one_line_error(runner.invoke(app, base + ["96x60"]), "multiples of 16")
     _one_line_error(runner.invoke(app, base + ["96"]), "WIDTHxHEIGHT")
+
+
+# ----------------------------------------------------------------------------- int8 detectors
+
+
+def _mark_int8(folder: Path) -> Path:
+    m = json.loads((folder / MANIFEST).read_text())
+    m["precision"] = "int8"
+    (folder / MANIFEST).write_text(json.dumps(m))
+    clear_index()
+    return folder
+
+
+def test_an_int8_detector_is_taken_only_when_asked_for(scene_bundle, tmp_path, monkeypatch, no_shipped_detector):
+    """One folder with the scene detector (fp32) and an int8 one whose graph finds one other duck box:
+    no precision gives the fp32 one even though the int8 one sorts first; --int8 gives the int8 one's
+    box through `sixd detect`; where there is none, one line says how to build it."""
+    import shutil
+    monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
+    d = tmp_path / "models"
+    shutil.copytree(scene_bundle, d / "z_fp32")
+    heat, size, off = maps()
+    put(heat, size, off, 0, 20, 30, 0.8, (4, 4), (0.0, 0.0))     # centre (240, 160), box [224, 144, 32, 32]
+    _mark_int8(write_detector_bundle(d / "a_int8", heat, size, off))
+    assert find_detector(d) == find_detector(d, 9) == d / "z_fp32"
+    assert find_detector(d, 9, "int8") == find_detector(d, None, "int8") == d / "a_int8"
+    assert Detector.from_bundle(None, d, precision="int8").bundle.manifest.precision == "int8"
+    with pytest.raises(SixdError, match="no int8 detector is installed.*sixd quantize"):
+        find_detector(scene_bundle.parent, 9, "int8")
+    with pytest.raises(SixdError, match="unknown precision"):
+        find_detector(d, 9, "fp16")
+    img = tmp_path / "000001.png"
+    cv2.imwrite(str(img), np.zeros((H, W, 3), np.uint8))
+    out = tmp_path / "dets.json"
+    for flags, want in (([], (122.0, 68.0, 80.0, 32.0)), (["--int8"], (224.0, 144.0, 32.0, 32.0))):
+        r = runner.invoke(app, ["detect", str(img), "--out", str(out), "--model-dir", str(d), "--obj", "duck",
+                                "--no-verify", *flags])
+        assert r.exit_code == 0, r.output
+        assert next(iter(load_detections(out).values()))[0].bbox == want, flags
+    r = runner.invoke(app, ["detect", str(img), "--out", str(out), "--model", str(d / "z_fp32"), "--int8"])
+    assert r.exit_code == 1 and "leave out --int8" in r.output and "Traceback" not in r.output
+    r = runner.invoke(app, ["models", "--model-dir", str(d)])
+    assert r.exit_code == 0 and "int8" in r.output and "fp32" in r.output, r.output
+
+
+def test_quantize_a_detector_keeps_its_boxes_on_the_shipped_example(tmp_path, monkeypatch):
+    """`sixd quantize DETECTOR` writes an int8 detector (QDQ graph, its own hash, precision, recipe and
+    parity against fp32) whose best eggbox box on the shipped example stays on the true box as the fp32
+    one's does; the int8 detector then serves `sixd predict --int8` without --bbox."""
+    pytest.importorskip("torch")                               # sixd quantize is a training-side command
+    onnx = pytest.importorskip("onnx")
+    from sixd_infer.bop.diagnose import box_iou
+    from sixd_infer.bundle import SHIPPED_DIR
+    monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
+    src = next(e.path for e in detector_index(SHIPPED_DIR) if e.precision == "fp32")
+    data = tmp_path / "data" / "train" / "000000" / "rgb"       # a synth-style root: ROOT/train/SCENE/rgb
+    data.mkdir(parents=True)
+    for i, p in enumerate([EXAMPLE / "000000.png"] * 2):
+        img = cv2.imread(str(p))
+        cv2.imwrite(str(data / f"{i:06d}.png"), img if i == 0 else cv2.flip(img, 1))
+    out = tmp_path / "models" / "det-int8"
+    r = runner.invoke(app, ["quantize", str(src), "--out", str(out), "--data", str(tmp_path / "data"),
+                            "--n-calib", "2", "--reduce-range"])
+    assert r.exit_code == 0, r.output
+    b = load_detector_bundle(out)                              # the manifest's hash matches the new graph
+    m = b.manifest
+    assert m.precision == "int8" and m.recipe["quantize"]["n_calib"] == 2 and m.recipe["quantize"]["reduce_range"]
+    assert m.accuracy == {} and 0 < m.parity["int8_vs_fp32_heatmap"]["max_abs"] < 0.5
+    assert "QuantizeLinear" in {n.op_type for n in onnx.load(str(b.graph)).graph.node}
+    gt = json.loads((EXAMPLE / "gt.json").read_text())
+    rgb = read_rgb(EXAMPLE / "000000.png")
+    boxes = {}
+    for k, det in (("fp32", Detector.from_bundle(src)), ("int8", Detector.from_bundle(out))):
+        boxes[k] = det.detect(rgb, obj_ids=[10], max_per_obj=1)[0].bbox
+    assert box_iou(boxes["int8"], boxes["fp32"]) > 0.8 and box_iou(boxes["int8"], gt["bbox"]) > 0.8, boxes
+    r = runner.invoke(app, ["quantize", str(out), "--out", str(tmp_path / "again"), "--data", str(tmp_path / "data")])
+    assert r.exit_code == 1 and "already an int8 detector" in r.output
+    r = runner.invoke(app, ["predict", str(EXAMPLE / "000000.png"), "--obj", "eggbox", "--camera",
+                            str(EXAMPLE / "camera.json"), "--int8", "--model-dir", str(out.parent),
+                            "--out", str(tmp_path / "pose.json")])
+    assert r.exit_code == 0, r.output
+    det = json.loads((tmp_path / "pose.json").read_text())["detection"]
+    assert det["source"] == "detector" and Path(det["detector"]) == out and box_iou(det["bbox"], gt["bbox"]) > 0.7

@@ -92,7 +92,8 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
     ds = BopDataset(dataset_root)
     dets = load_detections(detections_path) if detections_path is not None else None   # bad input fails first
     ids = select_objects(objects, model_dir, precision)
-    detector = Detector.from_bundle(None, model_dir, threads=threads, device=device) if dets is None else None
+    detector = Detector.from_bundle(None, model_dir, threads=threads, device=device, precision=precision) \
+        if dets is None else None
     estimators = object_estimators(ids, model_dir, precision, threads, device)
     for e in estimators.values():          # bad --views fail here, before any row
         e.check_views(views, e.default_mode == "diffusion" if diffusion is None else diffusion)
