@@ -240,9 +240,9 @@ def models_cmd(model_dir: Optional[Path] = typer.Option(None, "--model-dir", hel
         console.print(t)
         dets = list_detectors(model_dir)
         if dets:
-            td = Table(title="detector bundles (the first finds the boxes, fp32 before int8 in a folder; --int8: the first int8 one)")
-            for c in ("objects", "input px", "precision", "score threshold", "top-1 recall % at IoU 0.5 (real; verified)",
-                      "path"):
+            td = Table(title="detector bundles (the first fp32 one finds the boxes; --int8: int8)")
+            td.add_column("objects", min_width=16)
+            for c in ("input px", "precision", "score threshold", "top-1 recall % at IoU 0.5 (real; verified)", "path"):
                 td.add_column(c)
             for e in dets:
                 m = read_detector_manifest(e.path)
