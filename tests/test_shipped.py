@@ -48,6 +48,15 @@ def test_the_shipped_detector_is_found_for_every_object_with_its_measured_accura
         real = m.accuracy[name]["real_lmo"]
         assert 0 <= real["recall_top1_iou50"] <= 100 and "sixd detect" in real["command"]
     assert m.recipe["pretrained"].startswith("efficientnet") and m.recipe["data"]
+    # its int8 variant: found only when asked for, quantized from this very graph, measured on its own
+    paths8 = {find_detector(None, resolve_obj(n), "int8") for n in LMO_NAMES}
+    assert paths8 == {BUNDLES / "lmo-detector-int8"}
+    m8 = load_detector_bundle(BUNDLES / "lmo-detector-int8").manifest
+    assert m8.precision == "int8" and m8.recipe["quantize"]["from_sha256"] == m.graph["sha256"]
+    assert (m8.input_width, m8.input_height) == (m.input_width, m.input_height)
+    for name in LMO_NAMES:
+        for split in ("real_lmo", "real_lmo_verified", "synthetic_cluster_verified"):
+            assert 0 <= m8.accuracy[name][split]["recall_top1_iou50"] <= 100, (name, split)
 
 
 @pytest.mark.parametrize("name", LMO_NAMES)
