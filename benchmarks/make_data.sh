@@ -54,5 +54,8 @@ else
   fi
   # tv: the shipped detector's --box obj rounds (scene 0 with mesh distractors above, scene 1 with front occluders)
   scene tv 1 --n 1000 --seed 75 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.3
+  # tw: the shipped detector's third 448x336 round, the same two recipes with fresh seeds
+  [ -n "$MESH" ] && scene tw 0 --n 1000 --seed 87 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --distractor-meshes "$D/meshes"
+  scene tw 1 --n 1000 --seed 77 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.3
 fi
 echo "$WHAT renders in $D"
