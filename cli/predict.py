@@ -123,21 +123,15 @@ def detect_box(img, image: Path, oid: int, model_dir, threads: int, device: str,
     oid in img: the first detector bundle [of that precision] that finds it gives its best boxes, the
     pose estimator est re-scores them (sixd_infer.verify); a one-line SixdError when no detector is
     installed or it finds no such object."""
-    from sixd_infer.bundle import find_detector, model_dirs
+    from sixd_infer.bundle import find_detector
     from sixd_infer.detector import Detector
     from sixd_infer.objects import obj_name
     from sixd_infer.verify import TOP_K, verify_detections
 
     try:
         path = find_detector(model_dir, oid, precision)
-    except SixdError:
-        if precision == "int8":
-            raise SixdError(f"no box: no int8 detector is installed for {obj_name(oid)} (no int8 detector bundle in "
-                            f"{[str(d) for d in model_dirs(model_dir)]}); give --bbox x,y,w,h in px, leave out "
-                            "--int8, or build one with `sixd quantize DETECTOR --out DIR --data SYNTH`") from None
-        raise SixdError(f"no box: no detector is installed for {obj_name(oid)} (no detector bundle in "
-                        f"{[str(d) for d in model_dirs(model_dir)]}); give --bbox x,y,w,h in px, or a detector "
-                        "bundle from `sixd export-detector` with --model-dir / SIXD_MODEL_DIR") from None
+    except SixdError as e:                     # its message names the folders and how to install one
+        raise SixdError(f"no box: {e}; or give --bbox x,y,w,h in px") from None
     det = Detector.from_bundle(path, threads=threads, device=device)
     found = det.detect(img, obj_ids=[oid], max_per_obj=TOP_K)
     if not found:

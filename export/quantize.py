@@ -55,6 +55,30 @@ def calibration_rois(data_roots, bundle, n: int = 64, seed: int = 0) -> tuple[np
     return b["roi"], b["obj"]
 
 
+def fresh_copy(src: Path, out_dir: Path) -> Path:
+    """out_dir (emptied first) as a copy of the bundle folder src; SixdError when they are the same."""
+    out_dir = Path(out_dir)
+    if out_dir.resolve() == Path(src).resolve():
+        raise SixdError("--out must differ from the source bundle")
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    shutil.copytree(src, out_dir)
+    return out_dir
+
+
+def quantize_static_qdq(graph: Path, reader, reduce_range: bool) -> None:
+    """graph (.onnx) replaced, in place, by its static QDQ int8 version: per-channel int8 weights (7-bit
+    with reduce_range), uint8 activations, MinMax calibration on reader's batches."""
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+    pre = graph.with_suffix(".pre.onnx")
+    quant_pre_process(str(graph), str(pre), skip_symbolic_shape=True)
+    quantize_static(str(pre), str(graph), reader, quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8,
+                    weight_type=QuantType.QInt8, per_channel=True, reduce_range=reduce_range,
+                    calibrate_method=CalibrationMethod.MinMax)
+    pre.unlink()
+
+
 def quantize_denoiser_graph(src: Path, dst: Path, reduce_range: bool = False) -> None:
     """Dynamic int8 (per-tensor uint8 activations, int8 weights; 7-bit with reduce_range) for a
     graph's MatMul/Gemm nodes."""
@@ -74,28 +98,16 @@ def quantize_bundle(bundle_dir: Path, out_dir: Path, data_roots, n_calib: int = 
     accuracy: the int8 bundle's own measured figures {obj_name: ...} (the fp32 record is dropped).
     reduce_range: 7-bit weights, for CPUs without VNNI, whose u8s8 int8 kernels saturate otherwise
     (onnxruntime's quantizer option of that name)."""
-    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
-    from onnxruntime.quantization.shape_inference import quant_pre_process
     b = load_bundle(bundle_dir)
     if b.precision == "int8":
         raise SixdError(f"{b.path} is already an int8 bundle: quantize its fp32 bundle")
-    out_dir = Path(out_dir)
-    if out_dir.resolve() == Path(bundle_dir).resolve():
-        raise SixdError("--out must differ from the source bundle")
-    if out_dir.exists():
-        shutil.rmtree(out_dir)
-    shutil.copytree(b.path, out_dir)
+    out_dir = fresh_copy(b.path, out_dir)
     rois, obj = calibration_rois(data_roots, b, n_calib)
     import onnxruntime as ort
     takes_obj = "obj" in {i.name for i in ort.InferenceSession(str(b.graph("initializer")),
                                                                providers=["CPUExecutionProvider"]).get_inputs()}
-    pre = out_dir / "initializer.pre.onnx"
     rewrite_initializer(out_dir / "initializer.onnx")          # bundles exported before the rewrite
-    quant_pre_process(str(out_dir / "initializer.onnx"), str(pre), skip_symbolic_shape=True)
-    quantize_static(str(pre), str(out_dir / "initializer.onnx"), RoiReader(rois, obj if takes_obj else None), quant_format=QuantFormat.QDQ,
-                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
-                    reduce_range=reduce_range, calibrate_method=CalibrationMethod.MinMax)
-    pre.unlink()
+    quantize_static_qdq(out_dir / "initializer.onnx", RoiReader(rois, obj if takes_obj else None), reduce_range)
     bits = ", 7-bit weights (reduce_range)" if reduce_range else ""
     precision = {"initializer": "int8 static QDQ (per-channel weights, uint8 activations, MinMax calibration "
                                 f"on {len(rois)} synthetic ROIs{bits})", "encoder": "fp32", "step": "fp32"}
@@ -145,8 +157,6 @@ def quantize_detector(bundle_dir: Path, out_dir: Path, data_roots, n_calib: int 
     calibration photos) updated. accuracy: the int8 bundle's own measured figures (the fp32 record is
     dropped). reduce_range: 7-bit weights, for CPUs without VNNI."""
     import onnxruntime as ort
-    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
-    from onnxruntime.quantization.shape_inference import quant_pre_process
 
     from sixd_infer.bundle import load_detector_bundle
 
@@ -155,20 +165,10 @@ def quantize_detector(bundle_dir: Path, out_dir: Path, data_roots, n_calib: int 
     m = b.manifest
     if m.precision == "int8":
         raise SixdError(f"{b.path} is already an int8 detector: quantize its fp32 bundle")
-    out_dir = Path(out_dir)
-    if out_dir.resolve() == Path(bundle_dir).resolve():
-        raise SixdError("--out must differ from the source bundle")
-    if out_dir.exists():
-        shutil.rmtree(out_dir)
-    shutil.copytree(b.path, out_dir)
+    out_dir = fresh_copy(b.path, out_dir)
     images = calibration_images(data_roots, m.input_width, m.input_height, n_calib)
     graph = out_dir / m.graph["file"]
-    pre = out_dir / "detector.pre.onnx"
-    quant_pre_process(str(graph), str(pre), skip_symbolic_shape=True)
-    quantize_static(str(pre), str(graph), ImageReader(images), quant_format=QuantFormat.QDQ,
-                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
-                    reduce_range=reduce_range, calibrate_method=CalibrationMethod.MinMax)
-    pre.unlink()
+    quantize_static_qdq(graph, ImageReader(images), reduce_range)
     so = ort.SessionOptions()
     so.intra_op_num_threads = 2
     ref, q = (ort.InferenceSession(str(p), so, providers=["CPUExecutionProvider"]) for p in (b.graph, graph))
