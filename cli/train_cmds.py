@@ -156,6 +156,10 @@ def train(
         None, "--train-part",
         help="Stage 1: all (default), or size-head: train the depth head alone on the frozen network's "
              "features, so its heatmaps stay the start's (with --init-from)."),
+    freeze_blocks: Optional[int] = typer.Option(
+        None, "--freeze-blocks",
+        help="Pretrained backbones: keep the stem and the first N MBConv blocks at their ImageNet weights "
+             "(default 3; 0 freezes the stem alone; the lite config has 11)."),
 ):
     """Train the initializer (stage 1) and the denoiser (stage 2). A run folder that already holds a
     checkpoint of a stage to train is continued with --resume and refused without it."""
@@ -189,11 +193,13 @@ def train(
                         ("--stage2-last-fraction", stage2_last_fraction)):
             if v is not None and not 0.0 <= v <= 1.0:
                 raise SixdError(f"{flag} {v}: give a fraction in [0, 1]")
+        if freeze_blocks is not None and freeze_blocks < 0:
+            raise SixdError(f"--freeze-blocks {freeze_blocks}: give a number of blocks >= 0")
         kw = {k: v for k, v in dict(stage1_iters=stage1_iters, stage2_iters=stage2_iters, batch_size=batch, lr=lr,
                                     stage2_loss=stage2_loss, bf16=bf16, occlude=occlude,
                                     min_visib_fract=min_visib, seed=seed,
                                     stage2_last_fraction=stage2_last_fraction,
-                                    train_part=train_part).items() if v is not None}
+                                    train_part=train_part, freeze_blocks=freeze_blocks).items() if v is not None}
         if resume:                              # stage2.pt's settings for --stage 2 when there is one
             src = out / "stage2.pt" if stage == "2" and (out / "stage2.pt").exists() else out / "stage1.pt"
             tc = resumed_config(src, tc) if src.exists() else tc
