@@ -25,15 +25,36 @@ def _need_train_extra():
 
 
 def resumed_config(checkpoint: Path, tc):
-    """tc with the training settings saved in checkpoint (its train_cfg), threads excepted: a resumed
-    run goes on as it was trained (learning rate, augmentation, seed ...); the options given again
-    are applied after this."""
+    """tc with the training settings saved in checkpoint (its train_cfg), those of the machine
+    excepted (threads, device, workers, bf16: the new invocation's, or the defaults where it runs): a
+    resumed run goes on as it was trained (learning rate, augmentation, seed ...); the options given
+    again are applied after this."""
     from dataclasses import fields
     from sixd_models.train import load_checkpoint
     saved = load_checkpoint(checkpoint).get("train_cfg", {})
     known = {f.name: f for f in fields(tc)}
     return replace(tc, **{k: tuple(v) if isinstance(getattr(tc, k), tuple) else v for k, v in saved.items()
-                          if k in known and k != "threads"})
+                          if k in known and k not in MACHINE_SETTINGS})
+
+
+MACHINE_SETTINGS = ("threads", "device", "workers", "bf16")
+
+
+def machine_options(device: str, workers: int, bf16: bool | None) -> dict:
+    """The settings of the machine a run trains on (TrainConfig / DetectorTrainConfig fields):
+    device checked, workers >= 1, bf16 autocast on by default on CUDA."""
+    from sixd_models.train import train_device
+    train_device(device)
+    if workers < 1:
+        raise SixdError(f"--workers {workers}: give 1 or more batch processes")
+    if bf16 is None and device != "cpu":
+        bf16 = True
+    return {"device": device, "workers": workers, **({} if bf16 is None else {"bf16": bf16})}
+
+
+DEVICE_HELP = "cpu, or cuda (a CUDA build of torch; bf16 autocast by default there)."
+WORKERS_HELP = ("Processes that draw training batches (default 1: a background thread). Each keeps its own "
+                "image cache, so memory grows with them; give a GPU as many as the CPU has cores.")
 
 
 def _check_run_folder(out: Path, found: list[Path], names: list[str], resume: bool) -> None:
@@ -156,6 +177,8 @@ def train(
         None, "--train-part",
         help="Stage 1: all (default), or size-head: train the depth head alone on the frozen network's "
              "features, so its heatmaps stay the start's (with --init-from)."),
+    device: str = typer.Option("cpu", "--device", help=DEVICE_HELP),
+    workers: int = typer.Option(1, "--workers", help=WORKERS_HELP),
     freeze_blocks: Optional[int] = typer.Option(
         None, "--freeze-blocks",
         help="Pretrained backbones: keep the stem and the first N MBConv blocks at their ImageNet weights "
@@ -196,14 +219,14 @@ def train(
         if freeze_blocks is not None and freeze_blocks < 0:
             raise SixdError(f"--freeze-blocks {freeze_blocks}: give a number of blocks >= 0")
         kw = {k: v for k, v in dict(stage1_iters=stage1_iters, stage2_iters=stage2_iters, batch_size=batch, lr=lr,
-                                    stage2_loss=stage2_loss, bf16=bf16, occlude=occlude,
+                                    stage2_loss=stage2_loss, occlude=occlude,
                                     min_visib_fract=min_visib, seed=seed,
                                     stage2_last_fraction=stage2_last_fraction,
                                     train_part=train_part, freeze_blocks=freeze_blocks).items() if v is not None}
         if resume:                              # stage2.pt's settings for --stage 2 when there is one
             src = out / "stage2.pt" if stage == "2" and (out / "stage2.pt").exists() else out / "stage1.pt"
             tc = resumed_config(src, tc) if src.exists() else tc
-        tc = replace(tc, **kw)
+        tc = replace(tc, **kw, **machine_options(device, workers, bf16))
         metas = [object_meta(models_dir, o) for o in ids]
         recipe = {"config": cfg.name, "data": [str(d) for d in data], "hardware": _hardware()}
         out.mkdir(parents=True, exist_ok=True)
@@ -312,6 +335,8 @@ def train_detector_cmd(
                                      "its own settings unless given again)."),
     bf16: Optional[bool] = typer.Option(None, "--bf16/--no-bf16",
                                         help="bfloat16 autocast (default: where the CPU has bf16 instructions)."),
+    device: str = typer.Option("cpu", "--device", help=DEVICE_HELP),
+    workers: int = typer.Option(1, "--workers", help=WORKERS_HELP),
     init_from: Optional[Path] = typer.Option(None, "--init-from",
                                              help="Start a new run from a detector bundle folder (its ONNX graph "
                                                   "mapped back to torch) instead of the ImageNet backbone."),
@@ -347,7 +372,8 @@ def train_detector_cmd(
                 raise SixdError(f"--{k.replace('_size', '').replace('_', '-')} must be > 0, got {v}")
         tc = DetectorTrainConfig(threads=threads)
         tc = replace(resumed_config(ck, tc) if resume else tc, **kw,
-                     **{k: v for k, v in dict(seed=seed, box=box, bf16=bf16).items() if v is not None})
+                     **{k: v for k, v in dict(seed=seed, box=box).items() if v is not None},
+                     **machine_options(device, workers, bf16))
         recipe = {"config": cfg.name, "data": [str(d) for d in data], "hardware": _hardware()}
         with _progress() as pg:
             cb = _loss_callback(pg)

@@ -220,6 +220,10 @@ class ImageReader:
     def __init__(self, cache: bool = True):
         self.cache: dict[Path, np.ndarray] | None = {} if cache else None
 
+    def __getstate__(self) -> dict:
+        """Pickled (to a batch process) without the images read so far."""
+        return {"cache": None if self.cache is None else {}}
+
     def __call__(self, path: Path) -> np.ndarray:
         img = self.cache.get(path) if self.cache is not None else None
         if img is None:

@@ -29,8 +29,9 @@ from sixd_infer.objects import obj_name
 from .datasets import ImageReader, photometric_augment, scene_dirs
 from .config import native_bf16
 from .detector import CenterNet, DetectorConfig, centernet_targets, detector_config_from_dict, detector_loss
-from .train import (BN_CALIBRATION_BATCHES, _autocast, check_bundle_fits, _log, _lr, _optimise, _train_mode, load_checkpoint, prefetch,
-                    prepare_training, recalibrate_batchnorm, resumed_recipe, save_checkpoint)
+from .train import (BN_CALIBRATION_BATCHES, _autocast, check_bundle_fits, _log, _lr, _optimise, _train_mode, batch_stream,
+                    load_checkpoint, prepare_training, recalibrate_batchnorm, resumed_recipe, save_checkpoint,
+                    to_device, train_device)
 
 CHECKPOINT = "detector.pt"
 Progress = Callable[[str, int, int, float], None]   # (stage, iteration, total, loss)
@@ -57,6 +58,8 @@ class DetectorTrainConfig:
     threads: int = 2
     bf16: bool = field(default_factory=native_bf16)   # autocast bf16 where native (models.config)
     freeze_blocks: int = 3              # the trunk's stem + the first n blocks stay frozen (ImageNet)
+    device: str = "cpu"                 # "cpu" or "cuda" (models.config.TrainConfig)
+    workers: int = 1                    # batch-drawing processes (models.config.TrainConfig)
 
 
 @dataclass
@@ -223,27 +226,41 @@ def train_detector(run_dir: Path, data_roots, obj_ids, cfg: DetectorConfig, tcfg
     elif ck is None:
         net.load_pretrained()
         recipe["pretrained"] = f"{cfg.backbone} ImageNet ({cfg.backbone.replace('_', '-')}-pytorch-model)"
-    net, frozen, opt = prepare_training(net, tcfg, recipe)
-    it0, wall0 = 0, 0.0
-    if ck is not None:
-        net.load_state_dict(ck["detector"])
-        opt.load_state_dict(ck["opt"])
-        it0, wall0 = ck["iteration"], ck.get("wall_s", 0.0)
-        recipe = resumed_recipe(ck, recipe, tcfg.iters)
+    it0, wall0 = (ck["iteration"], ck.get("wall_s", 0.0)) if ck is not None else (0, 0.0)
     images = load_image_boxes(data_roots, ids, tcfg.min_visib_fract, tcfg.box)
     n_boxes = np.bincount(np.concatenate([i.labels for i in images]), minlength=len(ids)).tolist()
     sampler = DetectionSampler(images, cfg, tcfg)
     rng = np.random.default_rng([tcfg.seed, 3, it0])
-    if ck is None and init_from is not None:
-        recalibrate_batchnorm(net, [(torch.from_numpy(sampler.sample(tcfg.batch_size, rng)["image"]),)
-                                    for _ in range(BN_CALIBRATION_BATCHES)])
+    dev = train_device(tcfg.device)
+    calib = ([sampler.sample(tcfg.batch_size, rng)["image"] for _ in range(BN_CALIBRATION_BATCHES)]
+             if ck is None and init_from is not None else [])
+    batches = batch_stream(sampler, tcfg, rng, 3, it0)
+    try:
+        net, frozen, opt = prepare_training(net, tcfg, recipe)
+        if ck is not None:
+            net.load_state_dict(ck["detector"])
+            opt.load_state_dict(ck["opt"])
+            recipe = resumed_recipe(ck, recipe, tcfg.iters)
+        if calib:
+            recalibrate_batchnorm(net, [(torch.from_numpy(x).to(dev),) for x in calib])
+        _detector_loop(run_dir, net, frozen, opt, batches, it0, wall0, cfg, tcfg, ids, recipe, images, n_boxes,
+                       progress)
+    finally:
+        batches.close()
+    return ck_path
+
+
+def _detector_loop(run_dir, net, frozen, opt, batches, it0, wall0, cfg, tcfg, ids, recipe, images, n_boxes,
+                   progress) -> None:
+    ck_path = run_dir / CHECKPOINT
+    dev = train_device(tcfg.device)
     _train_mode(net, frozen)
     t0, total = time.time(), tcfg.iters
-    batches = prefetch(sampler, tcfg.batch_size, rng)
     for it in range(it0, total):
         for g in opt.param_groups:
             g["lr"] = _lr(tcfg.lr, it, total)
-        b = {k: torch.from_numpy(v) for k, v in next(batches).items()}
+        nb = next(batches)
+        b = to_device(nb, dev, nb)
         x = b["image"].contiguous(memory_format=torch.channels_last)
         with _autocast(tcfg):
             out = net(x)
@@ -260,4 +277,3 @@ def train_detector(run_dir: Path, data_roots, obj_ids, cfg: DetectorConfig, tcfg
                             model_cfg=asdict(cfg), train_cfg=asdict(tcfg), obj_ids=ids,
                             obj_names=[obj_name(o) for o in ids], recipe=recipe, wall_s=wall,
                             n_images=len(images), n_boxes=n_boxes)
-    return ck_path

@@ -8,8 +8,10 @@ forward process (sixd_infer.diffusion.forward_sample), loss ||M_diff(d_k, f_app,
 from __future__ import annotations
 
 import json
+import multiprocessing
 import pickle
 import time
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -112,7 +114,26 @@ def checkpoint_objects(ck: dict) -> list[tuple[int, np.ndarray, dict]]:
 
 
 def _autocast(tcfg: TrainConfig):
-    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=tcfg.bf16)
+    return torch.autocast(torch.device(tcfg.device).type, dtype=torch.bfloat16, enabled=tcfg.bf16)
+
+
+def train_device(name: str) -> torch.device:
+    """The device that `--device NAME` trains on: "cpu", or "cuda" / "cuda:I" where torch sees a
+    CUDA GPU (a SixdError naming the problem otherwise)."""
+    if name == "cpu":
+        return torch.device("cpu")
+    if name == "cuda" or name.startswith("cuda:"):
+        if not torch.cuda.is_available():
+            raise SixdError(f"--device {name}: this torch ({torch.__version__}) sees no CUDA GPU; "
+                            "train with --device cpu, or install a CUDA build of torch")
+        return torch.device(name)
+    raise SixdError(f"--device {name!r}: use cpu or cuda")
+
+
+def to_device(batch: dict, device, keys) -> dict:
+    """The named numpy arrays of a training batch as torch tensors on device (the rest kept as they are)."""
+    nb = torch.device(device).type == "cuda"
+    return {**batch, **{k: torch.from_numpy(batch[k]).to(device, non_blocking=nb) for k in keys if k in batch}}
 
 
 def _freeze_early(init, n_blocks: int) -> list:
@@ -133,7 +154,7 @@ def prepare_training(net, tcfg, recipe: dict, train_part: str = "all"):
     """Freeze the pretrained backbone's first tcfg.freeze_blocks blocks, or with train_part
     "size-head" every module but the size head (noted in recipe), go
     channels-last (faster in fp32 too: 1.2-1.6x a training step on a 2-core AVX2 EPYC), and build
-    AdamW over the trainable parameters -> (net, frozen, opt)."""
+    AdamW over the trainable parameters; the net moves to tcfg.device first -> (net, frozen, opt)."""
     if train_part == "size-head":
         if getattr(net, "size_head", None) is None:
             raise SixdError("--train-part size-head: this config has no size head (use --config lite)")
@@ -149,7 +170,7 @@ def prepare_training(net, tcfg, recipe: dict, train_part: str = "all"):
         frozen = _freeze_early(net, tcfg.freeze_blocks)
         if frozen:
             recipe["frozen"] = f"stem + blocks 0-{tcfg.freeze_blocks - 1}"
-    net = net.to(memory_format=torch.channels_last)
+    net = net.to(train_device(tcfg.device), memory_format=torch.channels_last)
     opt = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=tcfg.lr,
                             weight_decay=tcfg.weight_decay)
     return net, frozen, opt
@@ -175,6 +196,63 @@ def prefetch(sampler: RoiSampler, batch: int, rng: np.random.Generator):
             b = fut.result()
             fut = ex.submit(sampler.sample, batch, rng)
             yield b
+
+
+_WORKER_SAMPLER = None        # the sampler a batch process draws from
+
+
+def _worker_init(sampler) -> None:
+    """A batch process: its sampler (pickled without its image cache) and one OpenCV thread."""
+    global _WORKER_SAMPLER
+    import cv2
+    cv2.setNumThreads(1)
+    _WORKER_SAMPLER = sampler
+
+
+def _worker_batch(args):
+    batch, seed = args
+    return _WORKER_SAMPLER.sample(batch, np.random.default_rng(seed))
+
+
+class BatchProcesses:
+    """Endless training batches drawn by `workers` processes: batch i (i = it0, it0+1, ...) from
+    np.random.default_rng([*seed, i]), so the stream depends on the seed and the iteration alone (a
+    resumed run draws what an unbroken one would); 2 x workers batches are in flight. The processes
+    are spawned, not forked (a fork copies the parent's OpenMP and OpenCV thread pools mid-use and
+    hangs in them); close() ends them."""
+
+    def __init__(self, sampler, batch: int, workers: int, seed, it0: int):
+        self._pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_worker_init,
+                                                               initargs=(sampler,))
+        self._args = lambda i: (batch, [int(x) for x in seed] + [int(i)])
+        self._next = it0
+        self._queue = deque()
+        for _ in range(2 * workers):
+            self._submit()
+
+    def _submit(self) -> None:
+        self._queue.append(self._pool.apply_async(_worker_batch, (self._args(self._next),)))
+        self._next += 1
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> dict:
+        b = self._queue.popleft().get()
+        self._submit()
+        return b
+
+    def close(self) -> None:
+        self._pool.terminate()
+        self._pool.join()
+
+
+def batch_stream(sampler, tcfg, rng: np.random.Generator, stage: int, it0: int):
+    """Training batches for tcfg.workers: 1 (or fewer), `prefetch` from rng; more, `BatchProcesses`
+    seeded by [tcfg.seed, stage] and the iteration. Close it when done (a generator's close is a no-op)."""
+    if tcfg.workers <= 1:
+        return prefetch(sampler, tcfg.batch_size, rng)
+    return BatchProcesses(sampler, tcfg.batch_size, tcfg.workers, (tcfg.seed, stage), it0)
 
 
 def resumed_recipe(ck: dict, recipe: dict, total: int) -> dict:
@@ -395,32 +473,45 @@ def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: Mo
         recipe["init_from_recipe"] = _warm_start(init, init_from, ids, cfg, keypoints_3d)
     elif ck is None and init.load_pretrained():
         recipe["pretrained"] = f"{cfg.backbone} ImageNet ({cfg.backbone.replace('_', '-')}-pytorch-model)"
-    init, frozen, opt = prepare_training(init, tcfg, recipe, tcfg.train_part)
     if ck is not None:
         check_resumable(ck, ids, cfg, ck_path)
-        init.load_state_dict(ck["initializer"])
-        opt.load_state_dict(ck["opt"])
         it0, wall0 = ck["iteration"], ck.get("wall_s", 0.0)
-        recipe = resumed_recipe(ck, recipe, tcfg.stage1_iters)
     syms = {o: m.get("symmetries_discrete", []) for o, m in zip(ids, metas)}
     sampler = RoiSampler(load_instances(data_roots, ids, tcfg.min_visib_fract, syms), keypoints_3d, cfg, tcfg,
                          diameters=[m["diameter"] for m in metas])
     rng = np.random.default_rng([tcfg.seed, 1, it0])
-    if ck is None and init_from is not None and Path(init_from).is_dir():
-        calib = [sampler.sample(tcfg.batch_size, rng) for _ in range(BN_CALIBRATION_BATCHES)]
-        recalibrate_batchnorm(init, [(torch.from_numpy(b["roi"]), torch.from_numpy(b["obj"])) for b in calib],
-                              forward=initializer_forward)
+    dev = train_device(tcfg.device)
+    calib = ([sampler.sample(tcfg.batch_size, rng) for _ in range(BN_CALIBRATION_BATCHES)]
+             if ck is None and init_from is not None and Path(init_from).is_dir() else [])
+    batches = batch_stream(sampler, tcfg, rng, 1, it0)
+    try:
+        init, frozen, opt = prepare_training(init, tcfg, recipe, tcfg.train_part)
+        if ck is not None:
+            init.load_state_dict(ck["initializer"])
+            opt.load_state_dict(ck["opt"])
+            recipe = resumed_recipe(ck, recipe, tcfg.stage1_iters)
+        if calib:
+            recalibrate_batchnorm(init, [(torch.from_numpy(b["roi"]).to(dev), torch.from_numpy(b["obj"]).to(dev))
+                                         for b in calib], forward=initializer_forward)
+        _stage1_loop(run_dir, init, frozen, opt, batches, it0, wall0, cfg, tcfg, ids, keypoints_3d, metas, recipe,
+                     init_from, sampler, progress)
+    finally:
+        batches.close()
+    return ck_path
+
+
+def _stage1_loop(run_dir, init, frozen, opt, batches, it0, wall0, cfg, tcfg, ids, keypoints_3d, metas, recipe,
+                 init_from, sampler, progress) -> None:
+    ck_path = run_dir / "stage1.pt"
+    dev = train_device(tcfg.device)
     _train_mode(init, frozen)
     t0, total = time.time(), tcfg.stage1_iters
-    batches = prefetch(sampler, tcfg.batch_size, rng)
     for it in range(it0, total):
         for g in opt.param_groups:
             g["lr"] = _lr(tcfg.lr, it, total)
-        b = next(batches)
-        obj = torch.from_numpy(b["obj"])
-        x = torch.from_numpy(b["roi"])
+        b = to_device(next(batches), dev, ("roi", "obj", "heatmaps", "log_size"))
         with _autocast(tcfg):
-            loss = stage1_loss(init, x.contiguous(memory_format=torch.channels_last), obj, b, tcfg)
+            loss = stage1_loss(init, b["roi"].contiguous(memory_format=torch.channels_last), b["obj"], b, tcfg)
         _optimise(opt, loss)
         _report(run_dir, 1, it + 1, total, loss.item(), opt, wall0 + time.time() - t0, tcfg, progress)
         if (it + 1) % tcfg.checkpoint_every == 0 or it + 1 == total:
@@ -429,33 +520,35 @@ def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: Mo
                             keypoints_3d=keypoints_3d, metas=metas, recipe=recipe,
                             init_from=str(init_from) if init_from else None, wall_s=wall0 + time.time() - t0,
                             n_instances=[len(p) for p in sampler.by_obj])
-    return ck_path
 
 
 def stage1_loss(init, x, obj, b: dict, tcfg: TrainConfig):
-    """Heatmap loss + size_weight * size loss on one batch (x (B,3,R,R), obj (B,)); with train_part
-    "size-head" the size loss alone, the frozen backbone run without gradients."""
+    """Heatmap loss + size_weight * size loss on one batch (x (B,3,R,R), obj (B,); b's "heatmaps" and
+    "log_size" tensors on x's device); with train_part "size-head" the size loss alone, the frozen
+    backbone run without gradients."""
     if tcfg.train_part == "size-head":
         with torch.no_grad():
             f_app = init.backbone((x - init.mean) / init.std)
-        return tcfg.size_weight * size_loss(init.log_size(f_app, obj), torch.from_numpy(b["log_size"]))
+        return tcfg.size_weight * size_loss(init.log_size(f_app, obj), b["log_size"])
     hm, _, ls = initializer_forward(init, x, obj)
-    loss = heatmap_loss(hm.float(), torch.from_numpy(b["heatmaps"]))
+    loss = heatmap_loss(hm.float(), b["heatmaps"])
     if ls is not None:
-        loss = loss + tcfg.size_weight * size_loss(ls, torch.from_numpy(b["log_size"]))
+        loss = loss + tcfg.size_weight * size_loss(ls, b["log_size"])
     return loss
 
 
 def diffusion_batch(init, sampler: RoiSampler, cfg: ModelConfig, tcfg: TrainConfig, abar: np.ndarray,
-                    rng: np.random.Generator) -> dict:
-    """One stage-2 batch: frozen initializer -> MoC -> forward process. Arrays as torch tensors."""
-    b = sampler.sample(tcfg.batch_size, rng)
-    obj = torch.from_numpy(b["obj"])
+                    rng: np.random.Generator, batch: dict | None = None) -> dict:
+    """One stage-2 batch: frozen initializer -> MoC -> forward process, on sampler's next batch drawn
+    from rng (or the given one). Arrays as torch tensors on tcfg.device."""
+    dev = train_device(tcfg.device)
+    b = sampler.sample(tcfg.batch_size, rng) if batch is None else batch
+    obj = torch.from_numpy(b["obj"]).to(dev)
     with torch.no_grad(), _autocast(tcfg):
-        hm, f_app = init(torch.from_numpy(b["roi"]), obj)
+        hm, f_app = init(torch.from_numpy(b["roi"]).to(dev), obj)
         hm = hm.float()
     f_app = f_app.float()
-    hm = hm.numpy()
+    hm = hm.cpu().numpy()
     moc = fit_moc(hm, n_kernels=cfg.n_kernels, n_iter=cfg.moc_iters)
     anchor = torch.from_numpy(heatmap_argmax(hm).astype(np.float32)) if cfg.condition != "none" else None
     m = tcfg.stage2_samples
@@ -467,8 +560,10 @@ def diffusion_batch(init, sampler: RoiSampler, cfg: ModelConfig, tcfg: TrainConf
     d0 = np.clip(b["keypoints"], -cfg.clip, cfg.clip)[:, None]                 # (B,1,N,2)
     d_k = forward_sample(d0, mu, eps, abar[k][:, None, None, None])
     d_k = np.clip(d_k, -cfg.clip, cfg.clip).astype(np.float32)
-    return {"f_app": f_app, "anchor": anchor, "obj": obj, "d_k": torch.from_numpy(d_k), "k": torch.from_numpy(k.astype(np.float32)),
-            "d0": torch.from_numpy(np.broadcast_to(d0, d_k.shape).astype(np.float32))}
+    out = {"d_k": d_k, "k": k.astype(np.float32), "d0": np.broadcast_to(d0, d_k.shape).astype(np.float32)}
+    if anchor is not None:
+        anchor = anchor.to(dev)
+    return {"f_app": f_app, "anchor": anchor, "obj": obj, **to_device(out, dev, out)}
 
 
 def _denoiser_from_bundle(den, path: Path, model_cfg: dict, objects) -> dict:
@@ -507,13 +602,12 @@ def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | No
         raise SixdError(f"{ck_path} was trained with the {ck['train_cfg'].get('stage2_loss', 'mse')} loss: resume it "
                         f"with --stage2-loss {ck['train_cfg'].get('stage2_loss', 'mse')}, or remove it to start stage 2 again")
     cfg, init, den = models_from_checkpoint({**s1, "model_cfg": model_cfg})
-    opt = torch.optim.AdamW(den.parameters(), lr=tcfg.lr * 0.5, weight_decay=tcfg.weight_decay)
+    dev = train_device(tcfg.device)
     it0, wall0 = 0, 0.0
     objects = checkpoint_objects(s1)
     recipe = dict(s1.get("recipe", s1.get("meta", {}).get("recipe", {})))
     if ck is not None:
         den.load_state_dict(ck["denoiser"])
-        opt.load_state_dict(ck["opt"])
         it0, wall0 = ck["iteration"], ck.get("wall_s", 0.0)
         recipe = ck.get("recipe", recipe)
     elif init_from is not None:
@@ -523,12 +617,31 @@ def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | No
                          np.stack([kp for _, kp, _ in objects]), cfg, tcfg, diameters=[m["diameter"] for _, _, m in objects])
     abar = cosine_alpha_bar(cfg.diffusion_steps)
     rng = np.random.default_rng([tcfg.seed, 2, it0])
+    # one process draws the ROIs and the MoC noise from rng, as before; with workers the ROIs come
+    # from the batch processes and the noise from rng
+    batches = BatchProcesses(sampler, tcfg.batch_size, tcfg.workers, (tcfg.seed, 2), it0) if tcfg.workers > 1 else None
+    try:
+        init, den = init.to(dev), den.to(dev)
+        opt = torch.optim.AdamW(den.parameters(), lr=tcfg.lr * 0.5, weight_decay=tcfg.weight_decay)
+        if ck is not None:
+            opt.load_state_dict(ck["opt"])
+        _stage2_loop(run_dir, init, den, opt, sampler, batches, rng, abar, it0, wall0, cfg, model_cfg, tcfg, s1,
+                     objects, recipe, progress)
+    finally:
+        if batches is not None:
+            batches.close()
+    return ck_path
+
+
+def _stage2_loop(run_dir, init, den, opt, sampler, batches, rng, abar, it0, wall0, cfg, model_cfg, tcfg, s1,
+                 objects, recipe, progress) -> None:
+    ck_path = run_dir / "stage2.pt"
     den.train()
     t0, total = time.time(), tcfg.stage2_iters
     for it in range(it0, total):
         for g in opt.param_groups:
             g["lr"] = _lr(tcfg.lr * 0.5, it, total)
-        bt = diffusion_batch(init, sampler, cfg, tcfg, abar, rng)
+        bt = diffusion_batch(init, sampler, cfg, tcfg, abar, rng, None if batches is None else next(batches))
         with _autocast(tcfg):
             pred = den(bt["d_k"], bt["k"], bt["f_app"], bt["anchor"], bt["obj"])
         loss = (F.l1_loss if tcfg.stage2_loss == "l1" else F.mse_loss)(pred.float(), bt["d0"])
@@ -543,4 +656,3 @@ def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | No
                             recipe=recipe,
                             init_from=s1.get("init_from"), wall_s=wall0 + time.time() - t0,
                             n_instances=[len(p) for p in sampler.by_obj])
-    return ck_path

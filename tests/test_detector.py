@@ -676,7 +676,8 @@ def test_measure_detector_merges_splits_into_one_accuracy_record(lmo_root, tmp_p
 
 def test_train_detector_resume_keeps_the_runs_own_settings(multi_data, lmo_root, tmp_path):
     """`sixd train-detector --resume` goes on with the checkpoint's learning rate, seed and boxes (not
-    the defaults); an option given again overrides its setting."""
+    the defaults); an option given again overrides its setting; `--workers 2` draws the batches in
+    two processes."""
     from sixd_models.train import load_checkpoint
     run = tmp_path / "run"
     base = ["train-detector", str(multi_data), "--obj", "duck", "--obj", "eggbox", "--models-dir",
@@ -691,6 +692,10 @@ def test_train_detector_resume_keeps_the_runs_own_settings(multi_data, lmo_root,
     assert r.exit_code == 0, r.output
     tc = load_checkpoint(run / "detector.pt")["train_cfg"]
     assert (tc["lr"], tc["seed"], tc["box"]) == (0.0002, 3, "obj")
+    r = runner.invoke(app, base + ["--iters", "4", "--resume", "--workers", "2"])   # batch processes
+    assert r.exit_code == 0, r.output
+    ck = load_checkpoint(run / "detector.pt")
+    assert ck["iteration"] == 4 and ck["train_cfg"]["workers"] == 2 and ck["train_cfg"]["seed"] == 3
 
 
 def test_verify_gate_flag_reaches_detect_and_bop(eggbox_decoy_detector, lmo_root, tmp_path, monkeypatch,

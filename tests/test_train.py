@@ -591,3 +591,69 @@ def test_freeze_blocks_keeps_that_many_imagenet_blocks(tiny_data, lmo_root, tmp_
     assert moved, "block 4 is trained, so some of its tensors move"
     r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "bad"), "--freeze-blocks", "-1"])
     assert r.exit_code != 0 and "--freeze-blocks -1" in r.output and "Traceback" not in r.output
+
+
+def test_batch_processes_draw_each_batch_from_its_seed_and_iteration(tiny_data):
+    """workers > 1: batch i comes from default_rng([seed, stage, i]) whatever the number of processes
+    and wherever the stream starts (so a resumed run draws what an unbroken one would)."""
+    from sixd_models.datasets import RoiSampler, load_instances
+    from sixd_models.train import BatchProcesses
+    cfg = PRESETS["tiny"]
+    kp = np.random.default_rng(0).uniform(-30, 30, (cfg.n_keypoints, 3))
+    tc = replace(TrainConfig(), min_visib_fract=0.0, occlude=0.5)
+    sampler = RoiSampler(load_instances([tiny_data], [9], 0.0), kp, cfg, tc)
+    want = [sampler.sample(3, np.random.default_rng([5, 1, i])) for i in range(5)]
+    for workers, it0 in ((2, 0), (3, 2)):
+        stream = BatchProcesses(sampler, 3, workers, (5, 1), it0)
+        try:
+            got = [next(stream) for _ in range(5 - it0)]
+        finally:
+            stream.close()
+        for w, g in zip(want[it0:], got):
+            assert set(w) == set(g) and all(np.array_equal(w[k], g[k]) for k in w)
+    assert not np.array_equal(want[0]["roi"], want[1]["roi"])
+
+
+def test_cli_workers_resume_like_an_unbroken_run_and_machine_settings_are_not_restored(tiny_data, lmo_root, tmp_path):
+    """`sixd train --workers 2`: 2 iterations then --resume to 4 give the unbroken 4-iteration run's
+    weights; the resumed run takes this invocation's machine settings (workers, device, bf16), not the
+    checkpoint's; stage 2 trains with workers too; --workers 0 and a device torch cannot see are refused
+    in one line."""
+    from typer.testing import CliRunner
+    from sixd_cli.main import app
+    from sixd_models.config import native_bf16
+    from sixd_models.train import load_checkpoint
+
+    def base(run, *extra):
+        return ["train", str(tiny_data), "--models-dir", str(lmo_root / "models"), "--out", str(run),
+                "--config", "tiny", "--batch", "2", "--obj", "duck", "--seed", "3", *extra]
+    r = CliRunner().invoke(app, base(tmp_path / "a", "--stage", "1", "--stage1-iters", "4", "--workers", "2",
+                                     "--no-bf16"))
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(app, base(tmp_path / "b", "--stage", "1", "--stage1-iters", "2", "--workers", "2",
+                                     "--no-bf16"))
+    assert r.exit_code == 0, r.output
+    assert load_checkpoint(tmp_path / "b" / "stage1.pt")["train_cfg"]["workers"] == 2
+    r = CliRunner().invoke(app, base(tmp_path / "b", "--stage", "1", "--stage1-iters", "4", "--workers", "2",
+                                     "--no-bf16", "--resume"))
+    assert r.exit_code == 0, r.output
+    a, b = (load_checkpoint(tmp_path / x / "stage1.pt") for x in "ab")
+    assert b["iteration"] == 4
+    for k, v in a["initializer"].items():
+        assert torch.allclose(v.float(), b["initializer"][k].float(), atol=1e-6, rtol=1e-5), k
+    r = CliRunner().invoke(app, base(tmp_path / "b", "--stage", "1", "--stage1-iters", "5", "--resume"))
+    assert r.exit_code == 0, r.output
+    tc = load_checkpoint(tmp_path / "b" / "stage1.pt")["train_cfg"]
+    assert (tc["workers"], tc["device"], tc["bf16"], tc["seed"]) == (1, "cpu", native_bf16(), 3)
+    r = CliRunner().invoke(app, base(tmp_path / "b", "--stage", "2", "--stage2-iters", "2", "--workers", "2",
+                                     "--no-bf16"))
+    assert r.exit_code == 0, r.output
+    s2 = load_checkpoint(tmp_path / "b" / "stage2.pt")
+    assert s2["iteration"] == 2 and s2["train_cfg"]["workers"] == 2
+    r = CliRunner().invoke(app, base(tmp_path / "c", "--workers", "0"))
+    assert r.exit_code != 0 and "--workers 0" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(app, base(tmp_path / "c", "--device", "tpu"))
+    assert r.exit_code != 0 and "--device 'tpu'" in r.output and "Traceback" not in r.output
+    if not torch.cuda.is_available():
+        r = CliRunner().invoke(app, base(tmp_path / "c", "--device", "cuda"))
+        assert r.exit_code != 0 and "sees no CUDA GPU" in r.output and "Traceback" not in r.output
