@@ -15,7 +15,8 @@
 #   run(command="bash benchmarks/device_train.sh run $OUT", carry=[".dev"], timeout_s=600)
 # Settings (environment): TRAIN_S stage-1 seconds after the speed pilot (default 300), PROCS render
 # processes (14), N_PER_PROC images each (150), BATCH (64), LR (2e-4), INIT (sixd_infer/bundles/lmo8),
-# SEED (11), DEVICE (cuda). Data: seeds 301+i, scene i, the four recipes of lmo8's renders in turn.
+# SEED (11), DEVICE (cuda), S2_ITERS stage-2 iterations from the start's denoiser (0: keep it as it
+# is, the default), S2_LR (2e-4). Data: seeds 301+i, scene i, the four recipes of lmo8's renders in turn.
 set -euo pipefail
 WHAT=${1:-}; OUT=${2:-}
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
@@ -39,7 +40,7 @@ if [ -n "${DRY:-}" ]; then                       # toy sizes, on the CPU
   : "${DEVICE:=cpu}" "${PROCS:=2}" "${N_PER_PROC:=8}" "${BATCH:=4}" "${TRAIN_S:=20}" "${WORKERS:=2}"
 fi
 DEVICE=${DEVICE:-cuda}; PROCS=${PROCS:-14}; N_PER_PROC=${N_PER_PROC:-150}; BATCH=${BATCH:-64}
-TRAIN_S=${TRAIN_S:-300}; LR=${LR:-2e-4}; INIT=${INIT:-$ROOT/sixd_infer/bundles/lmo8}; SEED=${SEED:-11}
+TRAIN_S=${TRAIN_S:-300}; LR=${LR:-2e-4}; S2_ITERS=${S2_ITERS:-0}; S2_LR=${S2_LR:-2e-4}; INIT=${INIT:-$ROOT/sixd_infer/bundles/lmo8}; SEED=${SEED:-11}
 WORKERS=${WORKERS:-$(( $(nproc) > 2 ? $(nproc) - 2 : 1 ))}
 W=$(mktemp -d /tmp/sixdw.XXXX); mkdir -p "$OUT" "$W/pkgs" "$W/models" "$W/bg"
 t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*" | tee -a "$OUT/device.log"; }
@@ -72,7 +73,13 @@ N=$(python3 -c "print(max($PILOT + 1, int($PILOT + $TRAIN_S / $per)))")
 stamp "pilot: $per s a step at batch $BATCH; stage 1 to $N iterations"
 $T --stage 1 --stage1-iters "$N" --resume >> "$W/train1.log" 2>&1
 stamp "stage 1 done"
-$T --stage 2 --stage2-iters 1 --lr 0 --step-anchor --stage2-loss l1 --init-from "$INIT" > "$W/train2.log" 2>&1
+if [ "$S2_ITERS" -gt 0 ]; then                 # a stage 2 fine-tuned from the start's denoiser
+  $T --stage 2 --stage2-iters "$S2_ITERS" --lr "$S2_LR" --step-anchor --stage2-loss l1 --stage2-last-fraction 0.5 \
+     --init-from "$INIT" > "$W/train2.log" 2>&1
+else                                             # the start's denoiser as it is
+  $T --stage 2 --stage2-iters 1 --lr 0 --step-anchor --stage2-loss l1 --init-from "$INIT" > "$W/train2.log" 2>&1
+fi
+stamp "stage 2 done ($S2_ITERS iterations)"
 sixd export "$W/run/stage2.pt" --out "$OUT/lmo8" --default-mode diffusion --views 11 > "$W/export.log" 2>&1
 sixd configure "$OUT/lmo8" --steps 1 --diffusion-views 11 --default-mode diffusion >> "$W/export.log" 2>&1
 cp "$W/run/log.jsonl" "$OUT/log.jsonl"
