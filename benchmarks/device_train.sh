@@ -17,7 +17,7 @@
 # processes (14), N_PER_PROC images each (150), BATCH (64), LR (2e-4), INIT (sixd_infer/bundles/lmo8),
 # SEED (11), DEVICE (cuda), S2_ITERS stage-2 iterations from the start's denoiser (0: keep it as it
 # is, the default), S2_LR (2e-4). Data: seeds 301+i, scene i, the four recipes of lmo8's renders in turn.
-set -euo pipefail
+set -Eeuo pipefail
 WHAT=${1:-}; OUT=${2:-}
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 C=$ROOT/.dev
@@ -44,6 +44,15 @@ TRAIN_S=${TRAIN_S:-300}; LR=${LR:-2e-4}; S2_ITERS=${S2_ITERS:-0}; S2_LR=${S2_LR:
 WORKERS=${WORKERS:-$(( $(nproc) > 2 ? $(nproc) - 2 : 1 ))}
 W=$(mktemp -d /tmp/sixdw.XXXX); mkdir -p "$OUT" "$W/pkgs" "$W/models" "$W/bg"
 t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*" | tee -a "$OUT/device.log"; }
+# on a failure the logs left on that machine are gone with it: their ends go to the output and OUT
+exec 3>&1 4>&2
+failed() {
+  local st=$?; trap - ERR
+  for f in "$W"/*.log; do echo "== $f"; tail -n 15 "$f"; done >&3
+  cat "$W"/train*.log "$W"/export.log > "$OUT/failed.log" 2>/dev/null || true
+  exit "$st"
+}
+trap failed ERR
 
 # the project without installing it: its four packages linked under their import names
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$W/site" "$C"/whl/*.whl

@@ -657,3 +657,34 @@ def test_cli_workers_resume_like_an_unbroken_run_and_machine_settings_are_not_re
     if not torch.cuda.is_available():
         r = CliRunner().invoke(app, base(tmp_path / "c", "--device", "cuda"))
         assert r.exit_code != 0 and "sees no CUDA GPU" in r.output and "Traceback" not in r.output
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU (run on a lent device machine)")
+def test_cuda_training_computes_the_cpu_loss_and_its_checkpoints_load_on_the_cpu(tiny_data, lmo_root, tmp_path):
+    """On CUDA (fp32) stage 1's loss of one batch is the CPU's within GPU rounding; `sixd train --device
+    cuda --workers 2` trains both stages and writes checkpoints that load on the CPU."""
+    import copy
+    from typer.testing import CliRunner
+    from sixd_cli.main import app
+    from sixd_models.datasets import RoiSampler, load_instances
+    from sixd_models.networks import build
+    from sixd_models.train import load_checkpoint, stage1_loss, to_device
+    cfg = replace(PRESETS["tiny"], n_objects=1)
+    tc = replace(TrainConfig(), min_visib_fract=0.0, bf16=False)
+    kp = np.random.default_rng(0).uniform(-30, 30, (1, cfg.n_keypoints, 3))
+    b = RoiSampler(load_instances([tiny_data], [9], 0.0), kp, cfg, tc).sample(4, np.random.default_rng(1))
+    init, _ = build(cfg)
+    init.train()
+    loss = {}
+    for dev, net in (("cpu", init), ("cuda", copy.deepcopy(init).to("cuda"))):
+        bt = to_device(b, dev, ("roi", "obj", "heatmaps", "log_size"))
+        loss[dev] = float(stage1_loss(net, bt["roi"], bt["obj"], bt, replace(tc, device=dev)))
+    assert abs(loss["cpu"] - loss["cuda"]) <= 1e-3 * abs(loss["cpu"]), loss
+    run = tmp_path / "cuda"
+    r = CliRunner().invoke(app, ["train", str(tiny_data), "--models-dir", str(lmo_root / "models"), "--out", str(run),
+                                 "--config", "tiny", "--batch", "2", "--obj", "duck", "--stage1-iters", "2",
+                                 "--stage2-iters", "2", "--device", "cuda", "--workers", "2"])
+    assert r.exit_code == 0, r.output
+    ck = load_checkpoint(run / "stage2.pt")
+    assert ck["iteration"] == 2 and ck["train_cfg"]["device"] == "cuda" and ck["train_cfg"]["bf16"] is True
+    assert all(v.device.type == "cpu" and torch.isfinite(v.float()).all() for v in ck["denoiser"].values())
