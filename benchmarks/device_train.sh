@@ -13,7 +13,8 @@
 #
 # The device call (carry .dev; 64 MiB with the working tree):
 #   run(command="bash benchmarks/device_train.sh run $OUT", carry=[".dev"], timeout_s=600)
-# Settings (environment): TRAIN_S stage-1 seconds after the speed pilot (default 300), PROCS render
+# Settings (environment): TRAIN_S stage-1 seconds after the speed pilot (default 300, and never more
+# than leaves RESERVE_S (90) for stage 2 and the export inside TOTAL_S (540) from the start), PROCS render
 # processes (14), N_PER_PROC images each (150), BATCH (64), LR (2e-4), INIT (sixd_infer/bundles/lmo8),
 # SEED (11), DEVICE (cuda), S2_ITERS stage-2 iterations from the start's denoiser (0: keep it as it
 # is, the default), S2_LR (2e-4). Data: seeds 301+i, scene i, the four recipes of lmo8's renders in turn.
@@ -40,7 +41,7 @@ if [ -n "${DRY:-}" ]; then                       # toy sizes, on the CPU
   : "${DEVICE:=cpu}" "${PROCS:=2}" "${N_PER_PROC:=8}" "${BATCH:=4}" "${TRAIN_S:=20}" "${WORKERS:=2}"
 fi
 DEVICE=${DEVICE:-cuda}; PROCS=${PROCS:-14}; N_PER_PROC=${N_PER_PROC:-150}; BATCH=${BATCH:-64}
-TRAIN_S=${TRAIN_S:-300}; LR=${LR:-2e-4}; S2_ITERS=${S2_ITERS:-0}; S2_LR=${S2_LR:-2e-4}; INIT=${INIT:-$ROOT/sixd_infer/bundles/lmo8}; SEED=${SEED:-11}
+TRAIN_S=${TRAIN_S:-300}; TOTAL_S=${TOTAL_S:-540}; RESERVE_S=${RESERVE_S:-90}; LR=${LR:-2e-4}; S2_ITERS=${S2_ITERS:-0}; S2_LR=${S2_LR:-2e-4}; INIT=${INIT:-$ROOT/sixd_infer/bundles/lmo8}; SEED=${SEED:-11}
 WORKERS=${WORKERS:-$(( $(nproc) > 2 ? $(nproc) - 2 : 1 ))}
 W=$(mktemp -d /tmp/sixdw.XXXX); mkdir -p "$OUT" "$W/pkgs" "$W/models" "$W/bg"
 t0=$(date +%s); stamp() { echo "[$(( $(date +%s) - t0 )) s] $*" | tee -a "$OUT/device.log"; }
@@ -78,8 +79,10 @@ T="sixd train $W/data $OBJ --models-dir $W/models --out $W/run --config lite --d
 PILOT=$([ -n "${DRY:-}" ] && echo 3 || echo 60)
 $T --stage 1 --stage1-iters $PILOT --init-from "$INIT" > "$W/train1.log" 2>&1
 per=$(python3 -c "import torch; c=torch.load('$W/run/stage1.pt', map_location='cpu', weights_only=False); print(c['wall_s'] / c['iteration'])")
+left=$(( TOTAL_S - RESERVE_S - ($(date +%s) - t0) ))     # whatever the rendering took, the command ends in time
+TRAIN_S=$(( left < TRAIN_S ? left : TRAIN_S ))
 N=$(python3 -c "print(max($PILOT + 1, int($PILOT + $TRAIN_S / $per)))")
-stamp "pilot: $per s a step at batch $BATCH; stage 1 to $N iterations"
+stamp "pilot: $per s a step at batch $BATCH; stage 1 for $TRAIN_S s more, to $N iterations"
 $T --stage 1 --stage1-iters "$N" --resume >> "$W/train1.log" 2>&1
 stamp "stage 1 done"
 if [ "$S2_ITERS" -gt 0 ]; then                 # a stage 2 fine-tuned from the start's denoiser
