@@ -9,6 +9,7 @@
 #
 #   bash benchmarks/device_train.sh pack                 # here: .dev/ with what the device lacks (ignored by git)
 #   bash benchmarks/device_train.sh run OUT              # there: everything, into OUT (device: $OUT)
+#   bash benchmarks/device_train.sh run-detector OUT     # there: the same for the 448x336 detector
 #   DRY=1 bash benchmarks/device_train.sh run /tmp/dry   # here: the same steps on the CPU at toy sizes
 #
 # The device call (carry .dev; 64 MiB with the working tree):
@@ -17,7 +18,8 @@
 # than leaves RESERVE_S (90) for stage 2 and the export inside TOTAL_S (540) from the start), PROCS render
 # processes (14), N_PER_PROC images each (150), BATCH (64), LR (2e-4), INIT (sixd_infer/bundles/lmo8),
 # SEED (11), DEVICE (cuda), S2_ITERS stage-2 iterations from the start's denoiser (0: keep it as it
-# is, the default), S2_LR (2e-4). Data: seeds 301+i, scene i, the four recipes of lmo8's renders in turn.
+# is, the default), S2_LR (2e-4); for run-detector DBATCH (32), DLR (1e-4), DINIT
+# (sixd_infer/bundles/lmo-detector), and the detector's two render recipes (tv / tw's, tto's) in turn. Data: seeds 301+i, scene i, the four recipes of lmo8's renders in turn.
 set -Eeuo pipefail
 WHAT=${1:-}; OUT=${2:-}
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
@@ -34,7 +36,8 @@ if [ "$WHAT" = pack ]; then
   tar czf "$C/bg.tgz" -C "$BG" .
   du -sh "$C"; exit 0
 fi
-[ "$WHAT" = run ] && [ -n "$OUT" ] || { echo "usage: device_train.sh pack [MODELS_DIR] | run OUT"; exit 2; }
+case "$WHAT" in run|run-detector) ;; *) WHAT=;; esac
+[ -n "$WHAT" ] && [ -n "$OUT" ] || { echo "usage: device_train.sh pack [MODELS_DIR] | run OUT | run-detector OUT"; exit 2; }
 [ -d "$C/whl" ] || { echo "error: $C missing: run 'bash benchmarks/device_train.sh pack' here first"; exit 2; }
 
 if [ -n "${DRY:-}" ]; then                       # toy sizes, on the CPU
@@ -67,6 +70,8 @@ stamp "installed; rendering $PROCS x $N_PER_PROC scenes"
 
 RECIPES=("" "--cluster 0.7" "--cluster 0.5 --clutter 12 --photo-fraction 0.8"
          "--cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.5")
+[ "$WHAT" = run-detector ] && RECIPES=("--cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.3"   # tv / tw's
+                                       "--cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.5")  # tto's
 for i in $(seq 0 $((PROCS - 1))); do
   sixd synth "$W/models" $OBJ --per-image 6 --distractors 5 --backgrounds "$W/bg" --poses tabletop --backend numpy \
     --out "$W/data" --scene-id "$i" --n "$N_PER_PROC" --seed $((301 + i)) ${RECIPES[$((i % 4))]} > "$W/synth_$i.log" 2>&1 &
@@ -74,15 +79,32 @@ done
 wait
 stamp "rendered $(ls "$W"/data/train/*/rgb/* | wc -l) images"
 
+PILOT=$([ -n "${DRY:-}" ] && echo 3 || echo 60)
+iterations_for() {    # CHECKPOINT: stage-1 iterations that fill the time left after the pilot
+  local per; per=$(python3 -c "import torch; c=torch.load('$1', map_location='cpu', weights_only=False); print(c['wall_s'] / c['iteration'])")
+  local left=$(( TOTAL_S - RESERVE_S - ($(date +%s) - t0) ))     # whatever the rendering took, the command ends in time
+  TRAIN_S=$(( left < TRAIN_S ? left : TRAIN_S ))
+  N=$(python3 -c "print(max($PILOT + 1, int($PILOT + $TRAIN_S / $per)))")
+  stamp "pilot: $per s a step; $TRAIN_S s more, to $N iterations"
+}
+if [ "$WHAT" = run-detector ]; then
+  echo '{"input_width": 448, "input_height": 336}' > "$W/det448.json"
+  D="sixd train-detector $W/data $OBJ --models-dir $W/models --out $W/run --config $W/det448.json --box obj
+     --device $DEVICE --workers $WORKERS --batch ${DBATCH:-32} --lr ${DLR:-1e-4} --seed $SEED"
+  $D --iters $PILOT --init-from "${DINIT:-$ROOT/sixd_infer/bundles/lmo-detector}" > "$W/train1.log" 2>&1
+  iterations_for "$W/run/detector.pt"
+  $D --iters "$N" --resume >> "$W/train1.log" 2>&1
+  stamp "detector trained"
+  sixd export-detector "$W/run/detector.pt" --out "$OUT/lmo-detector" --input-size 448x336 > "$W/export.log" 2>&1
+  [ ! -f "$W/run/log.jsonl" ] || cp "$W/run/log.jsonl" "$OUT/log.jsonl"
+  stamp "bundle in $OUT/lmo-detector"
+  exit 0
+fi
+
 T="sixd train $W/data $OBJ --models-dir $W/models --out $W/run --config lite --device $DEVICE --workers $WORKERS
    --batch $BATCH --lr $LR --occlude 0.3 --min-visib 0.15 --seed $SEED"
-PILOT=$([ -n "${DRY:-}" ] && echo 3 || echo 60)
 $T --stage 1 --stage1-iters $PILOT --init-from "$INIT" > "$W/train1.log" 2>&1
-per=$(python3 -c "import torch; c=torch.load('$W/run/stage1.pt', map_location='cpu', weights_only=False); print(c['wall_s'] / c['iteration'])")
-left=$(( TOTAL_S - RESERVE_S - ($(date +%s) - t0) ))     # whatever the rendering took, the command ends in time
-TRAIN_S=$(( left < TRAIN_S ? left : TRAIN_S ))
-N=$(python3 -c "print(max($PILOT + 1, int($PILOT + $TRAIN_S / $per)))")
-stamp "pilot: $per s a step at batch $BATCH; stage 1 for $TRAIN_S s more, to $N iterations"
+iterations_for "$W/run/stage1.pt"
 $T --stage 1 --stage1-iters "$N" --resume >> "$W/train1.log" 2>&1
 stamp "stage 1 done"
 if [ "$S2_ITERS" -gt 0 ]; then                 # a stage 2 fine-tuned from the start's denoiser
@@ -94,6 +116,6 @@ fi
 stamp "stage 2 done ($S2_ITERS iterations)"
 sixd export "$W/run/stage2.pt" --out "$OUT/lmo8" --default-mode diffusion --views 11 > "$W/export.log" 2>&1
 sixd configure "$OUT/lmo8" --steps 1 --diffusion-views 11 --default-mode diffusion >> "$W/export.log" 2>&1
-cp "$W/run/log.jsonl" "$OUT/log.jsonl"
+[ ! -f "$W/run/log.jsonl" ] || cp "$W/run/log.jsonl" "$OUT/log.jsonl"
 tail -n 3 "$W/export.log" >> "$OUT/device.log"
 stamp "bundle in $OUT/lmo8"
