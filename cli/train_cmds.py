@@ -24,6 +24,9 @@ def _need_train_extra():
         raise SixdError("this command needs the training extra: pip install 'sixd[train]'")
 
 
+MACHINE_SETTINGS = ("threads", "device", "workers", "bf16")     # the invocation's, never restored on resume
+
+
 def resumed_config(checkpoint: Path, tc):
     """tc with the training settings saved in checkpoint (its train_cfg), those of the machine
     excepted (threads, device, workers, bf16: the new invocation's, or the defaults where it runs): a
@@ -35,9 +38,6 @@ def resumed_config(checkpoint: Path, tc):
     known = {f.name: f for f in fields(tc)}
     return replace(tc, **{k: tuple(v) if isinstance(getattr(tc, k), tuple) else v for k, v in saved.items()
                           if k in known and k not in MACHINE_SETTINGS})
-
-
-MACHINE_SETTINGS = ("threads", "device", "workers", "bf16")
 
 
 def machine_options(device: str, workers: int, bf16: bool | None) -> dict:

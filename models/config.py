@@ -109,7 +109,7 @@ class TrainConfig:
     # features: the heatmaps, hence the keypoints and rotations, stay those of the start exactly)
     train_part: str = "all"
     device: str = "cpu"                 # where the networks train: "cpu" or "cuda" (torch's CUDA build)
-    # processes that draw training batches (forked; each keeps its own image cache): 1 draws them in a
+    # processes that draw training batches (spawned; each keeps its own image cache): 1 draws them in a
     # background thread of the training process, as before; more feed a GPU (batch i then comes from
     # its own seed [seed, stage, i], so a resumed run draws what an unbroken one would)
     workers: int = 1

@@ -243,37 +243,29 @@ def train_detector(run_dir: Path, data_roots, obj_ids, cfg: DetectorConfig, tcfg
             recipe = resumed_recipe(ck, recipe, tcfg.iters)
         if calib:
             recalibrate_batchnorm(net, [(torch.from_numpy(x).to(dev),) for x in calib])
-        _detector_loop(run_dir, net, frozen, opt, batches, it0, wall0, cfg, tcfg, ids, recipe, images, n_boxes,
-                       progress)
+        _train_mode(net, frozen)
+        t0, total = time.time(), tcfg.iters
+        for it in range(it0, total):
+            for g in opt.param_groups:
+                g["lr"] = _lr(tcfg.lr, it, total)
+            b = next(batches)
+            b = to_device(b, dev, b)
+            x = b["image"].contiguous(memory_format=torch.channels_last)
+            with _autocast(tcfg):
+                out = net(x)
+            loss, parts = detector_loss(out, b, tcfg.size_weight, tcfg.offset_weight)
+            _optimise(opt, loss)
+            wall = wall0 + time.time() - t0
+            if progress:
+                progress("detector", it + 1, total, loss.item())
+            if (it + 1) % tcfg.log_every == 0:
+                _log(run_dir, {"stage": "detector", "iter": it + 1, "loss": loss.item(), **parts,
+                               "lr": opt.param_groups[0]["lr"], "wall_s": wall})
+            if (it + 1) % tcfg.checkpoint_every == 0 or it + 1 == total:
+                save_checkpoint(ck_path, detector=net.state_dict(), opt=opt.state_dict(), iteration=it + 1,
+                                model_cfg=asdict(cfg), train_cfg=asdict(tcfg), obj_ids=ids,
+                                obj_names=[obj_name(o) for o in ids], recipe=recipe, wall_s=wall,
+                                n_images=len(images), n_boxes=n_boxes)
     finally:
         batches.close()
     return ck_path
-
-
-def _detector_loop(run_dir, net, frozen, opt, batches, it0, wall0, cfg, tcfg, ids, recipe, images, n_boxes,
-                   progress) -> None:
-    ck_path = run_dir / CHECKPOINT
-    dev = train_device(tcfg.device)
-    _train_mode(net, frozen)
-    t0, total = time.time(), tcfg.iters
-    for it in range(it0, total):
-        for g in opt.param_groups:
-            g["lr"] = _lr(tcfg.lr, it, total)
-        nb = next(batches)
-        b = to_device(nb, dev, nb)
-        x = b["image"].contiguous(memory_format=torch.channels_last)
-        with _autocast(tcfg):
-            out = net(x)
-        loss, parts = detector_loss(out, b, tcfg.size_weight, tcfg.offset_weight)
-        _optimise(opt, loss)
-        wall = wall0 + time.time() - t0
-        if progress:
-            progress("detector", it + 1, total, loss.item())
-        if (it + 1) % tcfg.log_every == 0:
-            _log(run_dir, {"stage": "detector", "iter": it + 1, "loss": loss.item(), **parts,
-                           "lr": opt.param_groups[0]["lr"], "wall_s": wall})
-        if (it + 1) % tcfg.checkpoint_every == 0 or it + 1 == total:
-            save_checkpoint(ck_path, detector=net.state_dict(), opt=opt.state_dict(), iteration=it + 1,
-                            model_cfg=asdict(cfg), train_cfg=asdict(tcfg), obj_ids=ids,
-                            obj_names=[obj_name(o) for o in ids], recipe=recipe, wall_s=wall,
-                            n_images=len(images), n_boxes=n_boxes)

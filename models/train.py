@@ -132,8 +132,7 @@ def train_device(name: str) -> torch.device:
 
 def to_device(batch: dict, device, keys) -> dict:
     """The named numpy arrays of a training batch as torch tensors on device (the rest kept as they are)."""
-    nb = torch.device(device).type == "cuda"
-    return {**batch, **{k: torch.from_numpy(batch[k]).to(device, non_blocking=nb) for k in keys if k in batch}}
+    return {**batch, **{k: torch.from_numpy(batch[k]).to(device) for k in keys if k in batch}}
 
 
 def _freeze_early(init, n_blocks: int) -> list:
@@ -493,33 +492,25 @@ def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: Mo
         if calib:
             recalibrate_batchnorm(init, [(torch.from_numpy(b["roi"]).to(dev), torch.from_numpy(b["obj"]).to(dev))
                                          for b in calib], forward=initializer_forward)
-        _stage1_loop(run_dir, init, frozen, opt, batches, it0, wall0, cfg, tcfg, ids, keypoints_3d, metas, recipe,
-                     init_from, sampler, progress)
+        _train_mode(init, frozen)
+        t0, total = time.time(), tcfg.stage1_iters
+        for it in range(it0, total):
+            for g in opt.param_groups:
+                g["lr"] = _lr(tcfg.lr, it, total)
+            b = to_device(next(batches), dev, ("roi", "obj", "heatmaps", "log_size"))
+            with _autocast(tcfg):
+                loss = stage1_loss(init, b["roi"].contiguous(memory_format=torch.channels_last), b["obj"], b, tcfg)
+            _optimise(opt, loss)
+            _report(run_dir, 1, it + 1, total, loss.item(), opt, wall0 + time.time() - t0, tcfg, progress)
+            if (it + 1) % tcfg.checkpoint_every == 0 or it + 1 == total:
+                save_checkpoint(ck_path, initializer=init.state_dict(), opt=opt.state_dict(), iteration=it + 1,
+                                model_cfg=asdict(cfg), train_cfg=asdict(tcfg), obj_ids=ids,
+                                keypoints_3d=keypoints_3d, metas=metas, recipe=recipe,
+                                init_from=str(init_from) if init_from else None, wall_s=wall0 + time.time() - t0,
+                                n_instances=[len(p) for p in sampler.by_obj])
     finally:
         batches.close()
     return ck_path
-
-
-def _stage1_loop(run_dir, init, frozen, opt, batches, it0, wall0, cfg, tcfg, ids, keypoints_3d, metas, recipe,
-                 init_from, sampler, progress) -> None:
-    ck_path = run_dir / "stage1.pt"
-    dev = train_device(tcfg.device)
-    _train_mode(init, frozen)
-    t0, total = time.time(), tcfg.stage1_iters
-    for it in range(it0, total):
-        for g in opt.param_groups:
-            g["lr"] = _lr(tcfg.lr, it, total)
-        b = to_device(next(batches), dev, ("roi", "obj", "heatmaps", "log_size"))
-        with _autocast(tcfg):
-            loss = stage1_loss(init, b["roi"].contiguous(memory_format=torch.channels_last), b["obj"], b, tcfg)
-        _optimise(opt, loss)
-        _report(run_dir, 1, it + 1, total, loss.item(), opt, wall0 + time.time() - t0, tcfg, progress)
-        if (it + 1) % tcfg.checkpoint_every == 0 or it + 1 == total:
-            save_checkpoint(ck_path, initializer=init.state_dict(), opt=opt.state_dict(), iteration=it + 1,
-                            model_cfg=asdict(cfg), train_cfg=asdict(tcfg), obj_ids=ids,
-                            keypoints_3d=keypoints_3d, metas=metas, recipe=recipe,
-                            init_from=str(init_from) if init_from else None, wall_s=wall0 + time.time() - t0,
-                            n_instances=[len(p) for p in sampler.by_obj])
 
 
 def stage1_loss(init, x, obj, b: dict, tcfg: TrainConfig):
@@ -625,34 +616,27 @@ def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | No
         opt = torch.optim.AdamW(den.parameters(), lr=tcfg.lr * 0.5, weight_decay=tcfg.weight_decay)
         if ck is not None:
             opt.load_state_dict(ck["opt"])
-        _stage2_loop(run_dir, init, den, opt, sampler, batches, rng, abar, it0, wall0, cfg, model_cfg, tcfg, s1,
-                     objects, recipe, progress)
+        den.train()
+        t0, total = time.time(), tcfg.stage2_iters
+        for it in range(it0, total):
+            for g in opt.param_groups:
+                g["lr"] = _lr(tcfg.lr * 0.5, it, total)
+            bt = diffusion_batch(init, sampler, cfg, tcfg, abar, rng, None if batches is None else next(batches))
+            with _autocast(tcfg):
+                pred = den(bt["d_k"], bt["k"], bt["f_app"], bt["anchor"], bt["obj"])
+            loss = (F.l1_loss if tcfg.stage2_loss == "l1" else F.mse_loss)(pred.float(), bt["d0"])
+            _optimise(opt, loss, clip_params=den.parameters())
+            _report(run_dir, 2, it + 1, total, loss.item(), opt, wall0 + time.time() - t0, tcfg, progress)
+            if (it + 1) % tcfg.checkpoint_every == 0 or it + 1 == total:
+                save_checkpoint(ck_path, initializer=init.state_dict(), denoiser=den.state_dict(), opt=opt.state_dict(),
+                                iteration=it + 1, model_cfg=model_cfg, train_cfg=asdict(tcfg),
+                                stage1_train_cfg=s1["train_cfg"], stage1_iters=s1["iteration"],
+                                stage1_wall_s=s1.get("wall_s", 0.0), obj_ids=[o for o, _, _ in objects],
+                                keypoints_3d=np.stack([kp for _, kp, _ in objects]), metas=[m for _, _, m in objects],
+                                recipe=recipe,
+                                init_from=s1.get("init_from"), wall_s=wall0 + time.time() - t0,
+                                n_instances=[len(p) for p in sampler.by_obj])
     finally:
         if batches is not None:
             batches.close()
     return ck_path
-
-
-def _stage2_loop(run_dir, init, den, opt, sampler, batches, rng, abar, it0, wall0, cfg, model_cfg, tcfg, s1,
-                 objects, recipe, progress) -> None:
-    ck_path = run_dir / "stage2.pt"
-    den.train()
-    t0, total = time.time(), tcfg.stage2_iters
-    for it in range(it0, total):
-        for g in opt.param_groups:
-            g["lr"] = _lr(tcfg.lr * 0.5, it, total)
-        bt = diffusion_batch(init, sampler, cfg, tcfg, abar, rng, None if batches is None else next(batches))
-        with _autocast(tcfg):
-            pred = den(bt["d_k"], bt["k"], bt["f_app"], bt["anchor"], bt["obj"])
-        loss = (F.l1_loss if tcfg.stage2_loss == "l1" else F.mse_loss)(pred.float(), bt["d0"])
-        _optimise(opt, loss, clip_params=den.parameters())
-        _report(run_dir, 2, it + 1, total, loss.item(), opt, wall0 + time.time() - t0, tcfg, progress)
-        if (it + 1) % tcfg.checkpoint_every == 0 or it + 1 == total:
-            save_checkpoint(ck_path, initializer=init.state_dict(), denoiser=den.state_dict(), opt=opt.state_dict(),
-                            iteration=it + 1, model_cfg=model_cfg, train_cfg=asdict(tcfg),
-                            stage1_train_cfg=s1["train_cfg"], stage1_iters=s1["iteration"],
-                            stage1_wall_s=s1.get("wall_s", 0.0), obj_ids=[o for o, _, _ in objects],
-                            keypoints_3d=np.stack([kp for _, kp, _ in objects]), metas=[m for _, _, m in objects],
-                            recipe=recipe,
-                            init_from=s1.get("init_from"), wall_s=wall0 + time.time() - t0,
-                            n_instances=[len(p) for p in sampler.by_obj])
