@@ -5,7 +5,7 @@
 # (diffusion path; 27.8 in its record) and the detector's verified top-1 recall 82.9 / 80.1 on
 # ttc_test / tl_test, as recorded.
 #
-#   bash benchmarks/make_data.sh splits OUT_DIR [MODELS_DIR]   # the 5 held-out splits, about 6 min on 2 cores
+#   bash benchmarks/make_data.sh splits OUT_DIR [MODELS_DIR]   # the 6 held-out splits, about 6 min on 2 cores
 #   bash benchmarks/make_data.sh train OUT_DIR [MODELS_DIR]    # lmo8's and the detector's training renders, about 2 h
 #   bash benchmarks/make_data.sh study OUT_DIR [MODELS_DIR]    # the renders of the stops' studies not shipped (tp, tq, tq_test)
 #   DRY=1 bash benchmarks/make_data.sh train OUT_DIR           # print the commands only
@@ -36,6 +36,8 @@ if [ "$WHAT" = splits ]; then
   split tto_test --n 200 --seed 991 --cluster 0.7 --clutter 12 --photo-fraction 0.8 --occluders 0.7   # front occlusion
   split tl_test  --n 200 --seed 787 --cluster 0.5 --clutter 12 --photo-fraction 0.8                  # cluttered
   [ -n "$MESH" ] && split tm_test --n 200 --seed 983 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --distractor-meshes "$D/meshes"
+  # look-alikes: distractors in the objects' colours (the photographs' false positives)
+  [ -n "$MESH" ] && split tcf_test --n 200 --seed 977 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --distractor-meshes "$D/meshes" --confusers 0.7
 elif [ "$WHAT" = study ]; then
   [ -n "$MESH" ] || { echo "error: study renders need $D/meshes"; exit 2; }
   P="--cluster 0.9 --clutter 12 --photo-fraction 0.8 --occluders 0.3 --distractor-meshes $D/meshes"
@@ -57,5 +59,8 @@ else
   # tw: the shipped detector's third 448x336 round, the same two recipes with fresh seeds
   [ -n "$MESH" ] && scene tw 0 --n 1000 --seed 87 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --distractor-meshes "$D/meshes"
   scene tw 1 --n 1000 --seed 77 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.3
+  # tcf: tw's two recipes with look-alike distractors (--confusers), fresh seeds
+  [ -n "$MESH" ] && scene tcf 0 --n 1000 --seed 89 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --distractor-meshes "$D/meshes" --confusers 0.5
+  scene tcf 1 --n 1000 --seed 79 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.3 --confusers 0.5
 fi
 echo "$WHAT renders in $D"

@@ -112,6 +112,8 @@ def synth(
     table: float = typer.Option(0.0, "--table", help="Probability (0-1) that an image's targets rest on one table "
                                 "plane drawn in perspective under them (photo, procedural or marker-board texture); "
                                 "needs --poses tabletop."),
+    confusers: float = typer.Option(0.0, "--confusers", help="Probability (0-1) that a distractor becomes a "
+                                    "look-alike of one of the objects: its own shape in the object's colours."),
 ):
     """Render synthetic training images in BOP format (rgb, depth, mask_visib, scene_gt*, camera)."""
     def go():
@@ -126,7 +128,7 @@ def synth(
             generate(models_dir, ids, n, out, seed=seed, scene_id=scene_id, objects_per_image=(1, per_image),
                      n_distractors=(0, distractors), backend=backend, split=split, backgrounds_dir=backgrounds, poses=poses,
                      cluster=cluster, clutter=(0, clutter), photo_fraction=photo_fraction, occluders=occluders,
-                     distractor_meshes=distractor_meshes, table=table, progress=lambda i, tot: pg.update(task, completed=i))
+                     distractor_meshes=distractor_meshes, table=table, confusers=confusers, progress=lambda i, tot: pg.update(task, completed=i))
         console.print(f"{n} images written under {out}")
         if split == "test":
             from sixd_models.synth import write_test_files

@@ -290,6 +290,45 @@ def _unit_white_mesh(tm, rng: np.random.Generator, flat: bool, name: str) -> Mes
     return mesh
 
 
+def confuser_mesh(mesh: Mesh, target: Mesh, min_faces: int = 2000) -> Mesh:
+    """A look-alike in a target object's colours: the distractor mesh (centred, max extent 1) subdivided
+    until it has at least min_faces faces, each vertex coloured as the target's vertex nearest to it once
+    the target too is centred and scaled to max extent 1. The target's colour layout on another shape,
+    as the things of an object's colour that a detector takes for it on LM-O's table (a dark blue pot for
+    the holepuncher, red-brown cards for the ape and the cat)."""
+    from scipy.spatial import cKDTree
+    import trimesh
+
+    v, f = mesh.vertices.astype(np.float64), mesh.faces
+    attrs = {"normals": mesh.normals.astype(np.float64)}
+    while len(f) < min_faces:
+        v, f, attrs = trimesh.remesh.subdivide(v, f, vertex_attributes=attrs)
+    tv = target.vertices.astype(np.float64)
+    tv = (tv - 0.5 * (tv.min(0) + tv.max(0))) / max(float(np.ptp(tv, axis=0).max()), 1e-9)
+    _, nearest = cKDTree(tv).query(v - 0.5 * (v.min(0) + v.max(0)))
+    n = attrs["normals"] / np.maximum(np.linalg.norm(attrs["normals"], axis=1, keepdims=True), 1e-12)
+    return Mesh(v.astype(np.float32), f.astype(np.int32), np.ascontiguousarray(target.colors[nearest]),
+                n.astype(np.float32), f"confuser:{mesh.name}:{target.name}")
+
+
+def _confuse(rng, distractors, library, meshes, p: float, cache: dict):
+    """The distractors [(mesh, sR, t, Material)], each turned with probability p into a look-alike of a
+    target object drawn from meshes (`confuser_mesh`), with a target's material jitter (its colours are
+    the look-alike's own); cache: (library index, obj id) -> Mesh, filled as needed."""
+    index = {id(m): i for i, m in enumerate(library)}
+    objs = sorted(meshes)
+    out = []
+    for mesh, sR, t, mat in distractors:
+        if rng.random() < p:
+            o = objs[int(rng.integers(len(objs)))]
+            key = (index[id(mesh)], o)
+            if key not in cache:
+                cache[key] = confuser_mesh(mesh, meshes[o])
+            mesh, mat = cache[key], _sample_material(rng)
+        out.append((mesh, sR, t, mat))
+    return out
+
+
 MESH_SUFFIXES = (".obj", ".stl", ".ply", ".off", ".glb")
 
 
@@ -395,7 +434,7 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
              backgrounds_dir=None, min_visib_fract: float = 0.1, center_margin: float = 0.05,
              split: str = "train", poses: str = "uniform", cluster: float = 0.0, clutter=(0, 0),
              photo_fraction: float = 0.5, occluders: float = 0.0, distractor_meshes=None,
-             table: float = 0.0) -> dict:
+             table: float = 0.0, confusers: float = 0.0) -> dict:
     """Render n_images synthetic BOP images of the objects obj_ids (BOP ids, models_dir/obj_XXXXXX.ply).
 
     K: (3,3) intrinsics (default LM-O), image width x height px. dist_range_mm: (min, max) depth of
@@ -424,6 +463,9 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
     background photo stays above its horizon and beyond 4 m): the targets move along their rays until
     each one's lowest point touches the plane (`_rest_on_table`; about 9 in 10 can), and the plane
     hides what other shapes it cuts. 0: no table, and the output is as before, byte for byte.
+    confusers: probability that each distractor becomes a look-alike of one of the objects (its shape,
+    the object's colour layout: `confuser_mesh`), the false positives a detector meets on a real table.
+    0: none, and the output is as before, byte for byte.
 
     Writes out_dir/camera.json and out_dir/train/{scene_id:06d}/ (BOP layout; depth uint16 mm,
     depth_scale 1). scene_gt_info: bbox_obj from the full silhouette (may extend past the image),
@@ -452,6 +494,8 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
         raise SixdError(f"occluders must be a probability in [0, 1], got {occluders}")
     if not 0.0 <= float(table) <= 1.0:
         raise SixdError(f"table must be a probability in [0, 1], got {table}")
+    if not 0.0 <= float(confusers) <= 1.0:
+        raise SixdError(f"confusers must be a probability in [0, 1], got {confusers}")
     if table > 0 and poses != "tabletop":
         raise SixdError("a table plane needs --poses tabletop (the camera must look down at a table)")
     zmin, zmax = (float(x) for x in dist_range_mm)
@@ -478,6 +522,7 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
     if distractor_meshes is not None:
         library += mesh_distractor_library(distractor_meshes, np.random.default_rng([seed, scene_id, 2_000_003]))
     backgrounds = BackgroundSampler(W, H, backgrounds_dir, photo_fraction)
+    confuser_cache: dict = {}
     if table > 0:
         vs, us = np.mgrid[0:H, 0:W].astype(np.float64)
         rays = np.stack([us, vs, np.ones_like(us)], -1) @ np.linalg.inv(K).T
@@ -498,6 +543,8 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
                 if table > 0 and rng.random() < table:
                     targets, plane_d = _rest_on_table(targets, meshes, cam[:, 2])
                 distractors = _sample_distractors(rng, library, targets, dlo, dhi, K, W, H, zmin, zmax)
+                if confusers > 0:
+                    distractors = _confuse(rng, distractors, library, meshes, float(confusers), confuser_cache)
                 clutter_objs = _sample_clutter(rng, library, meshes, targets, clo, chi, K) if chi > 0 else []
                 if occluders > 0:
                     clutter_objs += _sample_front_occluders(rng, library, meshes, targets, float(occluders), K)

@@ -346,8 +346,9 @@ def test_distractor_meshes_join_the_library_and_none_changes_nothing(scene, tmp_
         generate(MODELS, [9], 1, tmp_path / "o", distractor_meshes=tmp_path / "missing")
 
 
-def test_cli_synth_distractor_meshes_flag(tmp_path):
-    """`sixd synth --distractor-meshes DIR` renders with the meshes; a missing folder is a one-line error."""
+def test_cli_synth_distractor_meshes_flag(tmp_path, monkeypatch):
+    """`sixd synth --distractor-meshes DIR` renders with the meshes; a missing folder is a one-line error;
+    `--confusers P` reaches the generator, and one outside [0, 1] is a one-line error."""
     pytest.importorskip("torch")          # `sixd synth` asks for the training extra, which the torch-free run lacks
     import trimesh
     from typer.testing import CliRunner
@@ -359,6 +360,61 @@ def test_cli_synth_distractor_meshes_flag(tmp_path):
     assert r.exit_code == 0 and (tmp_path / "a/train/000000/rgb/000000.png").exists(), r.output
     r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "b"), "--distractor-meshes", str(tmp_path / "nope")])
     assert r.exit_code != 0 and "not found" in r.output and "Traceback" not in r.output, r.output
+    import sixd_models.synth as S
+    seen, orig = [], S._confuse
+    monkeypatch.setattr(S, "_confuse", lambda rng, ds, *a: seen.append(a[-2]) or orig(rng, ds, *a))
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "c"), "--confusers", "0.5"])
+    assert r.exit_code == 0 and seen and set(seen) == {0.5}, r.output
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "d"), "--confusers", "2"])
+    assert r.exit_code != 0 and "confusers must be a probability" in r.output and "Traceback" not in r.output, r.output
+
+
+def test_confuser_mesh_carries_the_targets_colour_layout():
+    """A look-alike takes, at each of its vertices, the colour of the target's vertex nearest to it once both
+    are centred at unit extent: a sphere coloured from a box painted red on its -x half and blue on its +x
+    half is red where x < 0 and blue where x > 0; it is subdivided to min_faces and keeps its shape."""
+    import trimesh
+    from sixd_models.render import mesh_from_trimesh
+    from sixd_models.synth import confuser_mesh
+    box = trimesh.creation.box(extents=(200.0, 80.0, 60.0))
+    box.apply_translation((1000.0, -50.0, 20.0))                   # off centre and in mm: normalised before the lookup
+    box = trimesh.remesh.subdivide_to_size(box.vertices, box.faces, max_edge=10.0)
+    target = mesh_from_trimesh(trimesh.Trimesh(*box, process=False), color=(1.0, 0.0, 0.0), name="target")
+    target.colors[target.vertices[:, 0] > 1000.0] = (0.0, 0.0, 1.0)
+    sphere = mesh_from_trimesh(trimesh.creation.icosphere(subdivisions=1, radius=0.5), color=(1, 1, 1), name="s")
+    c = confuser_mesh(sphere, target, min_faces=1000)
+    assert len(c.faces) >= 1000 and len(sphere.faces) < 1000 and c.name == "confuser:s:target"
+    np.testing.assert_allclose(c.vertices.min(0), sphere.vertices.min(0), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(c.normals, axis=1), 1.0, atol=1e-5)
+    x = c.vertices[:, 0]
+    assert (c.colors[x < -0.05] == (1, 0, 0)).all() and (c.colors[x > 0.05] == (0, 0, 1)).all()
+
+
+def test_confusers_paint_the_distractors_in_the_objects_colours_and_zero_changes_nothing(scene, tmp_path):
+    """confusers=1 with the duck alone: the distractors' pixels take the duck's colours (their median
+    chromaticity within 0.12 of the duck's, L1), where the default distractors' random colours are not
+    (> 0.2); 0: the images as before, byte for byte."""
+    kw = dict(seed=3, objects_per_image=(1, 3), n_distractors=(1, 3))
+    generate(MODELS, [9, 1], 2, tmp_path / "c0", confusers=0.0, **kw)
+    assert (tmp_path / "c0/train/000000/rgb/000001.png").read_bytes() == \
+        (scene[0] / "train/000000/rgb/000001.png").read_bytes()
+
+    def chroma_gap(p):
+        """Mean over 4 images of the L1 distance between the median chromaticity (rgb / sum) of the
+        distractors' pixels and that of the duck's."""
+        generate(MODELS, [9], 4, tmp_path / str(p), seed=11, n_distractors=(4, 4), confusers=p, min_visib_fract=0.0)
+        d, gaps = tmp_path / str(p) / "train/000000", []
+        for im in range(4):
+            rgb = cv2.imread(str(d / f"rgb/{im:06d}.png"))[:, :, ::-1].astype(float)
+            depth = cv2.imread(str(d / f"depth/{im:06d}.png"), cv2.IMREAD_UNCHANGED)
+            duck = cv2.imread(str(d / f"mask_visib/{im:06d}_000000.png"), 0) > 0
+            chroma = rgb / np.maximum(rgb.sum(-1, keepdims=True), 1.0)
+            gaps.append(np.abs(np.median(chroma[(depth > 0) & ~duck], 0) - np.median(chroma[duck], 0)).sum())
+        return np.mean(gaps)
+    duckish, random = chroma_gap(1.0), chroma_gap(0.0)
+    assert duckish < 0.12 and random > 0.2, (duckish, random)
+    with pytest.raises(SixdError, match="confusers"):
+        generate(MODELS, [9], 1, tmp_path / "x", confusers=1.5)
 
 
 def test_table_plane_carries_the_targets_and_zero_changes_nothing(scene, tmp_path):
