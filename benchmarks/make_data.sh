@@ -62,5 +62,6 @@ else
   # tcf: tw's two recipes with look-alike distractors (--confusers), fresh seeds
   [ -n "$MESH" ] && scene tcf 0 --n 1000 --seed 89 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --distractor-meshes "$D/meshes" --confusers 0.5
   scene tcf 1 --n 1000 --seed 79 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.3 --confusers 0.5
+  [ -n "$MESH" ] && scene tcf 2 --n 1000 --seed 69 --distractors 10 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --distractor-meshes "$D/meshes" --confusers 1.0
 fi
 echo "$WHAT renders in $D"
