@@ -19,7 +19,7 @@
 # processes (14), N_PER_PROC images each (150), BATCH (64), LR (2e-4), INIT (sixd_infer/bundles/lmo8),
 # SEED (11), DEVICE (cuda), S2_ITERS stage-2 iterations from the start's denoiser (0: keep it as it
 # is, the default), S2_LR (2e-4); for run-detector DBATCH (32), DLR (1e-4), DINIT
-# (sixd_infer/bundles/lmo-detector), and the detector's two render recipes (tv / tw's, tto's) in turn. Data: seeds 301+i, scene i, the four recipes of lmo8's renders in turn.
+# (sixd_infer/bundles/lmo-detector), and the detector's four render recipes (look-alikes as tcf's two scenes without the mesh files, tto's, tv / tw's) in turn. Data: seeds 301+i, scene i, the four recipes of lmo8's renders in turn.
 set -Eeuo pipefail
 WHAT=${1:-}; OUT=${2:-}
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
@@ -70,8 +70,10 @@ stamp "installed; rendering $PROCS x $N_PER_PROC scenes"
 
 RECIPES=("" "--cluster 0.7" "--cluster 0.5 --clutter 12 --photo-fraction 0.8"
          "--cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.5")
-[ "$WHAT" = run-detector ] && RECIPES=("--cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.3"   # tv / tw's
-                                       "--cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.5")  # tto's
+[ "$WHAT" = run-detector ] && RECIPES=("--cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.3 --confusers 0.5"  # tcf 1's
+                                       "--cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.5"                  # tto's
+                                       "--cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.3"                  # tv / tw's
+                                       "--distractors 10 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --confusers 1.0") # tcf 2's, no meshes
 for i in $(seq 0 $((PROCS - 1))); do
   sixd synth "$W/models" $OBJ --per-image 6 --distractors 5 --backgrounds "$W/bg" --poses tabletop --backend numpy \
     --out "$W/data" --scene-id "$i" --n "$N_PER_PROC" --seed $((301 + i)) ${RECIPES[$((i % 4))]} > "$W/synth_$i.log" 2>&1 &
