@@ -306,9 +306,11 @@ def confuser_mesh(mesh: Mesh, target: Mesh, min_faces: int = 2000) -> Mesh:
     tv = target.vertices.astype(np.float64)
     tv = (tv - 0.5 * (tv.min(0) + tv.max(0))) / max(float(np.ptp(tv, axis=0).max()), 1e-9)
     _, nearest = cKDTree(tv).query(v - 0.5 * (v.min(0) + v.max(0)))
+    colors, name = np.ascontiguousarray(target.colors[nearest]), f"confuser:{mesh.name}:{target.name}"
+    if f is mesh.faces:                    # dense enough already: share its geometry, only the colours are new
+        return Mesh(mesh.vertices, mesh.faces, colors, mesh.normals, name)
     n = attrs["normals"] / np.maximum(np.linalg.norm(attrs["normals"], axis=1, keepdims=True), 1e-12)
-    return Mesh(v.astype(np.float32), f.astype(np.int32), np.ascontiguousarray(target.colors[nearest]),
-                n.astype(np.float32), f"confuser:{mesh.name}:{target.name}")
+    return Mesh(v.astype(np.float32), f.astype(np.int32), colors, n.astype(np.float32), name)
 
 
 def _confuse(rng, distractors, library, meshes, p: float, cache: dict):

@@ -388,6 +388,8 @@ def test_confuser_mesh_carries_the_targets_colour_layout():
     np.testing.assert_allclose(np.linalg.norm(c.normals, axis=1), 1.0, atol=1e-5)
     x = c.vertices[:, 0]
     assert (c.colors[x < -0.05] == (1, 0, 0)).all() and (c.colors[x > 0.05] == (0, 0, 1)).all()
+    dense = confuser_mesh(c, target, min_faces=1000)             # dense enough: the same geometry, new colours
+    assert dense.vertices is c.vertices and dense.faces is c.faces and (dense.colors == c.colors).all()
 
 
 def test_confusers_paint_the_distractors_in_the_objects_colours_and_zero_changes_nothing(scene, tmp_path):
