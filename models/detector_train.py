@@ -248,8 +248,7 @@ def train_detector(run_dir: Path, data_roots, obj_ids, cfg: DetectorConfig, tcfg
         for it in range(it0, total):
             for g in opt.param_groups:
                 g["lr"] = _lr(tcfg.lr, it, total)
-            b = next(batches)
-            b = to_device(b, dev, b)
+            b = to_device(next(batches), dev)
             x = b["image"].contiguous(memory_format=torch.channels_last)
             with _autocast(tcfg):
                 out = net(x)

@@ -313,17 +313,17 @@ def confuser_mesh(mesh: Mesh, target: Mesh, min_faces: int = 2000) -> Mesh:
     return Mesh(v.astype(np.float32), f.astype(np.int32), colors, n.astype(np.float32), name)
 
 
-def _confuse(rng, distractors, library, meshes, p: float, cache: dict):
+def _confuse(rng, distractors, meshes, p: float, cache: dict):
     """The distractors [(mesh, sR, t, Material)], each turned with probability p into a look-alike of a
     target object drawn from meshes (`confuser_mesh`), with a target's material jitter (its colours are
-    the look-alike's own); cache: (library index, obj id) -> Mesh, filled as needed."""
-    index = {id(m): i for i, m in enumerate(library)}
+    the look-alike's own); cache: (id of a library mesh, obj id) -> Mesh, filled as needed (the library
+    lives as long as the cache)."""
     objs = sorted(meshes)
     out = []
     for mesh, sR, t, mat in distractors:
         if rng.random() < p:
             o = objs[int(rng.integers(len(objs)))]
-            key = (index[id(mesh)], o)
+            key = (id(mesh), o)
             if key not in cache:
                 cache[key] = confuser_mesh(mesh, meshes[o])
             mesh, mat = cache[key], _sample_material(rng)
@@ -546,7 +546,7 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
                     targets, plane_d = _rest_on_table(targets, meshes, cam[:, 2])
                 distractors = _sample_distractors(rng, library, targets, dlo, dhi, K, W, H, zmin, zmax)
                 if confusers > 0:
-                    distractors = _confuse(rng, distractors, library, meshes, float(confusers), confuser_cache)
+                    distractors = _confuse(rng, distractors, meshes, float(confusers), confuser_cache)
                 clutter_objs = _sample_clutter(rng, library, meshes, targets, clo, chi, K) if chi > 0 else []
                 if occluders > 0:
                     clutter_objs += _sample_front_occluders(rng, library, meshes, targets, float(occluders), K)

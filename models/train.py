@@ -130,8 +130,10 @@ def train_device(name: str) -> torch.device:
     raise SixdError(f"--device {name!r}: use cpu or cuda")
 
 
-def to_device(batch: dict, device, keys) -> dict:
-    """The named numpy arrays of a training batch as torch tensors on device (the rest kept as they are)."""
+def to_device(batch: dict, device, keys=None) -> dict:
+    """The named numpy arrays of a training batch (default: all of them) as torch tensors on device
+    (the rest kept as they are)."""
+    keys = batch if keys is None else keys
     return {**batch, **{k: torch.from_numpy(batch[k]).to(device) for k in keys if k in batch}}
 
 
@@ -531,8 +533,8 @@ def stage1_loss(init, x, obj, b: dict, tcfg: TrainConfig):
 def diffusion_batch(init, sampler: RoiSampler, cfg: ModelConfig, tcfg: TrainConfig, abar: np.ndarray,
                     rng: np.random.Generator, batch: dict | None = None) -> dict:
     """One stage-2 batch: frozen initializer -> MoC -> forward process, on sampler's next batch drawn
-    from rng (or the given one). Arrays as torch tensors on tcfg.device."""
-    dev = train_device(tcfg.device)
+    from rng (or the given one). Arrays as torch tensors on tcfg.device (checked by the caller)."""
+    dev = torch.device(tcfg.device)
     b = sampler.sample(tcfg.batch_size, rng) if batch is None else batch
     obj = torch.from_numpy(b["obj"]).to(dev)
     with torch.no_grad(), _autocast(tcfg):
@@ -554,7 +556,7 @@ def diffusion_batch(init, sampler: RoiSampler, cfg: ModelConfig, tcfg: TrainConf
     out = {"d_k": d_k, "k": k.astype(np.float32), "d0": np.broadcast_to(d0, d_k.shape).astype(np.float32)}
     if anchor is not None:
         anchor = anchor.to(dev)
-    return {"f_app": f_app, "anchor": anchor, "obj": obj, **to_device(out, dev, out)}
+    return {"f_app": f_app, "anchor": anchor, "obj": obj, **to_device(out, dev)}
 
 
 def _denoiser_from_bundle(den, path: Path, model_cfg: dict, objects) -> dict:
