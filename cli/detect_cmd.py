@@ -70,8 +70,15 @@ def _detect(inputs, obj, out, overlay, model, model_dir, threads, device, score_
     from sixd_infer.objects import obj_name, resolve_obj
     from sixd_infer.overlay import draw_box
 
+    cams = None                                  # (scene, im) -> K, for the pose's box refinement (verify)
     if len(inputs) == 1 and inputs[0].is_dir():
         jobs = split_images(inputs[0], split)
+        from sixd_infer.bop import BopDataset
+        ds = BopDataset(inputs[0], split)
+        try:
+            cams = {k: ds.K(*k) for k, _ in jobs}
+        except SixdError:
+            cams = None
     else:
         for p in inputs:
             if p.is_dir():
@@ -114,7 +121,8 @@ def _detect(inputs, obj, out, overlay, model, model_dir, threads, device, score_
                 continue
             dets = det.detect(rgb, obj_ids=ids, max_per_obj=max_per_obj, score_threshold=score_threshold)
             if verifiers and dets:
-                dets = verify_detections(dets, rgb, verifiers, top_k=max_per_obj, gate=verify_gate)
+                dets = verify_detections(dets, rgb, verifiers, top_k=max_per_obj, gate=verify_gate,
+                                         K=cams.get(key) if cams else None)
             times.append(dets[0].time if dets else None)
             found[key] = dets
             if overlay is not None:

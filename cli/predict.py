@@ -76,7 +76,7 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
         raise SixdError(f"bundle {est.bundle.path} serves objects {sorted(est.objects)}, not {oid}")
     detection = {"bbox": bb, "score": None, "source": "given"}
     if bb is None:
-        detection = detect_box(img, image, oid, model_dir, threads, device, est, "int8" if int8 else None)
+        detection = detect_box(img, image, oid, model_dir, threads, device, est, "int8" if int8 else None, K=K)
         bb = detection["bbox"]
         check_inputs(img, K, bb)
     pose = est.predict(img, K, bb, obj=oid, diffusion=diffusion, steps=steps, samples=samples, seed=seed,
@@ -118,15 +118,15 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
 
 
 def detect_box(img, image: Path, oid: int, model_dir, threads: int, device: str, est,
-               precision: str | None = None) -> dict:
-    """{bbox, score, detector_score, source: "detector", detector: its folder} of the best box of object
+               precision: str | None = None, K: np.ndarray | None = None) -> dict:
+    """{bbox, score, detector_score, detector_bbox, source: "detector", detector: its folder} of the best box of object
     oid in img: the first detector bundle [of that precision] that finds it gives its best boxes, the
-    pose estimator est re-scores them (sixd_infer.verify); a one-line SixdError when no detector is
+    pose estimator est re-scores them and, given K, refines their boxes (sixd_infer.verify); a one-line SixdError when no detector is
     installed or it finds no such object."""
     from sixd_infer.bundle import find_detector
     from sixd_infer.detector import Detector
     from sixd_infer.objects import obj_name
-    from sixd_infer.verify import TOP_K, verify_detections
+    from sixd_infer.verify import TOP_K, verify_pairs
 
     try:
         path = find_detector(model_dir, oid, precision)
@@ -137,13 +137,14 @@ def detect_box(img, image: Path, oid: int, model_dir, threads: int, device: str,
     if not found:
         raise SixdError(f"no {obj_name(oid)} found in {image}: the detector {path} has no box of it scoring >= "
                         f"{det.score_threshold}; give --bbox x,y,w,h in px")
-    best = verify_detections(found, img, {oid: est})[0]
-    raw = next(d.score for d in found if d.bbox == best.bbox)
+    src, best = verify_pairs(found, img, {oid: est}, K=K)[0]
+    raw = src.score
     console.print(f"box from the detector: {', '.join(f'{v:.1f}' for v in best.bbox)} (score {best.score:.3f}: "
-                  f"detector {raw:.3f} x heatmap peaks, best of {len(found)}; {best.time * 1e3:.1f} ms)",
+                  f"detector {raw:.3f} x heatmap peaks, best of {len(found)}"
+                  f"{', its box refined by the pose' if best.bbox != src.bbox else ''}; {best.time * 1e3:.1f} ms)",
                   highlight=False)
     return {"bbox": [float(v) for v in best.bbox], "score": float(best.score), "detector_score": float(raw),
-            "source": "detector", "detector": str(path)}
+            "detector_bbox": [float(v) for v in src.bbox], "source": "detector", "detector": str(path)}
 
 
 def show(pose) -> None:

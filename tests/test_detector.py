@@ -24,7 +24,10 @@ from sixd_infer.detector import Detector, decode, letterbox
 from sixd_infer.errors import SixdError
 from sixd_infer.estimator import PoseEstimator
 from sixd_infer.images import read_rgb
-from sixd_infer.verify import heatmap_confidence
+from sixd_infer.bop.diagnose import box_iou
+from sixd_infer.bop.inout import load_camera
+from sixd_infer.roi import roi_from_bbox
+from sixd_infer.verify import REFINE, blend_boxes, heatmap_confidence, pose_box
 
 REPO = Path(__file__).resolve().parents[1]
 DUCK = REPO / "tests" / "data" / "duck_manifest.json"             # a single-object v2 pose manifest
@@ -351,7 +354,8 @@ def test_predict_without_bbox_takes_the_box_the_pose_network_verifies(eggbox_dec
                             "--out", str(tmp_path / "p.json")])
     assert r.exit_code == 0, r.output
     a = json.loads((tmp_path / "p.json").read_text())
-    assert a["detection"]["bbox"] == [10.0, 282.0, 138.0, 144.0] and a["detection"]["detector_score"] == pytest.approx(0.4)
+    assert a["detection"]["detector_bbox"] == [10.0, 282.0, 138.0, 144.0] and a["detection"]["detector_score"] == pytest.approx(0.4)
+    assert box_iou(a["detection"]["bbox"], (10.0, 282.0, 138.0, 144.0)) > 0.9      # refined by the pose (verify.REFINE)
     from sixd_infer.bop import load_model_points, load_models_info
     from sixd_infer.metrics import add_or_adds
     gt = json.loads((EXAMPLE / "gt.json").read_text())
@@ -370,17 +374,25 @@ def test_predict_without_bbox_uses_the_detector_and_bbox_overrides_it(eggbox_det
     r = runner.invoke(app, base + ["--out", str(tmp_path / "det.json"), "--overlay", str(tmp_path / "o.png")])
     assert r.exit_code == 0, r.output
     a = json.loads((tmp_path / "det.json").read_text())
-    assert a["detection"]["source"] == "detector" and a["detection"]["bbox"] == [10.0, 282.0, 138.0, 144.0]
+    assert a["detection"]["source"] == "detector" and a["detection"]["detector_bbox"] == [10.0, 282.0, 138.0, 144.0]
     assert a["detection"]["detector_score"] == pytest.approx(0.8) and a["bbox"] == a["detection"]["bbox"]
     est = PoseEstimator.from_bundle("eggbox", threads=1)              # the score is verified by the pose network
-    conf = heatmap_confidence(est, read_rgb(EXAMPLE / "000000.png"), [a["bbox"]], [10])[0]
+    img = read_rgb(EXAMPLE / "000000.png")
+    conf = heatmap_confidence(est, img, [(10.0, 282.0, 138.0, 144.0)], [10])[0]
+    # the box: the detector's, refined by the pose the pose network gives it (the camera is known)
+    roi = roi_from_bbox((10.0, 282.0, 138.0, 144.0), est.roi_size, est.pad_ratio)
+    hm, _, ls = est.initialize(roi.crop(img)[None], est.object_index([10]))
+    pb = pose_box(est, 10, roi, hm[0], float(ls[0]), load_camera(EXAMPLE / "camera.json"), 640, 480)
+    assert a["bbox"] == pytest.approx(list(blend_boxes((10.0, 282.0, 138.0, 144.0), pb, REFINE)), abs=1e-6)
     assert a["detection"]["score"] == pytest.approx(0.8 * conf, rel=1e-4) and 0.3 < conf < 1
     assert cv2.imread(str(tmp_path / "o.png")).shape == (480, 640, 3)
     r = runner.invoke(app, base + ["--bbox", "10,282,138,144", "--out", str(tmp_path / "given.json")])
     assert r.exit_code == 0, r.output
     b = json.loads((tmp_path / "given.json").read_text())
     assert b["detection"] == {"bbox": [10.0, 282.0, 138.0, 144.0], "score": None, "source": "given"}
-    assert a["R"] == b["R"] and a["t"] == b["t"]              # the same box gives the same pose
+    r = runner.invoke(app, base + ["--bbox", ",".join(repr(v) for v in a["bbox"]), "--out", str(tmp_path / "same.json")])
+    c = json.loads((tmp_path / "same.json").read_text())
+    assert a["R"] == c["R"] and a["t"] == c["t"]              # the same box gives the same pose
     r = runner.invoke(app, base + ["--bbox", "12,280,136,146", "--out", str(tmp_path / "other.json")])
     assert json.loads((tmp_path / "other.json").read_text())["detection"]["bbox"] == [12.0, 280.0, 136.0, 146.0]
 

@@ -162,7 +162,7 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
                 found = detector.detect(rgb, obj_ids=wanted, max_per_obj=max(n_max, TOP_K if verify else 1)) \
                     if wanted else []
                 if verify and found:
-                    found = verify_detections(found, rgb, estimators, gate=verify_gate)
+                    found = verify_detections(found, rgb, estimators, gate=verify_gate, K=K)
                 summary.detector_ms.append((time.perf_counter() - t_det) * 1e3)
                 image_dets = {(scene, im): found}
             jobs: dict[int, list] = defaultdict(list)          # id(estimator) -> [(obj_id, detection)]
