@@ -1,6 +1,7 @@
 """Time of the detector and of the pose network's verification of its boxes (sixd_infer.verify) per
 photograph, with a gate (only objects whose second box scores >= gate x the best) against verifying
-every object (gate 0, the default), interleaved in one process on the same photographs; with several
+every object (gate 0, the default), and verifying every object with the boxes refined by the pose (the camera
+known, as `sixd detect ROOT`, `sixd bop` and `sixd predict` run it), interleaved in one process on the same photographs; with several
 --detector bundles (e.g. the same weights exported at two input sizes), each on every photograph in turn,
 the first the baseline of the ratios.
 
@@ -37,24 +38,25 @@ def main() -> None:
     a = ap.parse_args()
     g = a.gate
     ds = BopDataset(a.dataset)
-    paths = [ds.image_path(s, i) for s in ds.scene_ids() for i in ds.image_ids(s)][:a.images]
-    images = [read_rgb(p) for p in paths]
+    keys = [(s, i) for s in ds.scene_ids() for i in ds.image_ids(s)][:a.images]
+    images = [read_rgb(ds.image_path(*k)) for k in keys]
+    Ks = [ds.K(*k) for k in keys]
     dets = [Detector.from_bundle(p, threads=a.threads) for p in (a.detector or [None])]
     est = object_estimators(dets[0].obj_ids, None, None, a.threads, "cpu")
-    stages = ("detector", "verify, every object", f"verify, gate {g}")
+    stages = ("detector", "verify, every object", f"verify, gate {g}", "verify + refine, every")
     t = {(k, s): [] for k in range(len(dets)) for s in stages}
     n = {(k, s): [] for k in range(len(dets)) for s in stages[1:]}
     for det in dets:                                                         # warm-up
         verify_detections(det.detect(images[0], max_per_obj=TOP_K), images[0], est, gate=0.0)
-    for img in images:
+    for j, img in enumerate(images):
         for k, det in enumerate(dets):
             t0 = time.perf_counter()
             found = det.detect(img, max_per_obj=TOP_K)
             t[k, "detector"].append((time.perf_counter() - t0) * 1e3)
-            for name, gate in zip(stages[1:], (0.0, g)):
+            for name, gate, K in zip(stages[1:], (0.0, g, 0.0), (None, None, Ks[j])):
                 n[k, name].append(len(in_doubt(found, est, TOP_K, gate)[0]))
                 t0 = time.perf_counter()
-                verify_detections(found, img, est, gate=gate)
+                verify_detections(found, img, est, gate=gate, K=K)
                 t[k, name].append((time.perf_counter() - t0) * 1e3)
     print(f"{len(images)} photographs of {a.dataset}, {a.threads} threads; ms per photograph")
     print(f"{'detector (input px)':34s} {'stage':22s} {'median':>8s} {'p90':>8s} {'boxes verified':>15s} "

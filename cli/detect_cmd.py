@@ -59,7 +59,7 @@ def pose_verifiers(obj_ids, model_dir, threads: int, device: str) -> dict:
 
 
 def _detect(inputs, obj, out, overlay, model, model_dir, threads, device, score_threshold, max_per_obj, split,
-            verify=True, verify_gate=0.0, int8=False):
+            verify=True, verify_gate=0.0, int8=False, camera=None):
     import cv2
     import numpy as np
 
@@ -75,6 +75,9 @@ def _detect(inputs, obj, out, overlay, model, model_dir, threads, device, score_
         jobs = split_images(inputs[0], split)
         from sixd_infer.bop import BopDataset
         ds = BopDataset(inputs[0], split)
+        if camera is not None:
+            raise SixdError(f"--camera is for image files: the BOP root {inputs[0]} has its own cameras "
+                            "(scene_camera.json, camera.json)")
         try:
             cams = {k: ds.K(*k) for k, _ in jobs}
         except SixdError:
@@ -84,6 +87,10 @@ def _detect(inputs, obj, out, overlay, model, model_dir, threads, device, score_
             if p.is_dir():
                 raise SixdError(f"{p} is a folder: give image files, or one BOP dataset root ({p}/{split}/SCENE/rgb)")
         jobs = image_keys(list(inputs))
+        if camera is not None:
+            from sixd_infer.bop import load_camera
+            K = load_camera(camera)
+            cams = {k: K for k, _ in jobs}
     if out.is_dir():
         raise SixdError(f"--out {out} is a folder: give a detections file path (dets.json)")
     if score_threshold is not None and not 0.0 <= score_threshold <= 1.0:
@@ -164,12 +171,15 @@ def detect(
     verify_gate: float = typer.Option(0.0, "--verify-gate", help=VERIFY_GATE_HELP),
     int8: bool = typer.Option(False, "--int8", help="Use the int8 detector found in the lookup dirs (`sixd quantize "
                                                     "DETECTOR`; faster, accuracy in its manifest)."),
+    camera: Optional[Path] = typer.Option(None, "--camera", help="BOP camera.json of the image files: the verified "
+                                          "boxes are then refined by the pose (a BOP root's own cameras are used)."),
 ):
     """2D boxes of the known objects in photos, as a BOP'22 detections file (scene_id, image_id,
     category_id, bbox [x, y, w, h] px, score, time s). For a BOP root the ids come from
     ROOT/test/SCENE/rgb/IM.png; for files, scene_id is SCENE of a .../SCENE/rgb/ path (else 0) and
     image_id the number in the file name when every name has a distinct one, else the position
     in the argument list. Scores are the detector's times the pose network's mean heatmap peak
-    (sixd_infer.verify) unless --no-verify; time is the detection's and the verification's."""
+    (sixd_infer.verify) unless --no-verify, and with the camera known (a BOP root, or --camera) the
+    verified boxes are refined by the pose; time is the detection's and the verification's."""
     run_guarded(_detect, inputs, obj, out, overlay, model, model_dir, threads, device, score_threshold, max_per_obj,
-                split, verify, verify_gate, int8)
+                split, verify, verify_gate, int8, camera)

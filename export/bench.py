@@ -733,17 +733,20 @@ def run_benchmark(opt: BenchOptions, progress: Progress | None = None, torch_sid
 DETECTOR_STAGES = ("prep", "graph", "post", "total")
 
 
-def detector_timings(det, images: Sequence[np.ndarray], repeats: int, verifiers: dict | None = None) -> dict:
+def detector_timings(det, images: Sequence[np.ndarray], repeats: int, verifiers: dict | None = None,
+                     Ks: Sequence[np.ndarray] | None = None) -> dict:
     """Detector.detect on whole photographs, cycled: ms per image of prep (letterbox to the graph's
     input), graph, post (decode + NMS) and total, median / p90 over ``repeats`` calls after a warm-up.
     verifiers ({obj_id: PoseEstimator}): also "verify", the pose network's re-scoring of each object's
     best boxes (sixd_infer.verify), and "verified_total", detection and verification together;
-    "verified_boxes_per_image": the median of the boxes it verified (those in doubt)."""
+    "verified_boxes_per_image": the median of the boxes it verified (those in doubt). Ks: each image's
+    camera K, for the boxes' refinement by the pose (part of "verify"; None: not refined)."""
     from sixd_infer.verify import TOP_K, in_doubt, verify_detections
     keep = TOP_K if verifiers else None
     found = det.detect(images[0], max_per_obj=keep)
+    K_of = (lambda r: Ks[r % len(Ks)]) if Ks else (lambda r: None)
     if verifiers:
-        verify_detections(found, images[0], verifiers)
+        verify_detections(found, images[0], verifiers, K=K_of(0))
     runs, n_boxes, n_verified = [], [], []
     for r in range(repeats):
         tm: dict = {}
@@ -753,7 +756,7 @@ def detector_timings(det, images: Sequence[np.ndarray], repeats: int, verifiers:
         if verifiers:
             n_verified.append(len(in_doubt(found, verifiers)[0]))
             t0 = time.perf_counter()
-            verify_detections(found, img, verifiers)
+            verify_detections(found, img, verifiers, K=K_of(r))
             tm["verify"] = (time.perf_counter() - t0) * 1e3
             tm["verified_total"] = tm["total"] + tm["verify"]
         runs.append(tm)
@@ -782,7 +785,8 @@ def _detector(opt: BenchOptions, frames, images, est=None) -> dict | None:
         path = opt.detector
     det = Detector.from_bundle(path, threads=opt.threads, device=opt.device)
     verifiers = {o: est for o in det.obj_ids if o in est.objects} if est is not None else None
-    return detector_timings(det, [images[f.path] for f in frames[:max(1, opt.repeats)]], opt.repeats, verifiers)
+    use = frames[:max(1, opt.repeats)]
+    return detector_timings(det, [images[f.path] for f in use], opt.repeats, verifiers, [f.K for f in use])
 
 
 def write_json(res: dict, path: Path | str) -> None:

@@ -857,3 +857,30 @@ def test_quantize_a_detector_keeps_its_boxes_on_the_shipped_example(tmp_path, mo
     assert r.exit_code == 0, r.output
     det = json.loads((tmp_path / "pose.json").read_text())["detection"]
     assert det["source"] == "detector" and Path(det["detector"]) == out and box_iou(det["bbox"], gt["bbox"]) > 0.7
+
+
+def test_detect_refines_the_verified_boxes_when_the_camera_is_known(eggbox_detector, lmo_root, tmp_path, monkeypatch,
+                                                                   no_shipped_detector):
+    """`sixd detect IMAGE --camera`: the eggbox's verified box is the detector's (10,282,138,144) refined by the pose,
+    the same box `sixd predict` takes (verify.REFINE), still on the eggbox (IoU > 0.9); without --camera it is the
+    detector's box; --camera with a BOP root (which has its own cameras) is a one-line error."""
+    monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
+    clear_index()
+    gt = (10.0, 282.0, 138.0, 144.0)
+    base = ["detect", str(EXAMPLE / "000000.png"), "--obj", "eggbox", "--model-dir", str(eggbox_detector.parent)]
+    r = runner.invoke(app, base + ["--out", str(tmp_path / "plain.json")])
+    assert r.exit_code == 0, r.output
+    assert tuple(next(iter(load_detections(tmp_path / "plain.json").values()))[0].bbox) == gt
+    r = runner.invoke(app, base + ["--camera", str(EXAMPLE / "camera.json"), "--out", str(tmp_path / "cam.json")])
+    assert r.exit_code == 0, r.output
+    box = next(iter(load_detections(tmp_path / "cam.json").values()))[0].bbox
+    r = runner.invoke(app, ["predict", str(EXAMPLE / "000000.png"), "--obj", "eggbox", "--camera",
+                            str(EXAMPLE / "camera.json"), "--model-dir", str(eggbox_detector.parent),
+                            "--out", str(tmp_path / "p.json")])
+    assert r.exit_code == 0, r.output
+    pred = json.loads((tmp_path / "p.json").read_text())["detection"]
+    assert tuple(box) != gt and box_iou(box, gt) > 0.9
+    assert list(box) == pytest.approx(pred["bbox"], abs=0.01) and pred["detector_bbox"] == list(gt)
+    _one_line_error(runner.invoke(app, ["detect", str(lmo_root), "--out", str(tmp_path / "x.json"), "--camera",
+                                        str(EXAMPLE / "camera.json"), "--model-dir", str(eggbox_detector.parent)]),
+                    "--camera is for image files")
