@@ -6,7 +6,7 @@ pose bundle's initializer (one view of the box, no PnP), and a box's score becom
 so that a box the pose network cannot place keypoints in (another object, background) falls behind
 one it can.
 
-Given the camera K, each verified box is also refined by the pose the same network gives it: R from PnP
+Given the camera K, each object's best verified box is also refined by the pose the same network gives it: R from PnP
 on the heatmaps' argmax, t along PnP's ray at the size head's depth, and the object's 3D keypoints
 projected at that pose give a whole-object box; the box becomes
 
@@ -81,11 +81,11 @@ def heatmap_confidence(est, image: np.ndarray, boxes: Sequence, objs: Sequence[i
 def pose_box(est, obj: int, roi, heatmaps: np.ndarray, log_size: float, K: np.ndarray,
              width: int, height: int) -> np.ndarray | None:
     """[x, y, w, h] px, clipped to the image: the object's 3D keypoints projected at the pose one ROI's
-    heatmaps (N,h,h) give (R: PnP on their argmax; t: PnP's direction at the size head's depth, mm);
-    None when PnP gives no pose in front of the camera."""
+    heatmaps (N,h,h) give (R: PnP's fast path on their argmax, no fallback (3-8 ms); t: PnP's direction at
+    the size head's depth, mm); None when PnP gives no pose that passes its checks."""
     spec = est.objects[obj]
     res = solve_pnp(roi.norm_to_image(heatmap_argmax(heatmaps[None])[0]), spec.keypoints_3d, K,
-                    diameter_mm=spec.diameter)
+                    diameter_mm=spec.diameter, use_fallback=False)
     t = np.asarray(res.t, float).reshape(3)
     if res.path == "failed" or not np.isfinite(t).all() or t[2] <= 0:
         return None
@@ -139,9 +139,13 @@ def verify_pairs(detections: Sequence[Detection], image: np.ndarray, estimators:
         est = estimators[job[0].obj_id]
         rois, hm, ls = _initialize(est, image, [d.bbox for d in job], [d.obj_id for d in job])
         conf = peak_confidence(hm)
+        best: dict[int, int] = {}                   # obj -> its best verified box in this job
+        for j, (d, c) in enumerate(zip(job, conf)):
+            if d.obj_id not in best or d.score * c > job[best[d.obj_id]].score * conf[best[d.obj_id]]:
+                best[d.obj_id] = j
         for j, (d, c) in enumerate(zip(job, conf)):
             box = d.bbox
-            if K is not None and ls is not None and refine < 1.0:
+            if K is not None and ls is not None and refine < 1.0 and best[d.obj_id] == j:
                 pb = pose_box(est, d.obj_id, rois[j], hm[j], float(ls[j]), K, w, h)
                 box = d.bbox if pb is None else blend_boxes(d.bbox, pb, refine)
             scored.append((d, box, float(d.score * c)))
@@ -156,8 +160,8 @@ def verify_detections(detections: Sequence[Detection], image: np.ndarray, estima
                       top_k: int = TOP_K, gate: float = 0.0, kept_scale: float = KEPT_SCALE,
                       K: np.ndarray | None = None, refine: float = REFINE) -> list[Detection]:
     """Each object's top_k detections (by score) re-scored as the module says when they are in doubt
-    (`in_doubt`), best first; one batch per pose estimator. With the camera K (3,3) px their boxes are
-    refined by the pose (`pose_box`, `blend_boxes`, refine: the detector's share; 1: unrefined). The boxes
+    (`in_doubt`), best first; one batch per pose estimator. With the camera K (3,3) px each object's best
+    box is refined by the pose (`pose_box`, `blend_boxes`, refine: the detector's share; 1: unrefined). The boxes
     the gate keeps score the detector's x kept_scale and keep their boxes; objects without an estimator
     keep the detector's scores. time: the detector's time plus this verification's (s)."""
     return [v for _, v in verify_pairs(detections, image, estimators, top_k, gate, kept_scale, K, refine)]
