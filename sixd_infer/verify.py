@@ -81,13 +81,14 @@ def heatmap_confidence(est, image: np.ndarray, boxes: Sequence, objs: Sequence[i
 def pose_box(est, obj: int, roi, heatmaps: np.ndarray, log_size: float, K: np.ndarray,
              width: int, height: int) -> np.ndarray | None:
     """[x, y, w, h] px, clipped to the image: the object's 3D keypoints projected at the pose one ROI's
-    heatmaps (N,h,h) give (R: PnP's fast path on their argmax, no fallback (3-8 ms); t: PnP's direction at
-    the size head's depth, mm); None when PnP gives no pose that passes its checks."""
+    heatmaps (N,h,h) give (R: PnP's fast path on their argmax, no fallback (3-8 ms), also where the pose fails
+    PnP's checks; t: PnP's direction at the size head's depth, mm); None when PnP gives no pose in front of
+    the camera."""
     spec = est.objects[obj]
     res = solve_pnp(roi.norm_to_image(heatmap_argmax(heatmaps[None])[0]), spec.keypoints_3d, K,
                     diameter_mm=spec.diameter, use_fallback=False)
     t = np.asarray(res.t, float).reshape(3)
-    if res.path == "failed" or not np.isfinite(t).all() or t[2] <= 0:
+    if not np.isfinite(t).all() or t[2] <= 0:
         return None
     t = t * size_head_depth(float(log_size), K, spec.diameter, roi.side) / t[2]
     uv = project(spec.keypoints_3d, res.R, t, K)
