@@ -50,6 +50,9 @@ def bop(
                                 help="Without --detections: re-score each object's best 3 detector boxes by the "
                                      "pose network's heatmap peaks (default), or take the detector's best box."),
     verify_gate: float = typer.Option(0.0, "--verify-gate", help=VERIFY_GATE_HELP),
+    refine: Optional[bool] = typer.Option(None, "--refine/--no-refine",
+                                          help="Move each pose onto the photo's edges with the bundle's meshes "
+                                               "(default: the bundle's choice)."),
 ):
     """Estimate every target of a BOP split from detections (a file, or the installed detector run per
     image, its time in the BOP time column); rows are flushed image by image."""
@@ -68,7 +71,7 @@ def bop(
                         limit=limit, resume=resume, vis_dir=vis, diffusion=diffusion, steps=steps,
                         samples=samples, seed=seed, threads=threads, device=device,
                         precision="int8" if int8 else None, translation=translation, drop_failed=drop_failed,
-                        views=views, verify=verify, verify_gate=verify_gate, progress=cb)
+                        views=views, verify=verify, verify_gate=verify_gate, refine=refine, progress=cb)
         for m in s.messages:
             err_console.print(f"[yellow]note:[/] {escape(m)}", highlight=False, soft_wrap=True)
         t = Table(title=escape(f"sixd bop -> {out}"))

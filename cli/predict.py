@@ -42,7 +42,7 @@ def intrinsics(K_text: Optional[str], camera: Optional[Path], image_path: Path) 
 
 
 def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, seed, diffusion, steps,
-             samples, device, threads, int8, translation=None, views=None):
+             samples, device, threads, int8, translation=None, views=None, refine=None):
     from sixd_infer.estimator import PoseEstimator, check_inputs, check_options
     from sixd_infer.images import read_rgb
     from sixd_infer.objects import resolve_obj
@@ -79,8 +79,9 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
         detection = detect_box(img, image, oid, model_dir, threads, device, est, "int8" if int8 else None, K=K)
         bb = detection["bbox"]
         check_inputs(img, K, bb)
+    est.check_refine(refine)
     pose = est.predict(img, K, bb, obj=oid, diffusion=diffusion, steps=steps, samples=samples, seed=seed,
-                       translation=translation, views=views)
+                       translation=translation, views=views, refine=refine)
     spec = est.objects[pose.obj_id]
     show(pose)
     d = pose.to_dict()
@@ -190,11 +191,14 @@ def predict(
     views: Optional[int] = typer.Option(None, "--views", help="1, 3, 7 or 11 views of the box (it, scaled "
                                         "+-10 %, shifted +-5 %), keypoints and depth combined by the median; on the "
                                         "diffusion path their keypoints anchor one denoising (default: the bundle's)."),
+    refine: Optional[bool] = typer.Option(None, "--refine/--no-refine",
+                                          help="Move the pose onto the photo's edges with the bundle's meshes "
+                                               "(default: the bundle's choice)."),
 ):
     """6D pose of one known object in a photo, from its box (--bbox, else the installed detector's best
     box of the object) and the camera intrinsics."""
     run_guarded(_predict, image, obj, bbox, K, camera, model, model_dir, out, overlay, seed, diffusion, steps,
-                samples, device, threads, int8, translation, views)
+                samples, device, threads, int8, translation, views, refine)
 
 
 def accuracy_summary(manifest, obj_name: str) -> str:
@@ -266,9 +270,15 @@ def configure_cmd(
     diffusion_views: Optional[int] = typer.Option(None, "--diffusion-views",
                                                   help="Diffusion path's views (median anchor and depth): 1, 3, 7 or 11."),
     steps: Optional[int] = typer.Option(None, "--steps", help="Diffusion path's DDIM steps."),
+    edge_models: Optional[Path] = typer.Option(None, "--edge-models",
+                                               help="BOP models folder (obj_XXXXXX.ply): add the edge refinement's "
+                                                    "meshes, decimated, to the bundle."),
+    edge_faces: int = typer.Option(3000, "--edge-faces", help="Faces per decimated mesh (with --edge-models)."),
+    refine: Optional[bool] = typer.Option(None, "--refine/--no-refine",
+                                          help="Whether the edge refinement runs by default."),
 ):
-    """Change a bundle's runtime choices (views, default mode, translation, accuracy record) in its
-    manifest, in place; the graphs are checked and kept."""
+    """Change a bundle's runtime choices (views, default mode, translation, accuracy record, edge
+    refinement) in its manifest, in place; the graphs are checked and kept."""
     from rich.markup import escape
 
     from sixd_infer.bundle import configure_bundle
@@ -276,11 +286,19 @@ def configure_cmd(
 
     def go():
         acc = read_json(accuracy, "--accuracy") if accuracy is not None else None
+        if edge_models is not None:
+            from sixd_export.edge_models import add_edge_models
+            if not edge_models.is_dir():
+                raise SixdError(f"--edge-models {edge_models}: not a folder; give the BOP models folder")
+            add_edge_models(bundle, edge_models, faces=edge_faces, refine=True if refine is None else refine)
         m = configure_bundle(bundle, views=views, default_mode=default_mode, translation=translation, accuracy=acc,
-                             diffusion_views=diffusion_views, steps=steps)
+                             diffusion_views=diffusion_views, steps=steps,
+                             refine=None if edge_models is not None else refine)
+        e = m.edges
         console.print(f"{escape(str(bundle))}: default mode {m.default_mode}, translation {m.translation}, "
-                      f"views {m.views} (diffusion {m.diffusion_views}), {m.diffusion['ddim_steps']} DDIM steps",
-                      highlight=False)
+                      f"views {m.views} (diffusion {m.diffusion_views}), {m.diffusion['ddim_steps']} DDIM steps, "
+                      + (f"edge refinement {'on' if e['refine'] else 'off'} ({len(e['models'])} meshes)" if e
+                         else "no edge refinement"), highlight=False)
     run_guarded(go)
 
 

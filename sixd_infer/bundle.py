@@ -159,6 +159,7 @@ class Manifest:
     parity: dict = field(default_factory=dict)
     views: int = 1                  # test-time views of the heatmap path (roi.view_boxes); 1: the box alone
     diffusion_views: int = 1        # the diffusion path's: the views' median anchor and depth, one denoising
+    edges: dict = field(default_factory=dict)   # edge refinement: {} none, else EDGE_KEYS (check_edges)
     units: str = "mm"
 
     @property
@@ -244,13 +245,42 @@ class Manifest:
         dviews = d.get("diffusion_views", 1)
         if dviews not in VIEWS or isinstance(dviews, bool):
             raise _bad(where, "diffusion_views", f"must be one of {', '.join(map(str, VIEWS))}")
-        return cls(views=views, diffusion_views=dviews, objects=objects, roi_size=roi, heatmap_size=hm,
+        edges = check_edges(d.get("edges", {}), where, {o.obj_id for o in objects})
+        return cls(views=views, diffusion_views=dviews, edges=edges, objects=objects, roi_size=roi, heatmap_size=hm,
                    pad_ratio=_num(d, "pad_ratio", where, 1.0, 10.0), n_keypoints=n,
                    condition=_choice(d, "condition", where, CONDITIONS),
                    default_mode=_choice(d, "default_mode", where, MODES),
                    translation=_choice(d, "translation", where, TRANSLATIONS),
                    diffusion=diffusion, moc=moc, graphs={g: dict(graphs[g]) for g in GRAPHS},
                    precision={str(k): str(v) for k, v in precision.items()}, units="mm", **extra)
+
+
+def check_edges(e, where: str, obj_ids: set) -> dict:
+    """The manifest's `edges` record, validated: {} (no edge refinement) or {"refine": bool (on by
+    default), "iterations": 1..100, "first_radius": (0, 1] (share of the object's projected size),
+    "models": {BOP id: {"file", "sha256", "faces"}} (the meshes, .npz inside the bundle), "source": str}."""
+    ex = "sixd configure BUNDLE --edge-models MODELS_DIR"
+    if e == {}:
+        return {}
+    if not isinstance(e, dict):
+        raise _bad(where, "edges", "must be an object", ex)
+    if not isinstance(e.get("refine"), bool):
+        raise _bad(where, "edges.refine", "must be true or false", ex)
+    it = _num(e, "iterations", where, 1, 100, integer=True, prefix="edges.", export=ex)
+    fr = _num(e, "first_radius", where, 1e-3, 1.0, prefix="edges.", export=ex)
+    models = e.get("models")
+    if not isinstance(models, dict) or not models:
+        raise _bad(where, "edges.models", "must map object ids to mesh files", ex)
+    out = {}
+    for k, v in models.items():
+        if not (isinstance(k, str) and k.isdigit() and int(k) in obj_ids):
+            raise _bad(where, "edges.models", f"names {str(k)[:20]!r}, not an object of this bundle", ex)
+        if not isinstance(v, dict) or not isinstance(v.get("file"), str) or not _FILE_RE.match(v["file"]) \
+                or not isinstance(v.get("sha256"), str) or not _SHA256_RE.match(v["sha256"]):
+            raise _bad(where, f"edges.models.{k}", "must give a plain file name inside the bundle and its sha256", ex)
+        out[k] = {"file": v["file"], "sha256": v["sha256"],
+                  "faces": _num(v, "faces", where, 4, 10 ** 7, integer=True, prefix=f"edges.models.{k}.", export=ex)}
+    return {"refine": e["refine"], "iterations": it, "first_radius": fr, "models": out, "source": str(e.get("source", ""))[:500]}
 
 
 @dataclass(frozen=True)
@@ -450,6 +480,14 @@ def load_bundle(path: Path | str, verify: bool = True) -> Bundle:
             raise SixdError(f"bundle {path}: graph {g} is not a file inside the bundle; re-export it with `sixd export`")
         if verify and hashlib.sha256(f.read_bytes()).hexdigest() != m.graphs[g]["sha256"]:
             raise SixdError(f"bundle {path}: {f.name} does not match the manifest (sha256); re-export the bundle")
+    for k, e in m.edges.get("models", {}).items():
+        f = path / e["file"]
+        if f.is_symlink() or not f.is_file() or not _inside(f, path):
+            raise SixdError(f"bundle {path}: edge model {e['file']} is not a file inside the bundle; re-add it with "
+                            "`sixd configure BUNDLE --edge-models MODELS_DIR`")
+        if verify and hashlib.sha256(f.read_bytes()).hexdigest() != e["sha256"]:
+            raise SixdError(f"bundle {path}: {f.name} does not match the manifest (sha256); re-add it with "
+                            "`sixd configure BUNDLE --edge-models MODELS_DIR`")
     return Bundle(path, m)
 
 
@@ -632,10 +670,11 @@ def bundle_path(spec: str | int | Path, precision: str | None = None, model_dir:
 
 def configure_bundle(path: Path | str, *, views: int | None = None, default_mode: str | None = None,
                      translation: str | None = None, accuracy: dict | None = None,
-                     diffusion_views: int | None = None, steps: int | None = None) -> Manifest:
+                     diffusion_views: int | None = None, steps: int | None = None,
+                     refine: bool | None = None) -> Manifest:
     """Change a bundle's runtime choices in its manifest, in place: the heatmap path's test-time views,
-    the diffusion path's views and DDIM steps, the default mode, the translation, the accuracy record
-    (None: kept). The graphs are checked (sha256) and kept; the result is validated as any manifest is."""
+    the diffusion path's views and DDIM steps, the default mode, the translation, the accuracy record,
+    whether the edge refinement runs by default (None: kept). The graphs are checked (sha256) and kept; the result is validated as any manifest is."""
     for v in (views, diffusion_views):
         if v is not None:
             check_views(v)
@@ -649,6 +688,9 @@ def configure_bundle(path: Path | str, *, views: int | None = None, default_mode
     d = json.loads(b.manifest.to_json())
     if translation not in (None, "pnp") and not b.manifest.model_config.get("size_head"):
         raise SixdError(f"bundle {path}: translation {translation!r} needs a size head, which this network has not")
+    if refine is not None and not d.get("edges"):
+        raise SixdError(f"bundle {path} has no edge models: add them with `sixd configure {path} --edge-models "
+                        "MODELS_DIR` first")
     if steps is not None and steps > d["diffusion"]["K"]:
         raise SixdError(f"--steps {steps}: more DDIM steps than the schedule's K = {d['diffusion']['K']}")
     changed = {k: v for k, v in (("views", views), ("diffusion_views", diffusion_views), ("default_mode", default_mode),
@@ -656,6 +698,8 @@ def configure_bundle(path: Path | str, *, views: int | None = None, default_mode
     d.update(changed)
     if steps is not None:
         d["diffusion"]["ddim_steps"] = changed["ddim_steps"] = steps
+    if refine is not None:
+        d["edges"]["refine"] = changed["refine"] = bool(refine)
     if accuracy is not None:
         d["accuracy"] = accuracy
         changed["accuracy"] = "replaced"

@@ -13,6 +13,7 @@ import numpy as np
 
 from .bundle import GRAPHS, LIMITS, TRANSLATIONS, Bundle, ObjectSpec, load_bundle, resolve_bundle
 from .diffusion import cosine_alpha_bar, ddim_sample
+from .edges import image_gradients, load_edge_model, pose_region, refine_pose
 from .errors import SixdError
 from .moc import fit_moc, heatmap_argmax, sample_moc
 from .objects import resolve_obj
@@ -43,6 +44,7 @@ class Pose:
     timings_ms: dict = field(default_factory=dict)
     translation: str = "pnp"          # how t was found: "pnp", "size_head" or "fused" (PnP's ray, other depth)
     views: int = 1                    # test-time views whose keypoints and depths were combined
+    refine: dict | None = None        # edge refinement: accepted, edge scores before/after, steps; None: not run
 
     def to_dict(self) -> dict:
         return {"obj_id": self.obj_id, "obj_name": self.obj_name, "success": self.success,
@@ -54,7 +56,7 @@ class Pose:
                 "pnp": {"path": self.pnp_path, "n_inliers": int(self.n_inliers), "rmse_px": float(self.rmse_px),
                         "sample_spread_px": None if self.spread_px is None else float(self.spread_px),
                         "reason": self.reason},
-                "translation": self.translation, "views": self.views,
+                "translation": self.translation, "views": self.views, "refine": self.refine,
                 "timings_ms": {k: round(v, 3) for k, v in self.timings_ms.items()}}
 
 
@@ -119,6 +121,9 @@ class PoseEstimator:
         # the transformer graphs pick 1 or `threads` threads per input shape (AdaptiveSession); the
         # CNN always gains from every thread
         adaptive = threads > 1 and device == "cpu"
+        # edge refinement (edges.py): the bundle's meshes, read when an object is first refined
+        self.refine_default = bool(m.edges.get("refine"))
+        self.edge_models: dict = {}
         self.sessions = {g: AdaptiveSession(bundle.graph(g), threads) if adaptive and g != "initializer"
                          else make_session(bundle.graph(g), threads=threads, device=device)
                          for g in GRAPHS}
@@ -272,7 +277,8 @@ class PoseEstimator:
 
     def predict(self, image: np.ndarray, K: np.ndarray, bbox, *, obj: int | str | None = None,
                 diffusion: bool | None = None, steps: int | None = None, samples: int | None = None,
-                seed: int = 0, translation: str | None = None, views: int | None = None) -> Pose:
+                seed: int = 0, translation: str | None = None, views: int | None = None,
+                refine: bool | None = None) -> Pose:
         """6D pose of an object in an (H,W,3) uint8 **RGB** image (OpenCV reads BGR: convert first),
         given K (3,3) and its box [x,y,w,h] px.
 
@@ -282,11 +288,46 @@ class PoseEstimator:
         depth) or "fused" (to the geometric mean of both depths); None: the bundle's choice.
         views: test-time views of the heatmap path (roi.view_boxes: the box and jittered copies; their
         keypoints, in image px, and size-head depths combined by the median); None: the bundle's views.
+        refine: True moves the pose onto the image's edges (edges.py, the bundle's meshes), False leaves
+        the network's pose; None: the bundle's choice.
         """
         poses, tm = self.predict_batch(image, K, [bbox], None if obj is None else [obj], diffusion=diffusion,
-                                       steps=steps, samples=samples, seed=seed, translation=translation, views=views)
+                                       steps=steps, samples=samples, seed=seed, translation=translation, views=views,
+                                       refine=refine)
         poses[0].timings_ms = dict(tm)
         return poses[0]
+
+    def check_refine(self, refine: bool | None) -> bool:
+        """Whether to run the edge refinement: the bundle's choice unless told; a SixdError where told
+        to and the bundle has no meshes."""
+        if refine is None:
+            return self.refine_default
+        if refine and not self.bundle.manifest.edges:
+            raise SixdError(f"bundle {self.bundle.path} has no edge models to refine with: add them with "
+                            "`sixd configure BUNDLE --edge-models MODELS_DIR`, or leave out --refine")
+        return bool(refine)
+
+    def edge_model(self, oid: int):
+        """The EdgeModel of object oid from the bundle's meshes (read once), or None."""
+        if oid not in self.edge_models:
+            e = self.bundle.manifest.edges.get("models", {}).get(str(oid))
+            self.edge_models[oid] = None if e is None else load_edge_model(self.bundle.path / e["file"])
+        return self.edge_models[oid]
+
+    def refine(self, image: np.ndarray, pose: Pose) -> Pose:
+        """The pose moved so that its mesh's outer contour lies on the image's edges (edges.refine_pose),
+        in place; pose.refine records it. Poses without an estimate or a mesh are left alone."""
+        model = self.edge_model(pose.obj_id)
+        if model is None or not has_estimate(pose):
+            return pose
+        e = self.bundle.manifest.edges
+        grad = image_gradients(image, pose_region(model, pose.K, pose.R, pose.t))
+        res = refine_pose(model, grad, pose.K, pose.R, pose.t, iterations=e["iterations"],
+                          first_radius=e["first_radius"])
+        pose.R, pose.t = res.R, res.t
+        pose.refine = {"accepted": res.accepted, "edge_score_before": round(res.score_before, 4),
+                       "edge_score_after": round(res.score_after, 4), "steps": res.steps}
+        return pose
 
     def check_views(self, views: int | None, diffusion: bool) -> int:
         """The views to run: the bundle's for the path (views, diffusion_views) unless told."""
@@ -297,16 +338,20 @@ class PoseEstimator:
 
     def predict_batch(self, image: np.ndarray, K: np.ndarray, boxes, objs=None, *, diffusion: bool | None = None,
                       steps: int | None = None, samples: int | None = None, seed: int = 0,
-                      translation: str | None = None, views: int | None = None) -> tuple[list, dict]:
+                      translation: str | None = None, views: int | None = None,
+                      refine: bool | None = None) -> tuple[list, dict]:
         """All boxes of one image, of any objects of the bundle (objs: one name/id per box; default:
-        the estimator's obj_id), as one batch through the graphs (views crops per box), then PnP per box.
+        the estimator's obj_id), as one batch through the graphs (views crops per box), then PnP per
+        box [and the edge refinement per pose].
 
-        -> (list of Pose, timings in ms of the whole batch: roi, initializer, moc, encoder, ddim, pnp, total).
+        -> (list of Pose, timings in ms of the whole batch: roi, initializer, moc, encoder, ddim, pnp
+        [, refine], total).
         """
         tm: dict = {}
         t0 = time.perf_counter()
         check_options(steps, samples, seed)
         translation = self.check_translation(translation)
+        refine = self.check_refine(refine)
         if diffusion is None:
             diffusion = self.default_mode == "diffusion"
         V = self.check_views(views, diffusion)
@@ -351,6 +396,11 @@ class PoseEstimator:
             poses.append(self._solve(o, kp_img[i], smp_img[i], z[i], K, c[2], {}, t1, translation))
             poses[-1].views = V
         tm["pnp"] = (time.perf_counter() - t1) * 1e3
+        if refine:
+            t1 = time.perf_counter()
+            for p in poses:
+                self.refine(image, p)
+            tm["refine"] = (time.perf_counter() - t1) * 1e3
         tm["total"] = (time.perf_counter() - t0) * 1e3
         return poses, tm
 

@@ -71,12 +71,12 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
             steps: int | None = None, samples: int | None = None, seed: int = 0, threads: int = 2,
             device: str = "cpu", precision: str | None = None, translation: str | None = None,
             drop_failed: bool = False, views: int | None = None, verify: bool = True, verify_gate: float = 0.0,
-            progress: Callable[[int, int, BatchSummary], None] | None = None) -> BatchSummary:
+            refine: bool | None = None, progress: Callable[[int, int, BatchSummary], None] | None = None) -> BatchSummary:
     """Run every target of a BOP split; returns a summary. Rows are flushed image by image.
     A detection whose pose fails PnP's checks still gets a row when it has an estimate (R, t in
     front of the camera), scored detection score x 1e-6, so it ranks below every checked pose:
     BOP counts a missing estimate as wrong (drop_failed: write no row for it). views: test-time
-    views of the heatmap path (None: each bundle's).
+    views of the heatmap path (None: each bundle's). refine: the edge refinement (None: each bundle's).
     detections_path None: the boxes come from the detector bundle found in the lookup dirs
     (bundle.find_detector), run per image, each object's best boxes verified by its pose bundle
     (sixd_infer.verify; verify False: the detector's scores alone; verify_gate g: only the objects
@@ -97,6 +97,7 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
     estimators = object_estimators(ids, model_dir, precision, threads, device)
     for e in estimators.values():          # bad --views fail here, before any row
         e.check_views(views, e.default_mode == "diffusion" if diffusion is None else diffusion)
+        e.check_refine(refine)
     all_targets = ds.targets(targets_path)
     targets = [t for t in all_targets if t.obj_id in estimators]
     summary = BatchSummary()
@@ -129,7 +130,8 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
     settings = {**source, "objects": sorted(estimators), "bundles": bundles,
                 "graphs_sha256": sorted({e.bundle.manifest.graphs["initializer"]["sha256"] for e in estimators.values()}),
                 "diffusion": diffusion, "steps": steps, "samples": samples, "seed": seed,
-                "precision": precision, "translation": translation, "views": views,
+                "precision": precision, "translation": translation, "views": views, "refine": refine,
+                "bundle_refine": sorted({e.refine_default for e in estimators.values()}),
                 "bundle_views": sorted({e.bundle.manifest.views for e in estimators.values()}), "drop_failed": bool(drop_failed),
                 "targets": str(targets_path) if targets_path else None}
     size = ds.image_size                  # (width, height) of camera.json, read before any row is written
@@ -191,7 +193,7 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
                 # every detection of the image that this bundle serves, of any object, in one batch
                 poses, tm = est.predict_batch(rgb, K, [d.bbox for _, d in job], [o for o, _ in job],
                                               diffusion=diffusion, steps=steps, samples=samples, seed=seed,
-                                              translation=translation, views=views)
+                                              translation=translation, views=views, refine=refine)
                 for (oid, d), pose in zip(job, poses):
                     for s_, v in tm.items():
                         summary.timings_ms[oid][s_].append(v / len(job))
