@@ -201,11 +201,19 @@ def predict(
                 samples, device, threads, int8, translation, views, refine)
 
 
+def default_accuracy(manifest, obj_name: str, split: str) -> float | None:
+    """ADD(-S) % at 0.1 d of the bundle's default path (its default mode, refined when the bundle
+    refines by default and the record has that figure) for one object and split, or None."""
+    rec = (manifest.accuracy.get(obj_name) or {}).get(split, {})
+    if manifest.edges.get("refine") and manifest.default_mode in rec.get("edges", {}):
+        return rec["edges"][manifest.default_mode].get("add_s_01d")
+    return rec.get(manifest.default_mode, {}).get("add_s_01d")
+
+
 def accuracy_summary(manifest, obj_name: str) -> str:
-    """ADD(-S) at 0.1 d of the bundle's default mode for one object on the real and the synthetic
+    """ADD(-S) at 0.1 d of the bundle's default path for one object on the real and the synthetic
     split, from its manifest's accuracy record."""
-    acc = manifest.accuracy.get(obj_name) or {}
-    vals = [acc.get(k, {}).get(manifest.default_mode, {}).get("add_s_01d") for k in ("real_lmo", "synthetic")]
+    vals = [default_accuracy(manifest, obj_name, k) for k in ("real_lmo", "synthetic")]
     return " / ".join("-" if v is None else f"{v:.1f}" for v in vals) if any(v is not None for v in vals) else "-"
 
 

@@ -1,8 +1,7 @@
 """The meshes a bundle's edge refinement uses (sixd_infer.edges): each object's CAD model decimated
 to a few thousand faces (quadric decimation, Garland & Heckbert SIGGRAPH 1997, by the
-fast-simplification package), with each kept vertex coloured as its nearest original vertex, saved
-as edges_obj_XXXXXX.npz (vertices float32 mm, faces int32, colors float32 RGB [0, 1]) in the bundle
-and recorded with their sha256 in the manifest's `edges`.
+fast-simplification package), saved as edges_obj_XXXXXX.npz (vertices float32 mm, faces int32) in
+the bundle and recorded with their sha256 in the manifest's `edges`.
 
     add_edge_models(bundle_dir, models_dir, faces=3000)     # what `sixd configure --edge-models` runs
 """
@@ -21,16 +20,15 @@ from sixd_infer.errors import SixdError
 FACES = 3000
 
 
-def decimate(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None, n_faces: int = FACES):
-    """A mesh (V,3) mm, (F,3) [, colours (V,3) in [0, 1]] -> (vertices (V',3), faces (F',3), colours (V',3)
-    or None) with about n_faces faces (the mesh itself when it has no more)."""
+def decimate(vertices: np.ndarray, faces: np.ndarray, n_faces: int = FACES):
+    """A mesh (V,3) mm, (F,3) -> (vertices (V',3), faces (F',3)) with about n_faces faces (the mesh
+    itself when it has no more)."""
     try:
         import fast_simplification
     except ImportError:
         raise SixdError("--edge-models needs the fast-simplification package: pip install fast-simplification "
                         "(or the `train` extra)") from None
     import trimesh
-    from scipy.spatial import cKDTree
     v, f = np.asarray(vertices, np.float32), np.asarray(faces, np.int64)
     if len(f) > n_faces:
         v2, f2 = fast_simplification.simplify(v, f, target_reduction=1.0 - n_faces / len(f))
@@ -38,24 +36,19 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None,
         v2, f2 = np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.int64)
     else:
         v2, f2 = v, f
-    col = None
-    if colors is not None:
-        col = np.asarray(colors, np.float32)[cKDTree(v).query(v2)[1]]
-    return v2, f2, col
+    return v2, f2
 
 
 def read_model(path: Path):
-    """vertices (V,3) mm, faces (F,3), vertex colours (V,3) in [0, 1] or None, of a BOP model file."""
+    """vertices (V,3) mm and faces (F,3) of a BOP model file."""
     import trimesh
     try:
         m = trimesh.load(path, process=False, force="mesh")
     except Exception as e:  # trimesh raises many kinds on a bad file
         raise SixdError(f"model {path}: cannot read it as a mesh ({e.__class__.__name__})") from None
-    col = None
-    vc = getattr(m.visual, "vertex_colors", None)
-    if getattr(m.visual, "kind", None) == "vertex" and vc is not None and len(vc) == len(m.vertices):
-        col = np.asarray(vc)[:, :3] / 255.0
-    return np.asarray(m.vertices), np.asarray(m.faces), col
+    if not hasattr(m, "faces") or len(m.faces) < 4:
+        raise SixdError(f"model {path}: no triangle mesh in it")
+    return np.asarray(m.vertices), np.asarray(m.faces)
 
 
 def add_edge_models(bundle: Path | str, models_dir: Path | str, faces: int = FACES, refine: bool = True,
@@ -72,19 +65,16 @@ def add_edge_models(bundle: Path | str, models_dir: Path | str, faces: int = FAC
         if not src.is_file():
             raise SixdError(f"no model {src} for {o.obj_name}: give --edge-models the BOP models folder "
                             "(obj_XXXXXX.ply in mm)")
-        v, f, col = decimate(*read_model(src), n_faces=int(faces))
-        EdgeModel.from_mesh(v, f, col)                         # checks the mesh
+        v, f = decimate(*read_model(src), n_faces=int(faces))
+        EdgeModel.from_mesh(v, f)                              # checks the mesh
         name = f"edges_obj_{o.obj_id:06d}.npz"
-        arrays = {"vertices": v.astype(np.float32), "faces": f.astype(np.int32)}
-        if col is not None:
-            arrays["colors"] = col.astype(np.float32)
-        np.savez_compressed(bundle / name, **arrays)
+        np.savez_compressed(bundle / name, vertices=v.astype(np.float32), faces=f.astype(np.int32))
         models[str(o.obj_id)] = {"file": name, "sha256": hashlib.sha256((bundle / name).read_bytes()).hexdigest(),
                                  "faces": int(len(f))}
     d = json.loads(b.manifest.to_json())
     d["edges"] = {"refine": bool(refine), "iterations": int(iterations), "first_radius": float(first_radius),
                   "models": models, "source": f"{models_dir.name}/obj_XXXXXX.ply, quadric decimation to {faces} "
-                                              "faces (fast-simplification), nearest-vertex colours"}
+                                              "faces (fast-simplification)"}
     m = Manifest.from_json(json.dumps(d), str(bundle))
     (bundle / MANIFEST).write_text(m.to_json())
     clear_index()

@@ -5,13 +5,14 @@ Drummond & Cipolla ("Real-time visual tracking of complex structures", PAMI 2002
 along the outer silhouette of the mesh projected at the pose, search along each point's image
 normal for the strongest edge whose gradient is parallel to that normal, and solve for the 6D
 motion that moves the points onto those edges (Gauss-Newton on the normal distances, Tukey
-weights, Levenberg damping), coarse to fine over the search radius.
+weights, Levenberg damping, and a weak prior that holds the mesh near where it started), coarse
+to fine over the search radius. The refined pose is kept when more of its contour lies on edges.
 
 numpy + cv2 only. Conventions: x_cam = R @ x_model + t, t in mm, pixels (u, v) as in OpenCV; the
 image is (H, W, 3) uint8 RGB.
 
     model = EdgeModel.from_mesh(vertices_mm, faces)
-    grad = image_gradients(image, box)                 # once per image region
+    grad = image_gradients(image, pose_region(model, K, R, t))
     res = refine_pose(model, grad, K, R, t)            # EdgeResult: R, t, score_before, score_after
 """
 from __future__ import annotations
@@ -24,22 +25,22 @@ import numpy as np
 
 from .errors import SixdError
 
-# Defaults (measured on the held-out renders; docs/EXPERIMENTS.md "Edge refinement").
+# Defaults, chosen on the held-out renders (docs/EXPERIMENTS.md, "Edge refinement").
 ITERATIONS = 8            # Gauss-Newton steps; the search radius shrinks linearly over them
-FIRST_RADIUS = 0.08       # the first step's search radius as a share of the object's projected size
+FIRST_RADIUS = 0.08       # the first step's search radius, share of the object's projected size
 LAST_RADIUS_PX = 3.0      # the last step's search radius px
 MIN_RADIUS_PX = 4.0       # the first radius is never below this
 STEP_PX = 2.0             # contour sample spacing px
-COS_MIN = 0.7             # an edge counts when |gradient . normal| >= COS_MIN |gradient|
-EDGE_PERCENTILE = 75.0    # an edge is stronger than this percentile of the region's gradient magnitude
+COS_MIN = 0.7             # an edge counts where |gradient . normal| >= COS_MIN |gradient|
+EDGE_PERCENTILE = 75.0    # ... and |gradient . normal| exceeds this percentile of the region's magnitude
+NEAR_WEIGHT = 1.0         # an edge at offset s of radius r weighs (1 - NEAR_WEIGHT (s / (r + 1))^2) x its strength
+SUBPIXEL = True           # bilinear samples along the normal and a parabola's vertex; False: nearest pixels
 TUKEY_C = 4.685           # Tukey's biweight constant (95 % efficiency), in MAD-scaled px
-DAMPING = 0.1             # Levenberg: diag(A) * DAMPING added to the normal equations
+DAMPING = 0.1             # Levenberg: diag(A) x DAMPING added to the normal equations
+PRIOR = 0.2               # the prior's total weight, as a share of the matched edge points' count
+PRIOR_POINTS = 32         # mesh vertices the prior holds near their pixels at the start
 MIN_POINTS = 12           # fewer edge matches than this end the refinement
 SCORE_RADIUS_PX = 2       # edge_score: an edge within this distance of a contour point
-SIDE_MARGIN = -1.0        # > -1: an edge counts only where the colour just inside it is nearer the mesh's
-                          # colour (cosine of RGB vectors) than the colour just outside, by this margin
-SIDE_PX = 2.0             # how far inside / outside the edge the colours are read
-NEAR_WEIGHT = 0.5         # edge_offsets: an edge at offset s weighs (1 - NEAR_WEIGHT s^2 / r^2) x its strength
 
 
 @dataclass(frozen=True)
@@ -53,13 +54,12 @@ class EdgeModel:
     face_centers: np.ndarray
     adjacency: np.ndarray
     adjacency_edges: np.ndarray
-    colors: np.ndarray | None = None      # (V,3) float RGB [0, 1] per vertex, or None
 
     @classmethod
-    def from_mesh(cls, vertices, faces, colors=None) -> "EdgeModel":
-        """From a closed triangle mesh: vertices (V,3) mm, faces (F,3) int vertex indices [, colors
-        (V,3) RGB in [0, 1]]. Faces that share an edge are paired in sorted order of the edge (an edge
-        of more than two faces pairs them in turn)."""
+    def from_mesh(cls, vertices, faces) -> "EdgeModel":
+        """From a closed triangle mesh: vertices (V,3) mm, faces (F,3) int vertex indices. Faces that
+        share an edge are paired in sorted order of the edge (an edge of more than two faces pairs
+        them in turn)."""
         v = np.asarray(vertices, np.float64)
         f = np.asarray(faces, np.int64)
         if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or len(f) < 4 \
@@ -73,17 +73,16 @@ class EdgeModel:
         order = np.argsort(key, kind="stable")
         same = np.flatnonzero(key[order][1:] == key[order][:-1])
         pairs = np.stack([order[same], order[same + 1]], 1)
-        col = None if colors is None else np.asarray(colors, np.float64).reshape(len(v), 3)
-        return cls(v, f, nrm, tri.mean(1), pairs // 3, edges[pairs[:, 0]], col)
+        return cls(v, f, nrm, tri.mean(1), pairs // 3, edges[pairs[:, 0]])
 
 
 def load_edge_model(path: str | Path) -> EdgeModel:
-    """An edge model from an .npz with `vertices` (V,3) float mm and `faces` (F,3) int (a bundle's meshes/)."""
+    """An edge model from an .npz with `vertices` (V,3) float mm and `faces` (F,3) int (a bundle's)."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            return EdgeModel.from_mesh(z["vertices"], z["faces"], z["colors"] if "colors" in z else None)
+            return EdgeModel.from_mesh(z["vertices"], z["faces"])
     except (OSError, KeyError, ValueError) as e:
-        raise SixdError(f"edge model {path}: cannot read it ({e.__class__.__name__}); re-add it with "
+        raise SixdError(f"edge model {path}: cannot read it ({e.__class__.__name__}); add it again with "
                         "`sixd configure BUNDLE --edge-models MODELS_DIR`") from None
 
 
@@ -98,7 +97,6 @@ class Gradients:
     x0: int
     y0: int
     threshold: float
-    smooth: np.ndarray | None = None     # (h,w,3) float32 the smoothed region, RGB 0..255
 
 
 def image_gradients(image: np.ndarray, region=None) -> Gradients:
@@ -109,15 +107,14 @@ def image_gradients(image: np.ndarray, region=None) -> Gradients:
         int(np.clip(np.ceil(region[2]), 1, W)), int(np.clip(np.ceil(region[3]), 1, H)))
     x1, y1 = max(x1, x0 + 1), max(y1, y0 + 1)
     g = cv2.GaussianBlur(image[y0:y1, x0:x1].astype(np.float32), (0, 0), 1.0, borderType=cv2.BORDER_REPLICATE)
-    if g.ndim == 2:
-        g = g[..., None]
+    g = g.reshape(g.shape[0], g.shape[1], -1)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3).reshape(g.shape)
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3).reshape(g.shape)
     mag = gx * gx + gy * gy
     ch = mag.argmax(-1)[..., None]
     gx, gy = np.take_along_axis(gx, ch, -1)[..., 0], np.take_along_axis(gy, ch, -1)[..., 0]
     thr = float(np.sqrt(np.percentile(np.take_along_axis(mag, ch, -1), EDGE_PERCENTILE)))
-    return Gradients(gx, gy, x0, y0, thr, g if g.shape[-1] == 3 else None)
+    return Gradients(gx, gy, x0, y0, thr)
 
 
 def project(X: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -125,20 +122,28 @@ def project(X: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.stack([K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2], K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]], 1)
 
 
+def pose_region(model: EdgeModel, K: np.ndarray, R: np.ndarray, t: np.ndarray, margin: float = 0.25):
+    """[x0, y0, x1, y1] px: the mesh's projected box at the pose, grown by `margin` of its size on
+    every side plus 8 px (the refinement's search reach)."""
+    pv = project(model.vertices @ R.T + t, K)
+    lo, hi = pv.min(0), pv.max(0)
+    pad = margin * (hi - lo).max() + 8
+    return [lo[0] - pad, lo[1] - pad, hi[0] + pad, hi[1] + pad]
+
+
 def contour_points(model: EdgeModel, R: np.ndarray, t: np.ndarray, K: np.ndarray, step_px: float = STEP_PX):
     """Points on the outer silhouette of the mesh at pose (R, t): model points X (P,3) mm, their
-    pixels p (P,2) and outward unit normals n (P,2); None when the mesh is behind the camera or
-    projects to no silhouette. The contour generator (edges between a front- and a back-facing face)
-    is sampled every step_px; a sample is on the outer silhouette when one side of it is outside
-    every contour-generator line (a flood fill of the canvas from its corner)."""
+    pixels p (P,2) and outward unit normals n (P,2); None when the mesh is not all in front of the
+    camera or projects to no silhouette. The contour generator (edges between a front- and a
+    back-facing face) is sampled every step_px; a sample is on the outer silhouette when one side
+    of it is outside every contour-generator line (a flood fill of the canvas from its corner)."""
     c = -R.T @ t                                   # camera centre in model coordinates
     front = np.einsum("ij,ij->i", model.face_normals, model.face_centers - c) < 0
     e = model.adjacency_edges[front[model.adjacency[:, 0]] != front[model.adjacency[:, 1]]]
     if len(e) == 0:
         return None
     A, B = model.vertices[e[:, 0]], model.vertices[e[:, 1]]
-    za, zb = A @ R[2] + t[2], B @ R[2] + t[2]
-    if min(za.min(), zb.min()) <= 1e-3:
+    if min((A @ R[2]).min(), (B @ R[2]).min()) + t[2] <= 1e-3:
         return None
     pa, pb = project(A @ R.T + t, K), project(B @ R.T + t, K)
     L = np.linalg.norm(pb - pa, axis=1)
@@ -149,78 +154,64 @@ def contour_points(model: EdgeModel, R: np.ndarray, t: np.ndarray, K: np.ndarray
     p = pa[idx] + (pb[idx] - pa[idx]) * frac[:, None]
     d = (pb - pa)[idx] / np.maximum(L[idx], 1e-9)[:, None]
     nrm = np.stack([-d[:, 1], d[:, 0]], 1)
-    col = None
-    if model.colors is not None:
-        ca, cb = model.colors[e[:, 0]], model.colors[e[:, 1]]
-        col = ca[idx] + (cb[idx] - ca[idx]) * frac[:, None]
     lo = np.floor(np.minimum(pa.min(0), pb.min(0))) - 6
     hi = np.ceil(np.maximum(pa.max(0), pb.max(0))) + 7
     W, H = int(hi[0] - lo[0]), int(hi[1] - lo[1])
     if W * H > 16_000_000:
         return None
     canvas = np.zeros((H, W), np.uint8)
-    segs = np.round(np.stack([pa, pb], 1) - lo).astype(np.int32)
-    cv2.polylines(canvas, list(segs), False, 1, lineType=cv2.LINE_8)
+    cv2.polylines(canvas, list(np.round(np.stack([pa, pb], 1) - lo).astype(np.int32)), False, 1, lineType=cv2.LINE_8)
     cv2.floodFill(canvas, np.zeros((H + 2, W + 2), np.uint8), (0, 0), 2, flags=4)
     outside = canvas == 2
 
     def out(q):
         qi = np.round(q - lo).astype(np.int64)
-        np.clip(qi[:, 0], 0, W - 1, out=qi[:, 0])
-        np.clip(qi[:, 1], 0, H - 1, out=qi[:, 1])
-        return outside[qi[:, 1], qi[:, 0]]
+        return outside[np.clip(qi[:, 1], 0, H - 1), np.clip(qi[:, 0], 0, W - 1)]
 
     a, b = out(p + 2 * nrm), out(p - 2 * nrm)
     keep = a != b
     nrm = np.where(b[:, None], -nrm, nrm)           # outward: towards the outside side
-    return X[keep], p[keep], nrm[keep], None if col is None else col[keep]
+    return X[keep], p[keep], nrm[keep]
 
 
 def bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """img (h,w[,c]) sampled at float pixel positions x, y (any shape), clamped to the image."""
+    """img (h,w) sampled at float pixel positions x, y (any shape), clamped to the image."""
     h, w = img.shape[:2]
     x = np.clip(x, 0, w - 1.001)
     y = np.clip(y, 0, h - 1.001)
     x0, y0 = x.astype(np.int64), y.astype(np.int64)
     fx, fy = x - x0, y - y0
-    if img.ndim == 3:
-        fx, fy = fx[..., None], fy[..., None]
     return ((img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx) * (1 - fy)
             + (img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx) * fy)
 
 
-def edge_offsets(grad: Gradients, p: np.ndarray, nrm: np.ndarray, radius: int, col: np.ndarray | None = None):
+def edge_offsets(grad: Gradients, p: np.ndarray, nrm: np.ndarray, radius: int):
     """For points p (P,2) px with unit normals (P,2): the signed offset px along the normal to the
-    strongest edge within `radius` px whose gradient is parallel to the normal (COS_MIN), favouring
-    near ones (NEAR_WEIGHT), placed to a fraction of a pixel by a parabola through the gradient
-    along the normal (bilinear samples every 1 px), and that edge's strength (0 where there is none)."""
+    strongest edge within `radius` px whose gradient is parallel to the normal (COS_MIN,
+    EDGE_PERCENTILE), favouring near ones (NEAR_WEIGHT), placed to a fraction of a pixel by a
+    parabola through the gradient along the normal (SUBPIXEL), and that edge's strength (0: none)."""
     h, w = grad.gx.shape
     s = np.arange(-radius, radius + 1, dtype=np.float64)
     q = p[:, None, :] - [grad.x0, grad.y0] + s[None, :, None] * nrm[:, None, :]
+    if not SUBPIXEL:
+        q = np.rint(q)
     ok = (q[..., 0] >= 0) & (q[..., 0] <= w - 1) & (q[..., 1] >= 0) & (q[..., 1] <= h - 1)
     ex, ey = bilinear(grad.gx, q[..., 0], q[..., 1]), bilinear(grad.gy, q[..., 0], q[..., 1])
     dot = np.abs(ex * nrm[:, None, 0] + ey * nrm[:, None, 1])
     strong = ok & (dot >= COS_MIN * np.sqrt(ex * ex + ey * ey)) & (dot > grad.threshold)
-    if SIDE_MARGIN > -1 and col is not None and grad.smooth is not None:
-        def colour_cos(sign):
-            r = q + sign * SIDE_PX * nrm[:, None, :]
-            c = bilinear(grad.smooth, r[..., 0], r[..., 1])
-            return (c * col[:, None, :]).sum(-1) / (np.linalg.norm(c, axis=-1) * np.linalg.norm(col, axis=-1)[:, None] + 1e-6)
-        strong &= colour_cos(-1) > colour_cos(1) + SIDE_MARGIN
     e = np.where(strong, dot, 0.0) * np.maximum(1 - NEAR_WEIGHT * (s / (max(radius, 1) + 1)) ** 2, 1e-3)[None]
     rows = np.arange(len(p))
     k = e.argmax(1)
-    # sub-pixel: the vertex of the parabola through the gradient at k - 1, k, k + 1
     km, kp = np.maximum(k - 1, 0), np.minimum(k + 1, len(s) - 1)
     a, b, c = dot[rows, km], dot[rows, k], dot[rows, kp]
     den = a - 2 * b + c
-    frac = np.where((k > 0) & (k < len(s) - 1) & (den < 0), 0.5 * (a - c) / np.where(den < 0, den, -1.0), 0.0)
+    frac = np.where(SUBPIXEL & (k > 0) & (k < len(s) - 1) & (den < 0), 0.5 * (a - c) / np.where(den < 0, den, -1.0), 0.0)
     return s[k] + np.clip(frac, -0.5, 0.5), e[rows, k]
 
 
 def normal_jacobian(X_cam: np.ndarray, nrm: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(P,6) d(n . pixel) / d(omega, v) for camera-frame points X_cam (P,3) mm under the motion
-    x -> exp([omega]x) x + v (omega radians, v mm), with image normals nrm (P,2)."""
+    x -> exp([omega]x) x + v (omega radians, v mm), with image directions nrm (P,2)."""
     x, y, z = X_cam[:, 0], X_cam[:, 1], X_cam[:, 2]
     du = np.stack([K[0, 0] / z, np.zeros_like(z), -K[0, 0] * x / z ** 2], 1)     # d u / d X_cam
     dv = np.stack([np.zeros_like(z), K[1, 1] / z, -K[1, 1] * y / z ** 2], 1)
@@ -228,26 +219,44 @@ def normal_jacobian(X_cam: np.ndarray, nrm: np.ndarray, K: np.ndarray) -> np.nda
     return np.concatenate([np.cross(X_cam, g), g], 1)        # d/d omega of g . (omega x X) = X x g
 
 
-def solve_update(J: np.ndarray, r: np.ndarray, rounds: int = 3) -> np.ndarray:
-    """The damped, Tukey-reweighted least-squares solution delta (6,) of J delta = r (P,6), (P,)."""
+def prior_points(model: EdgeModel) -> np.ndarray:
+    """The PRIOR_POINTS (or so) mesh vertices the prior holds, (Q,3) mm."""
+    return model.vertices[:: max(1, len(model.vertices) // PRIOR_POINTS)]
+
+
+def prior_rows(X_cam: np.ndarray, anchors_px: np.ndarray, K: np.ndarray):
+    """The prior's rows: the Jacobian (2Q,6) of the pixels of camera-frame points X_cam (Q,3) mm (x
+    rows, then y rows) and the residuals (2Q,) px from their pixels now to anchors_px (Q,2)."""
+    p = project(X_cam, K)
+    ex, ey = np.tile([1.0, 0.0], (len(X_cam), 1)), np.tile([0.0, 1.0], (len(X_cam), 1))
+    return (np.concatenate([normal_jacobian(X_cam, ex, K), normal_jacobian(X_cam, ey, K)]),
+            np.concatenate([anchors_px[:, 0] - p[:, 0], anchors_px[:, 1] - p[:, 1]]))
+
+
+def solve_update(J: np.ndarray, r: np.ndarray, Jp: np.ndarray | None = None, rp: np.ndarray | None = None,
+                 wp: float = 0.0, rounds: int = 3) -> np.ndarray:
+    """The damped, Tukey-reweighted least-squares solution delta (6,) of J delta = r (P,6), (P,) px,
+    with prior rows Jp delta = rp (Q,6), (Q,) of fixed weight wp each."""
     delta = np.zeros(J.shape[1])
     for _ in range(rounds):
         rr = r - J @ delta
-        scale = max(1.0, 1.4826 * float(np.median(np.abs(rr))))
-        u = rr / (TUKEY_C * scale)
+        u = rr / (TUKEY_C * max(1.0, 1.4826 * float(np.median(np.abs(rr)))))
         w = np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
-        A = (J * w[:, None]).T @ J
-        A += np.diag(np.diag(A) * DAMPING + 1e-9)
-        delta = np.linalg.solve(A, (J * w[:, None]).T @ r)
+        A, b = (J * w[:, None]).T @ J, (J * w[:, None]).T @ r
+        if Jp is not None and wp > 0:
+            A, b = A + wp * Jp.T @ Jp, b + wp * Jp.T @ rp
+        delta = np.linalg.solve(A + np.diag(np.diag(A) * DAMPING + 1e-9), b)
     return delta
 
 
-def edge_score(model: EdgeModel, grad: Gradients, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> float:
-    """Share of the outer-contour points with a parallel edge within SCORE_RADIUS_PX (0 when none)."""
-    c = contour_points(model, R, t, K)
+def edge_score(model: EdgeModel, grad: Gradients, K: np.ndarray, R: np.ndarray, t: np.ndarray,
+               contour=None) -> float:
+    """Share of the outer-contour points with a parallel edge within SCORE_RADIUS_PX (0 when none);
+    contour: contour_points(model, R, t, K) when already computed."""
+    c = contour_points(model, R, t, K) if contour is None else contour
     if c is None or len(c[0]) < MIN_POINTS:
         return 0.0
-    return float(np.mean(edge_offsets(grad, c[1], c[2], SCORE_RADIUS_PX, c[3])[1] > 0))
+    return float(np.mean(edge_offsets(grad, c[1], c[2], SCORE_RADIUS_PX)[1] > 0))
 
 
 @dataclass
@@ -264,40 +273,41 @@ class EdgeResult:
 
 
 def refine_pose(model: EdgeModel, grad: Gradients, K: np.ndarray, R: np.ndarray, t: np.ndarray,
-                iterations: int = ITERATIONS, first_radius: float = FIRST_RADIUS) -> EdgeResult:
+                iterations: int | None = None, first_radius: float | None = None) -> EdgeResult:
     """Move the pose (R (3,3), t (3,) mm) so that the mesh's outer contour lies on the image edges
-    (module docstring). The refined pose is taken when its edge_score is at least the input's."""
+    (module docstring); the refined pose is taken when its edge_score is at least the input's.
+    iterations, first_radius: None for ITERATIONS, FIRST_RADIUS."""
+    iterations = ITERATIONS if iterations is None else int(iterations)
+    first_radius = FIRST_RADIUS if first_radius is None else float(first_radius)
     R0, t0 = np.asarray(R, np.float64), np.asarray(t, np.float64).reshape(3)
-    R1, t1 = R0.copy(), t0.copy()
     if t0[2] <= 0:
         return EdgeResult(R0, t0, 0.0, 0.0, False, 0)
     pv = project(model.vertices @ R0.T + t0, K)
     size = float(np.sqrt(max(np.prod(pv.max(0) - pv.min(0)), 1.0)))
-    steps = 0
+    Q = prior_points(model)
+    anchors = project(Q @ R0.T + t0, K)
+    R1, t1, steps, s0 = R0, t0, 0, None
     for radius in np.linspace(max(MIN_RADIUS_PX, first_radius * size), LAST_RADIUS_PX, iterations):
         c = contour_points(model, R1, t1, K)
+        if s0 is None:
+            s0 = edge_score(model, grad, K, R0, t0, c)
         if c is None or len(c[0]) < MIN_POINTS:
             break
-        X, p, nrm, col = c
-        off, strength = edge_offsets(grad, p, nrm, int(round(radius)), col)
+        X, p, nrm = c
+        off, strength = edge_offsets(grad, p, nrm, int(round(radius)))
         hit = strength > 0
         if hit.sum() < MIN_POINTS:
             break
-        delta = solve_update(normal_jacobian(X[hit] @ R1.T + t1, nrm[hit], K), off[hit])
+        Jp, rp = prior_rows(Q @ R1.T + t1, anchors, K)
+        delta = solve_update(normal_jacobian(X[hit] @ R1.T + t1, nrm[hit], K), off[hit], Jp, rp,
+                             PRIOR * hit.sum() / len(rp))
         dR = cv2.Rodrigues(delta[:3].reshape(3, 1))[0]
         R1, t1 = dR @ R1, dR @ t1 + delta[3:]
         steps += 1
         if t1[2] <= 0:
-            return EdgeResult(R0, t0, 0.0, 0.0, False, steps)
-    s0, s1 = edge_score(model, grad, K, R0, t0), edge_score(model, grad, K, R1, t1)
-    ok = steps > 0 and s1 >= s0
+            return EdgeResult(R0, t0, s0, 0.0, False, steps)
+    if steps == 0:
+        return EdgeResult(R0, t0, s0 or 0.0, s0 or 0.0, False, 0)
+    s1 = edge_score(model, grad, K, R1, t1)
+    ok = s1 >= s0
     return EdgeResult(R1 if ok else R0, t1 if ok else t0, s0, s1, ok, steps)
-
-
-def pose_region(model: EdgeModel, K: np.ndarray, R: np.ndarray, t: np.ndarray, margin: float = 0.25):
-    """[x0, y0, x1, y1] px: the mesh's projected box at the pose, grown by `margin` of its size on
-    every side plus 8 px (the refinement's search reach)."""
-    pv = project(model.vertices @ R.T + t, K)
-    lo, hi = pv.min(0), pv.max(0)
-    pad = margin * (hi - lo).max() + 8
-    return [lo[0] - pad, lo[1] - pad, hi[0] + pad, hi[1] + pad]

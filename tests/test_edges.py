@@ -59,8 +59,8 @@ def test_contour_points_lie_on_a_spheres_analytic_silhouette_with_outward_normal
     r, d = 50.0, 600.0
     mesh = trimesh.creation.icosphere(subdivisions=4, radius=r)
     m = edges.EdgeModel.from_mesh(mesh.vertices, mesh.faces)
-    X, p, nrm, col = edges.contour_points(m, np.eye(3), np.array([0, 0, d]), K)
-    assert col is None and len(p) > 100
+    X, p, nrm = edges.contour_points(m, np.eye(3), np.array([0, 0, d]), K)
+    assert len(p) > 100
     radial = p - K[:2, 2]
     rho = np.linalg.norm(radial, axis=1)
     expect = K[0, 0] * r / np.sqrt(d * d - r * r)
@@ -171,7 +171,7 @@ def test_the_shipped_bundle_carries_its_meshes_checked_by_sha256(tmp_path):
     assert b.manifest.edges["refine"] is True and set(b.manifest.edges["models"]) == {str(o) for o in b.obj_ids}
     for rec in b.manifest.edges["models"].values():
         m = edges.load_edge_model(LMO8 / rec["file"])
-        assert len(m.faces) == rec["faces"] and m.colors is not None and 1000 <= len(m.faces) <= 5000
+        assert len(m.faces) == rec["faces"] and 1000 <= len(m.faces) <= 5000
     bad = tmp_path / "lmo8"
     shutil.copytree(LMO8, bad)
     f = bad / e["models"]["9"]["file"]
