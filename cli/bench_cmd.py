@@ -16,7 +16,8 @@ from .main import app, console, run_guarded
 
 STAGE_LABELS = {"roi": "ROI preparation", "initializer": "initializer", "keypoints": "heatmap argmax",
                 "moc": "MoC fit + sampling",
-                "encoder": "encoder", "ddim": "DDIM loop", "pnp": "PnP", "total": "total"}
+                "encoder": "encoder", "ddim": "DDIM loop", "pnp": "PnP", "refine": "edge refinement",
+                "total": "total"}
 
 
 def _ms(s: dict | None) -> str:

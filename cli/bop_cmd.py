@@ -85,7 +85,7 @@ def bop(
         console.print(t)
         tt = Table(title="per-stage time, ms (median / p90)")
         tt.add_column("object")
-        stages = ["roi", "initializer", "moc", "encoder", "ddim", "keypoints", "pnp", "total"]
+        stages = ["roi", "initializer", "moc", "encoder", "ddim", "keypoints", "pnp", "refine", "total"]
         table = s.timing_table()
         present = [st for st in stages if any(st in v for v in table.values())]
         for st in present:

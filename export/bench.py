@@ -57,7 +57,7 @@ import numpy as np
 from sixd_infer.errors import SixdError
 from sixd_infer.images import read_rgb
 
-STAGES = ("roi", "initializer", "moc", "encoder", "ddim", "pnp", "refine", "total")
+STAGES = ("roi", "initializer", "moc", "encoder", "ddim", "pnp", "total")   # + "refine" where the bundle refines
 GRAPH_OPS = ("Conv", "ConvTranspose", "MatMul", "Gemm", "MultiHeadAttention")
 SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512vl", "avx512_vnni",
               "avx512_bf16", "avx_vnni", "amx_tile", "amx_bf16", "amx_int8", "neon", "asimd", "sve")

@@ -26,7 +26,7 @@ import numpy as np
 from .errors import SixdError
 
 # Defaults, chosen on the held-out renders (docs/EXPERIMENTS.md, "Edge refinement").
-ITERATIONS = 8            # Gauss-Newton steps; the search radius shrinks linearly over them
+ITERATIONS = 5            # Gauss-Newton steps; the search radius shrinks linearly over them
 FIRST_RADIUS = 0.08       # the first step's search radius, share of the object's projected size
 LAST_RADIUS_PX = 3.0      # the last step's search radius px
 MIN_RADIUS_PX = 4.0       # the first radius is never below this
@@ -97,6 +97,13 @@ class Gradients:
     x0: int
     y0: int
     threshold: float
+
+    @property
+    def gxy(self) -> np.ndarray:
+        """(h,w,2) float32: gx and gy side by side (one lookup per sample)."""
+        if "_gxy" not in self.__dict__:
+            object.__setattr__(self, "_gxy", np.ascontiguousarray(np.stack([self.gx, self.gy], -1)))
+        return self.__dict__["_gxy"]
 
 
 def image_gradients(image: np.ndarray, region=None) -> Gradients:
@@ -175,12 +182,14 @@ def contour_points(model: EdgeModel, R: np.ndarray, t: np.ndarray, K: np.ndarray
 
 
 def bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """img (h,w) sampled at float pixel positions x, y (any shape), clamped to the image."""
+    """img (h,w[,c]) sampled at float pixel positions x, y (any shape), clamped to the image."""
     h, w = img.shape[:2]
     x = np.clip(x, 0, w - 1.001)
     y = np.clip(y, 0, h - 1.001)
     x0, y0 = x.astype(np.int64), y.astype(np.int64)
     fx, fy = x - x0, y - y0
+    if img.ndim == 3:
+        fx, fy = fx[..., None], fy[..., None]
     return ((img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx) * (1 - fy)
             + (img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx) * fy)
 
@@ -196,7 +205,8 @@ def edge_offsets(grad: Gradients, p: np.ndarray, nrm: np.ndarray, radius: int):
     if not SUBPIXEL:
         q = np.rint(q)
     ok = (q[..., 0] >= 0) & (q[..., 0] <= w - 1) & (q[..., 1] >= 0) & (q[..., 1] <= h - 1)
-    ex, ey = bilinear(grad.gx, q[..., 0], q[..., 1]), bilinear(grad.gy, q[..., 0], q[..., 1])
+    gq = bilinear(grad.gxy, q[..., 0], q[..., 1])
+    ex, ey = gq[..., 0], gq[..., 1]
     dot = np.abs(ex * nrm[:, None, 0] + ey * nrm[:, None, 1])
     strong = ok & (dot >= COS_MIN * np.sqrt(ex * ex + ey * ey)) & (dot > grad.threshold)
     e = np.where(strong, dot, 0.0) * np.maximum(1 - NEAR_WEIGHT * (s / (max(radius, 1) + 1)) ** 2, 1e-3)[None]
@@ -216,7 +226,8 @@ def normal_jacobian(X_cam: np.ndarray, nrm: np.ndarray, K: np.ndarray) -> np.nda
     du = np.stack([K[0, 0] / z, np.zeros_like(z), -K[0, 0] * x / z ** 2], 1)     # d u / d X_cam
     dv = np.stack([np.zeros_like(z), K[1, 1] / z, -K[1, 1] * y / z ** 2], 1)
     g = nrm[:, :1] * du + nrm[:, 1:] * dv                                          # (P,3)
-    return np.concatenate([np.cross(X_cam, g), g], 1)        # d/d omega of g . (omega x X) = X x g
+    xg = np.stack([y * g[:, 2] - z * g[:, 1], z * g[:, 0] - x * g[:, 2], x * g[:, 1] - y * g[:, 0]], 1)
+    return np.concatenate([xg, g], 1)                        # d/d omega of g . (omega x X) = X x g
 
 
 def prior_points(model: EdgeModel) -> np.ndarray:
@@ -228,8 +239,9 @@ def prior_rows(X_cam: np.ndarray, anchors_px: np.ndarray, K: np.ndarray):
     """The prior's rows: the Jacobian (2Q,6) of the pixels of camera-frame points X_cam (Q,3) mm (x
     rows, then y rows) and the residuals (2Q,) px from their pixels now to anchors_px (Q,2)."""
     p = project(X_cam, K)
-    ex, ey = np.tile([1.0, 0.0], (len(X_cam), 1)), np.tile([0.0, 1.0], (len(X_cam), 1))
-    return (np.concatenate([normal_jacobian(X_cam, ex, K), normal_jacobian(X_cam, ey, K)]),
+    q = len(X_cam)
+    axes = np.repeat(np.eye(2), q, axis=0)                   # x rows, then y rows
+    return (normal_jacobian(np.concatenate([X_cam, X_cam]), axes, K),
             np.concatenate([anchors_px[:, 0] - p[:, 0], anchors_px[:, 1] - p[:, 1]]))
 
 
