@@ -41,6 +41,7 @@ PRIOR = 0.2               # the prior's total weight, as a share of the matched 
 PRIOR_POINTS = 32         # mesh vertices the prior holds near their pixels at the start
 MIN_POINTS = 12           # fewer edge matches than this end the refinement
 SCORE_RADIUS_PX = 2       # edge_score: an edge within this distance of a contour point
+ACCEPT_MARGIN = 0.0       # the refined pose is kept when its edge_score is at least the input's + this
 
 
 @dataclass(frozen=True)
@@ -287,7 +288,8 @@ class EdgeResult:
 def refine_pose(model: EdgeModel, grad: Gradients, K: np.ndarray, R: np.ndarray, t: np.ndarray,
                 iterations: int | None = None, first_radius: float | None = None) -> EdgeResult:
     """Move the pose (R (3,3), t (3,) mm) so that the mesh's outer contour lies on the image edges
-    (module docstring); the refined pose is taken when its edge_score is at least the input's.
+    (module docstring); the refined pose is taken when its edge_score is at least the input's
+    (+ ACCEPT_MARGIN).
     iterations, first_radius: None for ITERATIONS, FIRST_RADIUS."""
     iterations = ITERATIONS if iterations is None else int(iterations)
     first_radius = FIRST_RADIUS if first_radius is None else float(first_radius)
@@ -321,5 +323,5 @@ def refine_pose(model: EdgeModel, grad: Gradients, K: np.ndarray, R: np.ndarray,
     if steps == 0:
         return EdgeResult(R0, t0, s0 or 0.0, s0 or 0.0, False, 0)
     s1 = edge_score(model, grad, K, R1, t1)
-    ok = s1 >= s0
+    ok = s1 >= s0 + ACCEPT_MARGIN
     return EdgeResult(R1 if ok else R0, t1 if ok else t0, s0, s1, ok, steps)
