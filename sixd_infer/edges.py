@@ -6,7 +6,8 @@ along the outer silhouette of the mesh projected at the pose, search along each 
 normal for the strongest edge whose gradient is parallel to that normal, and solve for the 6D
 motion that moves the points onto those edges (Gauss-Newton on the normal distances, Tukey
 weights, Levenberg damping, and a weak prior that holds the mesh near where it started), coarse
-to fine over the search radius. The refined pose is kept when more of its contour lies on edges.
+to fine over the search radius. The refined pose is kept unless less of its contour lies on edges
+(by more than ACCEPT_MARGIN).
 
 numpy + cv2 only. Conventions: x_cam = R @ x_model + t, t in mm, pixels (u, v) as in OpenCV; the
 image is (H, W, 3) uint8 RGB.
@@ -41,7 +42,7 @@ PRIOR = 0.2               # the prior's total weight, as a share of the matched 
 PRIOR_POINTS = 32         # mesh vertices the prior holds near their pixels at the start
 MIN_POINTS = 12           # fewer edge matches than this end the refinement
 SCORE_RADIUS_PX = 2       # edge_score: an edge within this distance of a contour point
-ACCEPT_MARGIN = 0.0       # the refined pose is kept when its edge_score is at least the input's + this
+ACCEPT_MARGIN = -0.03     # the refined pose is kept unless its edge_score falls by more than 0.03
 
 
 @dataclass(frozen=True)
@@ -288,8 +289,8 @@ class EdgeResult:
 def refine_pose(model: EdgeModel, grad: Gradients, K: np.ndarray, R: np.ndarray, t: np.ndarray,
                 iterations: int | None = None, first_radius: float | None = None) -> EdgeResult:
     """Move the pose (R (3,3), t (3,) mm) so that the mesh's outer contour lies on the image edges
-    (module docstring); the refined pose is taken when its edge_score is at least the input's
-    (+ ACCEPT_MARGIN).
+    (module docstring); the refined pose is taken when its edge_score is at least the input's +
+    ACCEPT_MARGIN (a negative margin: unless it falls by more than that).
     iterations, first_radius: None for ITERATIONS, FIRST_RADIUS."""
     iterations = ITERATIONS if iterations is None else int(iterations)
     first_radius = FIRST_RADIUS if first_radius is None else float(first_radius)
