@@ -161,6 +161,10 @@ def show(pose) -> None:
                               "fused": "PnP ray, mean of PnP and size-head depth"}[pose.translation])
     t.add_row("PnP", f"{pose.pnp_path}, {pose.n_inliers} inliers, RMSE {pose.rmse_px:.2f} px"
               + ("" if pose.spread_px is None else f", sample spread {pose.spread_px:.2f} px"))
+    if pose.refine is not None:
+        r = pose.refine
+        t.add_row("edges", f"{'refined' if r['accepted'] else 'kept (the refinement did not hold)'}: silhouette on "
+                           f"edges {r['edge_score_before']:.0%} -> {r['edge_score_after']:.0%}, {r['steps']} steps")
     t.add_row("time (ms)", ", ".join(f"{k} {v:.1f}" for k, v in pose.timings_ms.items()))
     console.print(t)
 

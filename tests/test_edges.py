@@ -230,6 +230,7 @@ def test_predict_refines_by_default_and_not_with_no_refine(lmo_root, tmp_path):
                                      str(ex / "camera.json"), "--bbox", ",".join(map(str, gt["bbox"])),
                                      "--out", str(o), *flag])
         assert r.exit_code == 0, r.output
+        assert ("silhouette on edges" in r.output) == (not flag)      # the printed table says what it did
         out[len(flag)] = json.loads(o.read_text())
         err = add_or_adds(np.array(out[len(flag)]["R"]).reshape(3, 3), np.array(out[len(flag)]["t"]),
                           np.array(gt["R"]).reshape(3, 3), np.array(gt["t"]), pts, True)
