@@ -74,12 +74,12 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
         oid = est.obj_id
     if oid not in est.objects:
         raise SixdError(f"bundle {est.bundle.path} serves objects {sorted(est.objects)}, not {oid}")
+    est.check_refine(refine)                  # before the detector runs
     detection = {"bbox": bb, "score": None, "source": "given"}
     if bb is None:
         detection = detect_box(img, image, oid, model_dir, threads, device, est, "int8" if int8 else None, K=K)
         bb = detection["bbox"]
         check_inputs(img, K, bb)
-    est.check_refine(refine)
     pose = est.predict(img, K, bb, obj=oid, diffusion=diffusion, steps=steps, samples=samples, seed=seed,
                        translation=translation, views=views, refine=refine)
     spec = est.objects[pose.obj_id]
@@ -298,14 +298,14 @@ def configure_cmd(
 
     def go():
         acc = read_json(accuracy, "--accuracy") if accuracy is not None else None
+        edges = None
         if edge_models is not None:
-            from sixd_export.edge_models import add_edge_models
+            from sixd_export.edge_models import write_edge_models
             if not edge_models.is_dir():
                 raise SixdError(f"--edge-models {edge_models}: not a folder; give the BOP models folder")
-            add_edge_models(bundle, edge_models, faces=edge_faces, refine=True if refine is None else refine)
+            edges = write_edge_models(bundle, edge_models, faces=edge_faces)
         m = configure_bundle(bundle, views=views, default_mode=default_mode, translation=translation, accuracy=acc,
-                             diffusion_views=diffusion_views, steps=steps,
-                             refine=None if edge_models is not None else refine)
+                             diffusion_views=diffusion_views, steps=steps, refine=refine, edges=edges)
         e = m.edges
         console.print(f"{escape(str(bundle))}: default mode {m.default_mode}, translation {m.translation}, "
                       f"views {m.views} (diffusion {m.diffusion_views}), {m.diffusion['ddim_steps']} DDIM steps, "

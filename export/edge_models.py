@@ -1,19 +1,20 @@
 """The meshes a bundle's edge refinement uses (sixd_infer.edges): each object's CAD model decimated
 to a few thousand faces (quadric decimation, Garland & Heckbert SIGGRAPH 1997, by the
 fast-simplification package), saved as edges_obj_XXXXXX.npz (vertices float32 mm, faces int32) in
-the bundle and recorded with their sha256 in the manifest's `edges`.
+the bundle; the record they get in the manifest's `edges` (with their sha256) is written by
+sixd_infer.bundle.configure_bundle.
 
-    add_edge_models(bundle_dir, models_dir, faces=3000)     # what `sixd configure --edge-models` runs
+    rec = write_edge_models(bundle_dir, models_dir, faces=3000)
+    configure_bundle(bundle_dir, edges=rec)                 # what `sixd configure --edge-models` runs
 """
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 
 import numpy as np
 
-from sixd_infer.bundle import MANIFEST, Manifest, clear_index, load_bundle
+from sixd_infer.bundle import load_bundle
 from sixd_infer.edges import FIRST_RADIUS, ITERATIONS, EdgeModel
 from sixd_infer.errors import SixdError
 
@@ -51,10 +52,10 @@ def read_model(path: Path):
     return np.asarray(m.vertices), np.asarray(m.faces)
 
 
-def add_edge_models(bundle: Path | str, models_dir: Path | str, faces: int = FACES, refine: bool = True,
-                    iterations: int = ITERATIONS, first_radius: float = FIRST_RADIUS) -> Manifest:
-    """Write each object's decimated mesh into the bundle and its `edges` record into the manifest
-    (refine: whether the runtime refines by default). models_dir holds obj_XXXXXX.ply (BOP)."""
+def write_edge_models(bundle: Path | str, models_dir: Path | str, faces: int = FACES,
+                      iterations: int = ITERATIONS, first_radius: float = FIRST_RADIUS) -> dict:
+    """Write each object's decimated mesh into the bundle; -> the manifest's `edges` record for them
+    (without `refine`; bundle.check_edges). models_dir holds obj_XXXXXX.ply (BOP, mm)."""
     bundle, models_dir = Path(bundle), Path(models_dir)
     b = load_bundle(bundle)
     if not 100 <= int(faces) <= 200_000:
@@ -71,11 +72,5 @@ def add_edge_models(bundle: Path | str, models_dir: Path | str, faces: int = FAC
         np.savez_compressed(bundle / name, vertices=v.astype(np.float32), faces=f.astype(np.int32))
         models[str(o.obj_id)] = {"file": name, "sha256": hashlib.sha256((bundle / name).read_bytes()).hexdigest(),
                                  "faces": int(len(f))}
-    d = json.loads(b.manifest.to_json())
-    d["edges"] = {"refine": bool(refine), "iterations": int(iterations), "first_radius": float(first_radius),
-                  "models": models, "source": f"{models_dir.name}/obj_XXXXXX.ply, quadric decimation to {faces} "
-                                              "faces (fast-simplification)"}
-    m = Manifest.from_json(json.dumps(d), str(bundle))
-    (bundle / MANIFEST).write_text(m.to_json())
-    clear_index()
-    return m
+    return {"iterations": int(iterations), "first_radius": float(first_radius), "models": models,
+            "source": f"{models_dir.name}/obj_XXXXXX.ply, quadric decimation to {faces} faces (fast-simplification)"}

@@ -159,7 +159,7 @@ class Manifest:
     parity: dict = field(default_factory=dict)
     views: int = 1                  # test-time views of the heatmap path (roi.view_boxes); 1: the box alone
     diffusion_views: int = 1        # the diffusion path's: the views' median anchor and depth, one denoising
-    edges: dict = field(default_factory=dict)   # edge refinement: {} none, else EDGE_KEYS (check_edges)
+    edges: dict = field(default_factory=dict)   # edge refinement: {} none, else the record check_edges reads
     units: str = "mm"
 
     @property
@@ -467,6 +467,16 @@ def is_detector_bundle(path: Path | str) -> bool:
     return _is_detector(_manifest_text(Path(path)))
 
 
+def _check_member(path: Path, name: str, sha256: str, verify: bool, what: str, fix: str) -> None:
+    """A file a manifest names: a regular file inside the bundle folder `path` whose sha256 matches
+    (verify); else a SixdError saying `what` is wrong and how to `fix` it."""
+    f = path / name
+    if f.is_symlink() or not f.is_file() or not _inside(f, path):
+        raise SixdError(f"bundle {path}: {what} is not a file inside the bundle; {fix}")
+    if verify and hashlib.sha256(f.read_bytes()).hexdigest() != sha256:
+        raise SixdError(f"bundle {path}: {f.name} does not match the manifest (sha256); {fix}")
+
+
 def load_bundle(path: Path | str, verify: bool = True) -> Bundle:
     """Read and check a bundle folder: the manifest, and each graph a regular file inside the
     folder whose sha256 matches the manifest (verify)."""
@@ -475,19 +485,11 @@ def load_bundle(path: Path | str, verify: bool = True) -> Bundle:
         raise SixdError(f"model bundle {path} not found: give a bundle folder")
     m = read_manifest(path)
     for g in GRAPHS:
-        f = path / m.graphs[g]["file"]
-        if f.is_symlink() or not f.is_file() or not _inside(f, path):
-            raise SixdError(f"bundle {path}: graph {g} is not a file inside the bundle; re-export it with `sixd export`")
-        if verify and hashlib.sha256(f.read_bytes()).hexdigest() != m.graphs[g]["sha256"]:
-            raise SixdError(f"bundle {path}: {f.name} does not match the manifest (sha256); re-export the bundle")
-    for k, e in m.edges.get("models", {}).items():
-        f = path / e["file"]
-        if f.is_symlink() or not f.is_file() or not _inside(f, path):
-            raise SixdError(f"bundle {path}: edge model {e['file']} is not a file inside the bundle; re-add it with "
-                            "`sixd configure BUNDLE --edge-models MODELS_DIR`")
-        if verify and hashlib.sha256(f.read_bytes()).hexdigest() != e["sha256"]:
-            raise SixdError(f"bundle {path}: {f.name} does not match the manifest (sha256); re-add it with "
-                            "`sixd configure BUNDLE --edge-models MODELS_DIR`")
+        _check_member(path, m.graphs[g]["file"], m.graphs[g]["sha256"], verify, f"graph {g}",
+                      "re-export it with `sixd export`")
+    for e in m.edges.get("models", {}).values():
+        _check_member(path, e["file"], e["sha256"], verify, f"edge model {e['file']}",
+                      "add it again with `sixd configure BUNDLE --edge-models MODELS_DIR`")
     return Bundle(path, m)
 
 
@@ -514,12 +516,8 @@ def load_detector_bundle(path: Path | str, verify: bool = True) -> DetectorBundl
     if not path.is_dir():
         raise SixdError(f"detector bundle {path} not found: give a folder from `sixd export-detector`")
     m = read_detector_manifest(path)
-    f = path / m.graph["file"]
-    if f.is_symlink() or not f.is_file() or not _inside(f, path):
-        raise SixdError(f"bundle {path}: the detector graph is not a file inside the bundle; "
-                        "re-export it with `sixd export-detector`")
-    if verify and hashlib.sha256(f.read_bytes()).hexdigest() != m.graph["sha256"]:
-        raise SixdError(f"bundle {path}: {f.name} does not match the manifest (sha256); re-export the bundle")
+    _check_member(path, m.graph["file"], m.graph["sha256"], verify, "the detector graph",
+                  "re-export it with `sixd export-detector`")
     return DetectorBundle(path, m)
 
 
@@ -671,10 +669,12 @@ def bundle_path(spec: str | int | Path, precision: str | None = None, model_dir:
 def configure_bundle(path: Path | str, *, views: int | None = None, default_mode: str | None = None,
                      translation: str | None = None, accuracy: dict | None = None,
                      diffusion_views: int | None = None, steps: int | None = None,
-                     refine: bool | None = None) -> Manifest:
+                     refine: bool | None = None, edges: dict | None = None) -> Manifest:
     """Change a bundle's runtime choices in its manifest, in place: the heatmap path's test-time views,
     the diffusion path's views and DDIM steps, the default mode, the translation, the accuracy record,
-    whether the edge refinement runs by default (None: kept). The graphs are checked (sha256) and kept; the result is validated as any manifest is."""
+    the edge refinement's record (`edges`, its meshes already in the folder; it refines unless refine
+    is False) and whether the refinement runs by default (None: kept). The graphs and meshes are
+    checked (sha256) and kept; the result is validated as any manifest is."""
     for v in (views, diffusion_views):
         if v is not None:
             check_views(v)
@@ -688,6 +688,8 @@ def configure_bundle(path: Path | str, *, views: int | None = None, default_mode
     d = json.loads(b.manifest.to_json())
     if translation not in (None, "pnp") and not b.manifest.model_config.get("size_head"):
         raise SixdError(f"bundle {path}: translation {translation!r} needs a size head, which this network has not")
+    if edges is not None:
+        d["edges"] = {**edges, "refine": refine is not False}
     if refine is not None and not d.get("edges"):
         raise SixdError(f"bundle {path} has no edge models: add them with `sixd configure {path} --edge-models "
                         "MODELS_DIR` first")
@@ -698,6 +700,8 @@ def configure_bundle(path: Path | str, *, views: int | None = None, default_mode
     d.update(changed)
     if steps is not None:
         d["diffusion"]["ddim_steps"] = changed["ddim_steps"] = steps
+    if edges is not None:
+        changed["edges"] = f"{len(edges['models'])} meshes"
     if refine is not None:
         d["edges"]["refine"] = changed["refine"] = bool(refine)
     if accuracy is not None:
@@ -706,6 +710,9 @@ def configure_bundle(path: Path | str, *, views: int | None = None, default_mode
     if changed:                              # provenance: what `sixd configure` changed, in order
         d["recipe"] = {**d.get("recipe", {}), "configured": [*d.get("recipe", {}).get("configured", []), changed]}
     m = Manifest.from_json(json.dumps(d), str(path))
+    for e in m.edges.get("models", {}).values() if edges is not None else ():
+        _check_member(Path(path), e["file"], e["sha256"], True, f"edge model {e['file']}",
+                      "write the mesh into the bundle first")
     (Path(path) / MANIFEST).write_text(m.to_json())
     clear_index()
     return m

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from .errors import SixdError
+from .pnp import project
 
 # Defaults, chosen on the held-out renders (docs/EXPERIMENTS.md, "Edge refinement").
 ITERATIONS = 5            # Gauss-Newton steps; the search radius shrinks linearly over them
@@ -90,22 +91,14 @@ def load_edge_model(path: str | Path) -> EdgeModel:
 
 @dataclass(frozen=True)
 class Gradients:
-    """Image gradients of a region: gx, gy (h,w) float32 (Sobel of the Gaussian-smoothed image, per
-    pixel the colour channel of largest magnitude), the region's origin (x0, y0) px in the image,
-    and the edge threshold (EDGE_PERCENTILE of the region's magnitude)."""
+    """Image gradients of a region: gxy (h,w,2) float32, the x and y derivatives (Sobel of the
+    Gaussian-smoothed image, per pixel the colour channel of largest magnitude), the region's origin
+    (x0, y0) px in the image, and the edge threshold (EDGE_PERCENTILE of the region's magnitude)."""
 
-    gx: np.ndarray
-    gy: np.ndarray
+    gxy: np.ndarray
     x0: int
     y0: int
     threshold: float
-
-    @property
-    def gxy(self) -> np.ndarray:
-        """(h,w,2) float32: gx and gy side by side (one lookup per sample)."""
-        if "_gxy" not in self.__dict__:
-            object.__setattr__(self, "_gxy", np.ascontiguousarray(np.stack([self.gx, self.gy], -1)))
-        return self.__dict__["_gxy"]
 
 
 def image_gradients(image: np.ndarray, region=None) -> Gradients:
@@ -121,20 +114,15 @@ def image_gradients(image: np.ndarray, region=None) -> Gradients:
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3).reshape(g.shape)
     mag = gx * gx + gy * gy
     ch = mag.argmax(-1)[..., None]
-    gx, gy = np.take_along_axis(gx, ch, -1)[..., 0], np.take_along_axis(gy, ch, -1)[..., 0]
+    gxy = np.stack([np.take_along_axis(gx, ch, -1)[..., 0], np.take_along_axis(gy, ch, -1)[..., 0]], -1)
     thr = float(np.sqrt(np.percentile(np.take_along_axis(mag, ch, -1), EDGE_PERCENTILE)))
-    return Gradients(gx, gy, x0, y0, thr)
-
-
-def project(X: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Camera-frame points X (P,3) mm -> pixels (P,2)."""
-    return np.stack([K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2], K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]], 1)
+    return Gradients(gxy, x0, y0, thr)
 
 
 def pose_region(model: EdgeModel, K: np.ndarray, R: np.ndarray, t: np.ndarray, margin: float = 0.25):
     """[x0, y0, x1, y1] px: the mesh's projected box at the pose, grown by `margin` of its size on
     every side plus 8 px (the refinement's search reach)."""
-    pv = project(model.vertices @ R.T + t, K)
+    pv = project(model.vertices, R, t, K)
     lo, hi = pv.min(0), pv.max(0)
     pad = margin * (hi - lo).max() + 8
     return [lo[0] - pad, lo[1] - pad, hi[0] + pad, hi[1] + pad]
@@ -154,7 +142,7 @@ def contour_points(model: EdgeModel, R: np.ndarray, t: np.ndarray, K: np.ndarray
     A, B = model.vertices[e[:, 0]], model.vertices[e[:, 1]]
     if min((A @ R[2]).min(), (B @ R[2]).min()) + t[2] <= 1e-3:
         return None
-    pa, pb = project(A @ R.T + t, K), project(B @ R.T + t, K)
+    pa, pb = project(A, R, t, K), project(B, R, t, K)
     L = np.linalg.norm(pb - pa, axis=1)
     n = np.maximum(1, np.ceil(L / step_px).astype(np.int64))
     idx = np.repeat(np.arange(len(e)), n)
@@ -201,7 +189,7 @@ def edge_offsets(grad: Gradients, p: np.ndarray, nrm: np.ndarray, radius: int):
     strongest edge within `radius` px whose gradient is parallel to the normal (COS_MIN,
     EDGE_PERCENTILE), favouring near ones (NEAR_WEIGHT), placed to a fraction of a pixel by a
     parabola through the gradient along the normal (SUBPIXEL), and that edge's strength (0: none)."""
-    h, w = grad.gx.shape
+    h, w = grad.gxy.shape[:2]
     s = np.arange(-radius, radius + 1, dtype=np.float64)
     q = p[:, None, :] - [grad.x0, grad.y0] + s[None, :, None] * nrm[:, None, :]
     if not SUBPIXEL:
@@ -240,7 +228,7 @@ def prior_points(model: EdgeModel) -> np.ndarray:
 def prior_rows(X_cam: np.ndarray, anchors_px: np.ndarray, K: np.ndarray):
     """The prior's rows: the Jacobian (2Q,6) of the pixels of camera-frame points X_cam (Q,3) mm (x
     rows, then y rows) and the residuals (2Q,) px from their pixels now to anchors_px (Q,2)."""
-    p = project(X_cam, K)
+    p = project(X_cam, np.eye(3), np.zeros(3), K)
     q = len(X_cam)
     axes = np.repeat(np.eye(2), q, axis=0)                   # x rows, then y rows
     return (normal_jacobian(np.concatenate([X_cam, X_cam]), axes, K),
@@ -297,10 +285,10 @@ def refine_pose(model: EdgeModel, grad: Gradients, K: np.ndarray, R: np.ndarray,
     R0, t0 = np.asarray(R, np.float64), np.asarray(t, np.float64).reshape(3)
     if t0[2] <= 0:
         return EdgeResult(R0, t0, 0.0, 0.0, False, 0)
-    pv = project(model.vertices @ R0.T + t0, K)
+    pv = project(model.vertices, R0, t0, K)
     size = float(np.sqrt(max(np.prod(pv.max(0) - pv.min(0)), 1.0)))
     Q = prior_points(model)
-    anchors = project(Q @ R0.T + t0, K)
+    anchors = project(Q, R0, t0, K)
     R1, t1, steps, s0 = R0, t0, 0, None
     for radius in np.linspace(max(MIN_RADIUS_PX, first_radius * size), LAST_RADIUS_PX, iterations):
         c = contour_points(model, R1, t1, K)

@@ -41,7 +41,7 @@ import numpy as np
 
 from .bop.inout import Detection
 from .errors import SixdError
-from .estimator import size_head_depth
+from .estimator import rescale_depth, size_head_depth
 from .moc import heatmap_argmax
 from .pnp import project, solve_pnp
 from .roi import roi_from_bbox
@@ -90,7 +90,7 @@ def pose_box(est, obj: int, roi, heatmaps: np.ndarray, log_size: float, K: np.nd
     t = np.asarray(res.t, float).reshape(3)
     if not np.isfinite(t).all() or t[2] <= 0:
         return None
-    t = t * size_head_depth(float(log_size), K, spec.diameter, roi.side) / t[2]
+    t = rescale_depth(t, size_head_depth(float(log_size), K, spec.diameter, roi.side))
     uv = project(spec.keypoints_3d, res.R, t, K)
     if not np.isfinite(uv).all():
         return None

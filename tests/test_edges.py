@@ -11,6 +11,7 @@ import trimesh
 
 from sixd_infer import edges
 from sixd_infer.errors import SixdError
+from sixd_infer.pnp import project
 
 from conftest import REPO
 
@@ -30,7 +31,7 @@ def draw(mesh: trimesh.Trimesh, R, t, seed=0, size=(480, 640), ss=4):
     bg = cv2.GaussianBlur(rng.uniform(40, 200, (*size, 3)).astype(np.float32), (0, 0), 6)
     big = cv2.resize(np.clip(bg, 0, 255).astype(np.uint8), (size[1] * ss, size[0] * ss), interpolation=cv2.INTER_NEAREST)
     X = mesh.vertices @ R.T + t
-    p = edges.project(X, K) * ss + (ss - 1) / 2
+    p = project(mesh.vertices, R, t, K) * ss + (ss - 1) / 2
     n = mesh.face_normals @ R.T
     shade = np.clip(n @ np.array([-0.4, -0.5, -0.77]), 0.15, 1.0)
     vis = np.einsum("ij,ij->i", n, mesh.triangles_center @ R.T + t) < 0
@@ -83,7 +84,7 @@ def test_edge_offsets_find_a_drawn_edge_and_ignore_a_perpendicular_one():
 
 def reprojection_px(m, R, t, R_gt, t_gt) -> float:
     """Mean distance px between the mesh's vertices projected at two poses."""
-    return float(np.linalg.norm(edges.project(m.vertices @ R.T + t, K) - edges.project(m.vertices @ R_gt.T + t_gt, K),
+    return float(np.linalg.norm(project(m.vertices, R, t, K) - project(m.vertices, R_gt, t_gt, K),
                                 axis=1).mean())
 
 
@@ -108,7 +109,7 @@ def test_refine_pose_recovers_a_drawn_box_from_a_perturbed_pose(seed):
     e0, e1 = reprojection_px(m, R1, t1, R, t), reprojection_px(m, res.R, res.t, R, t)
     assert e1 < 1.6 and e1 < e0 / 2, (e0, e1)
     assert abs(res.t[2] / t[2] - 1) < 0.01, res.t - t
-    c0, c1 = edges.project(np.array([t, res.t]), K)
+    c0, c1 = project(np.array([t, res.t]), np.eye(3), np.zeros(3), K)
     assert np.linalg.norm(c1 - c0) < 1.0
     ang = np.degrees(np.arccos(np.clip((np.trace(res.R.T @ R) - 1) / 2, -1, 1)))
     assert ang <= 5.1, ang
