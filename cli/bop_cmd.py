@@ -53,6 +53,9 @@ def bop(
     refine: Optional[bool] = typer.Option(None, "--refine/--no-refine",
                                           help="Move each pose onto the photo's edges with the bundle's meshes "
                                                "(default: the bundle's choice)."),
+    masks: bool = typer.Option(True, "--masks/--no-masks",
+                               help="Where the detections file has masks (BOP'22 segmentation), the refinement keeps "
+                                    "only the edges along each mask's outline (default), or uses all edges."),
 ):
     """Estimate every target of a BOP split from detections (a file, or the installed detector run per
     image, its time in the BOP time column); rows are flushed image by image."""
@@ -71,7 +74,7 @@ def bop(
                         limit=limit, resume=resume, vis_dir=vis, diffusion=diffusion, steps=steps,
                         samples=samples, seed=seed, threads=threads, device=device,
                         precision="int8" if int8 else None, translation=translation, drop_failed=drop_failed,
-                        views=views, verify=verify, verify_gate=verify_gate, refine=refine, progress=cb)
+                        views=views, verify=verify, verify_gate=verify_gate, refine=refine, masks=masks, progress=cb)
         for m in s.messages:
             err_console.print(f"[yellow]note:[/] {escape(m)}", highlight=False, soft_wrap=True)
         t = Table(title=escape(f"sixd bop -> {out}"))

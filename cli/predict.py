@@ -42,11 +42,11 @@ def intrinsics(K_text: Optional[str], camera: Optional[Path], image_path: Path) 
 
 
 def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, seed, diffusion, steps,
-             samples, device, threads, int8, translation=None, views=None, refine=None):
+             samples, device, threads, int8, translation=None, views=None, refine=None, mask_path=None):
     from sixd_infer.estimator import PoseEstimator, check_inputs, check_options
-    from sixd_infer.images import read_rgb
+    from sixd_infer.images import read_mask, read_rgb
     from sixd_infer.objects import resolve_obj
-    from sixd_infer.overlay import draw_box, draw_pose
+    from sixd_infer.overlay import draw_box, draw_mask, draw_pose
     from sixd_infer.roi import check_views
 
     oid = resolve_obj(obj) if obj is not None else None
@@ -63,6 +63,7 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
         if size is not None and size != (img.shape[1], img.shape[0]):
             raise SixdError(f"image {image} is {img.shape[1]}x{img.shape[0]} px but {camera} is for "
                             f"{size[0]}x{size[1]}: give the camera of this image (or scale K with the image)")
+    mask = None if mask_path is None else read_mask(mask_path, (img.shape[1], img.shape[0]))
     if bb is not None:
         check_inputs(img, K, bb)              # bad input fails before any model is loaded
     check_options(steps, samples, seed)
@@ -74,14 +75,15 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
         oid = est.obj_id
     if oid not in est.objects:
         raise SixdError(f"bundle {est.bundle.path} serves objects {sorted(est.objects)}, not {oid}")
-    est.check_refine(refine)                  # before the detector runs
+    if not est.check_refine(refine) and mask is not None:   # before the detector runs
+        raise SixdError("--mask is for the edge refinement, which is off here: leave out --no-refine (or --mask)")
     detection = {"bbox": bb, "score": None, "source": "given"}
     if bb is None:
         detection = detect_box(img, image, oid, model_dir, threads, device, est, "int8" if int8 else None, K=K)
         bb = detection["bbox"]
         check_inputs(img, K, bb)
     pose = est.predict(img, K, bb, obj=oid, diffusion=diffusion, steps=steps, samples=samples, seed=seed,
-                       translation=translation, views=views, refine=refine)
+                       translation=translation, views=views, refine=refine, mask=mask)
     spec = est.objects[pose.obj_id]
     show(pose)
     d = pose.to_dict()
@@ -101,6 +103,8 @@ def _predict(image, obj, bbox, K_text, camera, model, model_dir, out, overlay, s
                         0.5 * spec.diameter, keypoints_2d=pose.keypoints_2d, label=f"{pose.obj_name} {pose.score:.2f}")
         label = "given box" if detection["score"] is None else f"detector {detection['score']:.2f}"
         vis = draw_box(vis, bb, color=(200, 200, 200), label=label)
+        if mask is not None:
+            vis = draw_mask(vis, mask)
         try:
             overlay.parent.mkdir(parents=True, exist_ok=True)
             ok = not overlay.is_dir() and cv2.imwrite(str(overlay), vis)
@@ -164,7 +168,9 @@ def show(pose) -> None:
     if pose.refine is not None:
         r = pose.refine
         t.add_row("edges", f"{'refined' if r['accepted'] else 'kept (the refinement did not hold)'}: silhouette on "
-                           f"edges {r['edge_score_before']:.0%} -> {r['edge_score_after']:.0%}, {r['steps']} steps")
+                           f"edges {r['edge_score_before']:.0%} -> {r['edge_score_after']:.0%}, {r['steps']} steps"
+                           + (f", along the mask's outline (moved {r['mask_offset_px']:+d} px onto the edges)"
+                              if r.get("mask") else ""))
     t.add_row("time (ms)", ", ".join(f"{k} {v:.1f}" for k, v in pose.timings_ms.items()))
     console.print(t)
 
@@ -198,11 +204,14 @@ def predict(
     refine: Optional[bool] = typer.Option(None, "--refine/--no-refine",
                                           help="Move the pose onto the photo's edges with the bundle's meshes "
                                                "(default: the bundle's choice)."),
+    mask: Optional[Path] = typer.Option(None, "--mask", help="The object's visible pixels (an image of the photo's "
+                                        "size, above 0 on the object): the refinement keeps only the edges along "
+                                        "its outline."),
 ):
     """6D pose of one known object in a photo, from its box (--bbox, else the installed detector's best
     box of the object) and the camera intrinsics."""
     run_guarded(_predict, image, obj, bbox, K, camera, model, model_dir, out, overlay, seed, diffusion, steps,
-                samples, device, threads, int8, translation, views, refine)
+                samples, device, threads, int8, translation, views, refine, mask)
 
 
 def default_accuracy(manifest, obj_name: str, split: str) -> float | None:

@@ -806,15 +806,29 @@ def _write_json(path: Path, d: dict):
     os.replace(tmp, path)
 
 
+def coarse_mask(mask: np.ndarray, bbox, side: int = 28) -> np.ndarray:
+    """(H,W) bool mask as Mask R-CNN predicts it (He et al. ICCV 2017): its box [x, y, w, h] px resampled
+    to side x side (area), back to the box bilinearly, kept above 0.5; outside the box empty."""
+    x, y, w, h = (int(v) for v in bbox)
+    x0, y0, x1, y1 = max(x, 0), max(y, 0), min(x + w, mask.shape[1]), min(y + h, mask.shape[0])
+    out = np.zeros(mask.shape, bool)
+    if x1 > x0 and y1 > y0:
+        small = cv2.resize(mask[y0:y1, x0:x1].astype(np.float32), (side, side), interpolation=cv2.INTER_AREA)
+        out[y0:y1, x0:x1] = cv2.resize(small, (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR) > 0.5
+    return out
+
+
 def write_test_files(out_dir, models_dir, split: str = "test", min_visib_fract: float = 0.1) -> dict:
     """Make a generated split usable by `sixd bop` / `sixd eval` as a held-out test set.
 
     Writes out_dir/test_targets_bop19.json (instances with visib_fract >= min_visib_fract),
-    out_dir/detections_gt.json (BOP'22 detections from the GT visible boxes, score 1) and links
-    out_dir/models -> models_dir. Returns counts.
+    out_dir/detections_gt.json (BOP'22 detections from the GT visible boxes, score 1),
+    out_dir/detections_gt_masks.json (the same with each visible mask as a Mask R-CNN gives it:
+    coarse_mask, as BOP'22 RLE) and links out_dir/models -> models_dir. Returns counts.
     """
+    from sixd_infer.bop.inout import Rle
     out_dir, models_dir = Path(out_dir), Path(models_dir).resolve()
-    targets, dets = [], []
+    targets, dets, masked = [], [], []
     for sd in sorted((out_dir / split).iterdir()):
         if not (sd / "scene_gt.json").is_file():
             continue
@@ -822,15 +836,22 @@ def write_test_files(out_dir, models_dir, split: str = "test", min_visib_fract: 
         info = json.loads((sd / "scene_gt_info.json").read_text())
         for im in sorted(gt, key=int):
             count: dict[int, int] = {}
-            for a, inf in zip(gt[im], info[im]):
+            for j, (a, inf) in enumerate(zip(gt[im], info[im])):
                 if inf["visib_fract"] >= min_visib_fract and inf["bbox_visib"][2] > 0:
                     count[a["obj_id"]] = count.get(a["obj_id"], 0) + 1
                     dets.append({"scene_id": int(sd.name), "image_id": int(im), "category_id": a["obj_id"],
                                  "score": 1.0, "bbox": inf["bbox_visib"], "time": 0.0})
+                    mp = sd / "mask_visib" / f"{int(im):06d}_{j:06d}.png"
+                    if mp.is_file():
+                        r = Rle.encode(coarse_mask(cv2.imread(str(mp), cv2.IMREAD_GRAYSCALE) > 127, inf["bbox_visib"]))
+                        masked.append({**dets[-1], "segmentation": {"size": [r.height, r.width],
+                                                                    "counts": list(r.counts)}})
             targets += [{"scene_id": int(sd.name), "im_id": int(im), "obj_id": o, "inst_count": n}
                         for o, n in sorted(count.items())]
     (out_dir / "test_targets_bop19.json").write_text(json.dumps(targets))
     (out_dir / "detections_gt.json").write_text(json.dumps(dets))
+    if len(masked) == len(dets):
+        (out_dir / "detections_gt_masks.json").write_text(json.dumps(masked))
     link = out_dir / "models"
     if not link.exists():
         link.symlink_to(models_dir, target_is_directory=True)

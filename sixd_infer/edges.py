@@ -44,6 +44,7 @@ PRIOR_POINTS = 32         # mesh vertices the prior holds near their pixels at t
 MIN_POINTS = 12           # fewer edge matches than this end the refinement
 SCORE_RADIUS_PX = 2       # edge_score: an edge within this distance of a contour point
 ACCEPT_MARGIN = -0.03     # the refined pose is kept unless its edge_score falls by more than 0.03
+MASK_REACH = 4            # with a visible mask: its outline is moved by up to this many px onto the photo's edges
 
 
 @dataclass(frozen=True)
@@ -93,16 +94,43 @@ def load_edge_model(path: str | Path) -> EdgeModel:
 class Gradients:
     """Image gradients of a region: gxy (h,w,2) float32, the x and y derivatives (Sobel of the
     Gaussian-smoothed image, per pixel the colour channel of largest magnitude), the region's origin
-    (x0, y0) px in the image, and the edge threshold (EDGE_PERCENTILE of the region's magnitude)."""
+    (x0, y0) px in the image, the edge threshold (EDGE_PERCENTILE of the region's magnitude), and
+    where a mask was given, the px its outline was moved by onto the image's edges (outline_offset)."""
 
     gxy: np.ndarray
     x0: int
     y0: int
     threshold: float
+    mask_offset: int | None = None
 
 
-def image_gradients(image: np.ndarray, region=None) -> Gradients:
-    """Gradients of the (H,W,3) uint8 image within region [x0, y0, x1, y1] px (clipped; None: all)."""
+def signed_distance(mask: np.ndarray) -> np.ndarray:
+    """(h,w) float32 px: each pixel centre's distance to the outline of the (h,w) bool mask, negative
+    inside; the outline runs between pixels, so the pixels on either side of it are at -0.5 and +0.5."""
+    m = mask.astype(np.uint8)
+    d_out = cv2.distanceTransform(1 - m, cv2.DIST_L2, 3)          # outside: to the nearest mask pixel
+    d_in = cv2.distanceTransform(m, cv2.DIST_L2, 3)               # inside: to the nearest outside pixel
+    return np.where(m > 0, 0.5 - d_in, d_out - 0.5).astype(np.float32)
+
+
+def outline_offset(magnitude: np.ndarray, sd: np.ndarray, reach: int) -> int:
+    """The offset k px (|k| <= reach, outward positive) of the mask's outline moved onto the image's
+    edges: the k for which the pixels next to the level line sd = k (|sd - k| <= 0.5, the pixels on its
+    two sides) have the strongest mean gradient magnitude (h,w)."""
+    best, k_best = -1.0, 0
+    for k in range(-reach, reach + 1):
+        on = np.abs(sd - k) <= 0.5 + 1e-3
+        v = float(magnitude[on].mean()) if on.any() else -1.0
+        if v > best:
+            best, k_best = v, k
+    return k_best
+
+
+def image_gradients(image: np.ndarray, region=None, mask: np.ndarray | None = None) -> Gradients:
+    """Gradients of the (H,W,3) uint8 image within region [x0, y0, x1, y1] px (clipped; None: all).
+    mask (H,W) bool, the object's visible pixels (a detection's mask): the gradients are those of the
+    mask instead, its outline first moved by outline_offset (up to MASK_REACH px) onto the image's
+    edges, so that only the object's own outline counts, placed where the photo has it."""
     H, W = image.shape[:2]
     x0, y0, x1, y1 = (0, 0, W, H) if region is None else (
         int(np.clip(np.floor(region[0]), 0, W - 1)), int(np.clip(np.floor(region[1]), 0, H - 1)),
@@ -116,6 +144,12 @@ def image_gradients(image: np.ndarray, region=None) -> Gradients:
     ch = mag.argmax(-1)[..., None]
     gxy = np.stack([np.take_along_axis(gx, ch, -1)[..., 0], np.take_along_axis(gy, ch, -1)[..., 0]], -1)
     thr = float(np.sqrt(np.percentile(np.take_along_axis(mag, ch, -1), EDGE_PERCENTILE)))
+    if mask is not None:                           # the mask's outline, moved onto the photo's edges, is the edge map
+        sd = signed_distance(np.asarray(mask[y0:y1, x0:x1], bool))
+        offset = outline_offset(np.sqrt(np.take_along_axis(mag, ch, -1)[..., 0]), sd, MASK_REACH) if MASK_REACH else 0
+        m = cv2.GaussianBlur((sd <= offset).astype(np.float32), (0, 0), 1.0, borderType=cv2.BORDER_REPLICATE)
+        gxy = np.stack([cv2.Sobel(m, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(m, cv2.CV_32F, 0, 1, ksize=3)], -1)
+        return Gradients(gxy, x0, y0, max(float(np.abs(gxy).max()), 1e-6) / 4, offset)
     return Gradients(gxy, x0, y0, thr)
 
 

@@ -278,7 +278,7 @@ class PoseEstimator:
     def predict(self, image: np.ndarray, K: np.ndarray, bbox, *, obj: int | str | None = None,
                 diffusion: bool | None = None, steps: int | None = None, samples: int | None = None,
                 seed: int = 0, translation: str | None = None, views: int | None = None,
-                refine: bool | None = None) -> Pose:
+                refine: bool | None = None, mask: np.ndarray | None = None) -> Pose:
         """6D pose of an object in an (H,W,3) uint8 **RGB** image (OpenCV reads BGR: convert first),
         given K (3,3) and its box [x,y,w,h] px.
 
@@ -289,11 +289,12 @@ class PoseEstimator:
         views: test-time views of the heatmap path (roi.view_boxes: the box and jittered copies; their
         keypoints, in image px, and size-head depths combined by the median); None: the bundle's views.
         refine: True moves the pose onto the image's edges (edges.py, the bundle's meshes), False leaves
-        the network's pose; None: the bundle's choice.
+        the network's pose; None: the bundle's choice. mask: (H,W) bool, the object's visible pixels
+        (a segmenter's), for the refinement: only the edges along its outline count.
         """
         poses, tm = self.predict_batch(image, K, [bbox], None if obj is None else [obj], diffusion=diffusion,
                                        steps=steps, samples=samples, seed=seed, translation=translation, views=views,
-                                       refine=refine)
+                                       refine=refine, masks=[mask])
         poses[0].timings_ms = dict(tm)
         return poses[0]
 
@@ -314,19 +315,23 @@ class PoseEstimator:
             self.edge_models[oid] = None if e is None else load_edge_model(self.bundle.path / e["file"])
         return self.edge_models[oid]
 
-    def refine(self, image: np.ndarray, pose: Pose) -> Pose:
+    def refine(self, image: np.ndarray, pose: Pose, mask: np.ndarray | None = None) -> Pose:
         """The pose moved so that its mesh's outer contour lies on the image's edges (edges.refine_pose),
-        in place; pose.refine records it. Poses without an estimate or a mesh are left alone."""
+        in place; pose.refine records it. mask (H,W) bool: the object's visible pixels (a detection's
+        mask), which keeps only the edges along its outline (edges.image_gradients). Poses without an
+        estimate or a mesh are left alone."""
         model = self.edge_model(pose.obj_id)
         if model is None or not has_estimate(pose):
             return pose
         e = self.bundle.manifest.edges
-        grad = image_gradients(image, pose_region(model, pose.K, pose.R, pose.t))
+        grad = image_gradients(image, pose_region(model, pose.K, pose.R, pose.t), mask)
         res = refine_pose(model, grad, pose.K, pose.R, pose.t, iterations=e["iterations"],
                           first_radius=e["first_radius"])
         pose.R, pose.t = res.R, res.t
         pose.refine = {"accepted": res.accepted, "edge_score_before": round(res.score_before, 4),
-                       "edge_score_after": round(res.score_after, 4), "steps": res.steps}
+                       "edge_score_after": round(res.score_after, 4), "steps": res.steps,
+                       "mask": mask is not None,
+                       **({} if grad.mask_offset is None else {"mask_offset_px": grad.mask_offset})}
         return pose
 
     def check_views(self, views: int | None, diffusion: bool) -> int:
@@ -339,10 +344,11 @@ class PoseEstimator:
     def predict_batch(self, image: np.ndarray, K: np.ndarray, boxes, objs=None, *, diffusion: bool | None = None,
                       steps: int | None = None, samples: int | None = None, seed: int = 0,
                       translation: str | None = None, views: int | None = None,
-                      refine: bool | None = None) -> tuple[list, dict]:
+                      refine: bool | None = None, masks=None) -> tuple[list, dict]:
         """All boxes of one image, of any objects of the bundle (objs: one name/id per box; default:
         the estimator's obj_id), as one batch through the graphs (views crops per box), then PnP per
-        box [and the edge refinement per pose].
+        box [and the edge refinement per pose; masks: one (H,W) bool visible mask or None per box,
+        which the refinement uses].
 
         -> (list of Pose, timings in ms of the whole batch: roi, initializer, moc, encoder, ddim, pnp
         [, refine], total).
@@ -361,6 +367,7 @@ class PoseEstimator:
         oids = [self.obj_id] * len(checked) if objs is None else [resolve_obj(o, self.objects) for o in objs]
         if len(oids) != len(checked):
             raise SixdError(f"{len(checked)} boxes but {len(oids)} objects: give one object per box")
+        masks = check_masks(masks, len(checked), checked[0][0].shape[:2])
         image, K = checked[0][0], checked[0][1]
         rois = [roi_from_bbox(vb, self.roi_size, self.pad_ratio) for _, _, bb in checked
                 for vb in (view_boxes(bb, V) if V > 1 else [bb])]
@@ -398,8 +405,8 @@ class PoseEstimator:
         tm["pnp"] = (time.perf_counter() - t1) * 1e3
         if refine:
             t1 = time.perf_counter()
-            for p in poses:
-                self.refine(image, p)
+            for p, m in zip(poses, masks):
+                self.refine(image, p, m)
             tm["refine"] = (time.perf_counter() - t1) * 1e3
         tm["total"] = (time.perf_counter() - t0) * 1e3
         return poses, tm
@@ -425,6 +432,26 @@ class PoseEstimator:
         return Pose(oid, spec.obj_name, np.asarray(res.R, float), tvec,
                     float(score), bool(res.success), bb.tolist(), K, kp_img, smp_img, res.path, int(res.n_inliers),
                     float(res.rmse_px), res.spread_px, res.reason, tm, translation)
+
+
+def check_masks(masks, n: int, shape: tuple[int, int]) -> list:
+    """masks (None, or one (H,W) mask or None per box) -> n bool masks or None, each the image's size."""
+    if masks is None:
+        return [None] * n
+    if len(masks) != n:
+        raise SixdError(f"{n} boxes but {len(masks)} masks: give one mask (or None) per box")
+    out = []
+    for m in masks:
+        if m is not None:
+            m = np.asarray(m)
+            if m.shape != tuple(shape):
+                raise SixdError(f"a mask of {m.shape[1] if m.ndim > 1 else '?'}x{m.shape[0]} px for an image of "
+                                f"{shape[1]}x{shape[0]} px: give the mask of this image (its size)")
+            m = m.astype(bool)
+            if not m.any():
+                m = None                               # an empty mask tells nothing: the edges alone
+        out.append(m)
+    return out
 
 
 def combine_views(kp_img: np.ndarray, z: np.ndarray | None) -> tuple[np.ndarray, float | None]:

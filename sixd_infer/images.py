@@ -48,3 +48,21 @@ def read_rgb(path: str | Path, with_note: bool = False):
         raise SixdError(f"cannot read image {path}: not an image file OpenCV can decode")
     rgb, note = to_rgb8(raw)
     return (rgb, note) if with_note else rgb
+
+
+def read_mask(path: str | Path, size: tuple[int, int]) -> np.ndarray:
+    """(H,W) bool of a mask image file (any pixel above 0 is the object); size (W, H) px, the photo's.
+    A SixdError when it is missing, unreadable, of another size or empty."""
+    path = Path(path)
+    if not path.is_file():
+        raise SixdError(f"mask {path} not found")
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.size == 0:
+        raise SixdError(f"cannot read mask {path}: not an image file OpenCV can decode")
+    if (raw.shape[1], raw.shape[0]) != tuple(size):
+        raise SixdError(f"mask {path} is {raw.shape[1]}x{raw.shape[0]} px but the image is {size[0]}x{size[1]}: "
+                        "give the mask of this image")
+    m = (raw.reshape(raw.shape[0], raw.shape[1], -1) > 0).any(-1)
+    if not m.any():
+        raise SixdError(f"mask {path} is empty (no pixel above 0): give the object's visible pixels, or leave out --mask")
+    return m

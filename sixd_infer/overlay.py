@@ -60,3 +60,10 @@ def draw_box(image_bgr: np.ndarray, bbox, color=(0, 200, 255), label: str | None
     if label:
         put_label(img, label, p0[0], p0[1] - 5, color)
     return img
+
+
+def draw_mask(image_bgr: np.ndarray, mask: np.ndarray, color=(200, 200, 200)) -> np.ndarray:
+    """The outline of an (H,W) bool mask drawn on the image (in place; returned)."""
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(image_bgr, contours, -1, color, 1, lineType=cv2.LINE_AA)
+    return image_bgr

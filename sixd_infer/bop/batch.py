@@ -71,12 +71,13 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
             steps: int | None = None, samples: int | None = None, seed: int = 0, threads: int = 2,
             device: str = "cpu", precision: str | None = None, translation: str | None = None,
             drop_failed: bool = False, views: int | None = None, verify: bool = True, verify_gate: float = 0.0,
-            refine: bool | None = None, progress: Callable[[int, int, BatchSummary], None] | None = None) -> BatchSummary:
+            refine: bool | None = None, masks: bool = True, progress: Callable[[int, int, BatchSummary], None] | None = None) -> BatchSummary:
     """Run every target of a BOP split; returns a summary. Rows are flushed image by image.
     A detection whose pose fails PnP's checks still gets a row when it has an estimate (R, t in
     front of the camera), scored detection score x 1e-6, so it ranks below every checked pose:
     BOP counts a missing estimate as wrong (drop_failed: write no row for it). views: test-time
-    views of the heatmap path (None: each bundle's). refine: the edge refinement (None: each bundle's).
+    views of the heatmap path (None: each bundle's). refine: the edge refinement (None: each bundle's);
+    masks: the refinement uses the detections' masks where the file has them (False: the edges alone).
     detections_path None: the boxes come from the detector bundle found in the lookup dirs
     (bundle.find_detector), run per image, each object's best boxes verified by its pose bundle
     (sixd_infer.verify; verify False: the detector's scores alone; verify_gate g: only the objects
@@ -135,6 +136,14 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
                 "bundle_views": sorted({e.bundle.manifest.views for e in estimators.values()}), "drop_failed": bool(drop_failed),
                 "targets": str(targets_path) if targets_path else None}
     size = ds.image_size                  # (width, height) of camera.json, read before any row is written
+    use_masks = bool(masks) and dets is not None and any(d.mask is not None for v in dets.values() for d in v)
+    if use_masks and size is not None:
+        bad = next((d.mask for v in dets.values() for d in v
+                    if d.mask is not None and (d.mask.width, d.mask.height) != size), None)
+        if bad is not None:
+            raise SixdError(f"{detections_path}: a detection's mask is {bad.width}x{bad.height} px but the images are "
+                            f"{size[0]}x{size[1]} (camera.json): give that split's detections, or --no-masks")
+    settings["masks"] = use_masks
     writer = ResultsWriter(out_csv, resume=resume, settings=settings)
     if writer.repaired:
         summary.messages.append(f"resume: {writer.repaired}")
@@ -193,7 +202,9 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
                 # every detection of the image that this bundle serves, of any object, in one batch
                 poses, tm = est.predict_batch(rgb, K, [d.bbox for _, d in job], [o for o, _ in job],
                                               diffusion=diffusion, steps=steps, samples=samples, seed=seed,
-                                              translation=translation, views=views, refine=refine)
+                                              translation=translation, views=views, refine=refine,
+                                              masks=[d.mask.decode() if use_masks and d.mask is not None else None
+                                                     for _, d in job])
                 for (oid, d), pose in zip(job, poses):
                     for s_, v in tm.items():
                         summary.timings_ms[oid][s_].append(v / len(job))

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
 from ..errors import SixdError
-from .inout import Detection, ImageKey, Target, _floats, _int_key, read_json
+from .inout import Detection, ImageKey, Rle, Target, _floats, _int_key, read_json
 
 # --------------------------------------------------------------------------- detections
 def _parse_detection(d, where: str, obj_key: str, bbox_keys: Sequence[str]) -> Detection:
@@ -28,7 +28,46 @@ def _parse_detection(d, where: str, obj_key: str, bbox_keys: Sequence[str]) -> D
         time = None if d.get("time") is None else float(d["time"])
     except (TypeError, ValueError):
         raise SixdError(f"{where}: score and time must be numbers") from None
-    return Detection(_int_key(d[obj_key], where), tuple(float(x) for x in box), score, time)
+    mask = None if d.get("segmentation") is None else parse_rle(d["segmentation"], where)
+    return Detection(_int_key(d[obj_key], where), tuple(float(x) for x in box), score, time, mask)
+
+
+def coco_counts(text: str) -> list[int]:
+    """The run lengths of a COCO compressed RLE string (pycocotools' rleFrString: 5 bits a character
+    from '0', a continuation bit, runs after the second stored as differences to the run two before)."""
+    counts, p = [], 0
+    while p < len(text):
+        x, k, more = 0, 0, True
+        while more:
+            c = ord(text[p]) - 48
+            x |= (c & 0x1F) << (5 * k)
+            more = bool(c & 0x20)
+            p, k = p + 1, k + 1
+            if not more and c & 0x10:
+                x |= -1 << (5 * k)
+        counts.append(x + (counts[-2] if len(counts) > 2 else 0))
+    return counts
+
+
+def parse_rle(seg, where: str) -> Rle:
+    """A detection's segmentation: {"size": [h, w], "counts": [runs] or a COCO compressed string}."""
+    size = seg.get("size") if isinstance(seg, dict) else None
+    counts = seg.get("counts") if isinstance(seg, dict) else None
+    if not (isinstance(size, (list, tuple)) and len(size) == 2 and isinstance(counts, (list, str))):
+        raise SixdError(f"{where}: segmentation must be an RLE mask {{size: [h, w], counts: [...]}}; "
+                        "remove the segmentation to use the boxes alone")
+    try:
+        h, w = int(size[0]), int(size[1])
+        runs = coco_counts(counts) if isinstance(counts, str) else [int(c) for c in counts]
+    except (TypeError, ValueError):
+        raise SixdError(f"{where}: segmentation size and counts must be integers") from None
+    if h <= 0 or w <= 0 or min(runs, default=0) < 0:
+        raise SixdError(f"{where}: segmentation has a negative size or run: the mask is broken; remove the "
+                        "segmentation to use the boxes alone")
+    if sum(runs) != h * w:
+        raise SixdError(f"{where}: segmentation counts sum to {sum(runs)}, not {h} x {w} px: the mask is broken; "
+                        "remove the segmentation to use the boxes alone")
+    return Rle(h, w, tuple(runs))
 
 
 def load_detections(path: str | Path) -> dict[ImageKey, list[Detection]]:
@@ -36,7 +75,7 @@ def load_detections(path: str | Path) -> dict[ImageKey, list[Detection]]:
 
     Accepts the BOP'22 list (scene_id, image_id, category_id, score, bbox, time?, segmentation?)
     and the CDPN / GDR-Net / ZebraPose dict ("scene/im" -> [{obj_id, bbox_est, score, time?}]).
-    Masks are not kept.
+    A BOP'22 segmentation (RLE) is kept as the detection's mask.
     """
     data = read_json(path, "detections file")
     out: dict[ImageKey, list[Detection]] = {}
@@ -79,7 +118,9 @@ def detections_to_bop22(detections: Mapping[ImageKey, Sequence[Detection]]) -> l
         for d in dets:
             out.append({"scene_id": int(scene), "image_id": int(im), "category_id": int(d.obj_id),
                         "score": float(d.score), "bbox": [float(v) for v in d.bbox],
-                        "time": -1.0 if t is None else float(t)})
+                        "time": -1.0 if t is None else float(t),
+                        **({} if d.mask is None else {"segmentation": {"size": [d.mask.height, d.mask.width],
+                                                                        "counts": list(d.mask.counts)}})})
     return out
 
 

@@ -2,7 +2,8 @@
 
 For every target (one instance per target: the GT instance the detection overlaps most) the
 pipeline runs twice, from the detector's box and from the ground-truth box (the projected CAD
-model's box), each in heatmap mode and in diffusion mode, and records:
+model's box), each in heatmap mode and in diffusion mode (refined as the bundle says, along the
+detection's mask where the file has one), and records:
   - detection: found or not, IoU of the detection box with the GT box;
   - keypoints: per-keypoint image-px error against the GT projection of the 3D keypoints;
   - pose: ADD(-S) at 0.1 d (BOP's ADD for asymmetric, ADI for symmetric objects), the rotation
@@ -151,8 +152,9 @@ def diagnose(dataset_root, detections_path, objects: list[int], *, model_dir=Non
                 if boxes[b] is None or boxes[b][2] < 2 or boxes[b][3] < 2:
                     bud.correct[(b, m)].append(False)
                     continue
+                mask = det[0].mask.decode() if b == "det" and det[0].mask is not None else None   # refines along it
                 pose = e.predict(img, K, boxes[b], obj=t.obj_id, diffusion=(m == "diffusion"), seed=seed,
-                                 translation=translation)
+                                 translation=translation, mask=mask)
                 err = min(float(np.median(np.linalg.norm(pose.keypoints_2d - uv, axis=1))) for uv in gt_uvs)
                 bud.kp_err[(b, m)].append(err)
                 usable = has_estimate(pose)      # as sixd bop writes it: a failed pose's best effort too

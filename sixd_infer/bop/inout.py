@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
@@ -26,13 +26,42 @@ ImageKey = tuple[int, int]  # (scene_id, im_id)
 
 # --------------------------------------------------------------------------- records
 @dataclass(frozen=True)
+class Rle:
+    """A binary mask, run-length encoded as COCO and BOP do: counts alternate 0-runs and 1-runs (the
+    first a 0-run, maybe empty) over the pixels in column-major order; height x width px."""
+
+    height: int
+    width: int
+    counts: tuple[int, ...]
+
+    def decode(self) -> np.ndarray:
+        """(height, width) bool."""
+        runs = np.asarray(self.counts, np.int64)
+        flat = np.repeat(np.arange(len(runs)) % 2 == 1, runs)
+        return flat.reshape(self.width, self.height).T
+
+    @classmethod
+    def encode(cls, mask: np.ndarray) -> "Rle":
+        """From an (H,W) bool mask."""
+        flat = np.asarray(mask, bool).T.reshape(-1)
+        change = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+        bounds = np.concatenate([[0], change, [flat.size]])
+        runs = np.diff(bounds).tolist()
+        if flat.size and flat[0]:
+            runs = [0] + runs
+        return cls(int(mask.shape[0]), int(mask.shape[1]), tuple(int(r) for r in runs))
+
+
+@dataclass(frozen=True)
 class Detection:
-    """One 2D detection. bbox = (x, y, w, h) in image px; time: detector time of the image (s)."""
+    """One 2D detection. bbox = (x, y, w, h) in image px; time: detector time of the image (s);
+    mask: its visible pixels where the detector gives them (a BOP'22 file's segmentation)."""
 
     obj_id: int
     bbox: tuple[float, float, float, float]
     score: float
     time: float | None = None
+    mask: Rle | None = field(default=None, compare=False, repr=False)
 
 
 @dataclass(frozen=True)
