@@ -54,8 +54,9 @@ def bop(
                                           help="Move each pose onto the photo's edges with the bundle's meshes "
                                                "(default: the bundle's choice)."),
     masks: bool = typer.Option(True, "--masks/--no-masks",
-                               help="Where the detections file has masks (BOP'22 segmentation), the refinement keeps "
-                                    "only the edges along each mask's outline (default), or uses all edges."),
+                               help="Where the detections file has masks (BOP'22 segmentation), the refinement takes its "
+                                    "edges from each mask's outline, moved onto the photo's edges (default), or "
+                                    "from the photo alone."),
 ):
     """Estimate every target of a BOP split from detections (a file, or the installed detector run per
     image, its time in the BOP time column); rows are flushed image by image."""

@@ -205,8 +205,8 @@ def predict(
                                           help="Move the pose onto the photo's edges with the bundle's meshes "
                                                "(default: the bundle's choice)."),
     mask: Optional[Path] = typer.Option(None, "--mask", help="The object's visible pixels (an image of the photo's "
-                                        "size, above 0 on the object): the refinement keeps only the edges along "
-                                        "its outline."),
+                                        "size, above 0 on the object): the refinement takes its edges from the "
+                                        "mask's outline, moved onto the photo's edges."),
 ):
     """6D pose of one known object in a photo, from its box (--bbox, else the installed detector's best
     box of the object) and the camera intrinsics."""
@@ -216,10 +216,12 @@ def predict(
 
 def default_accuracy(manifest, obj_name: str, split: str) -> float | None:
     """ADD(-S) % at 0.1 d of the bundle's default path (its default mode, refined when the bundle
-    refines by default and the record has that figure) for one object and split, or None."""
+    refines by default and the record has that figure: along the detections' masks where the record's
+    command has them, `edges_masks`) for one object and split, or None."""
     rec = (manifest.accuracy.get(obj_name) or {}).get(split, {})
-    if manifest.edges.get("refine") and manifest.default_mode in rec.get("edges", {}):
-        return rec["edges"][manifest.default_mode].get("add_s_01d")
+    for key in ("edges_masks", "edges"):
+        if manifest.edges.get("refine") and manifest.default_mode in rec.get(key, {}):
+            return rec[key][manifest.default_mode].get("add_s_01d")
     return rec.get(manifest.default_mode, {}).get("add_s_01d")
 
 

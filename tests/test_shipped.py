@@ -138,7 +138,7 @@ def test_models_command_lists_every_shipped_object_with_its_accuracy(monkeypatch
     monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
     m = read_manifest(BUNDLES / SHIPPED)
     rec = m.accuracy["eggbox"]["real_lmo"]
-    real = (rec["edges"] if m.edges.get("refine") else rec)[m.default_mode]["add_s_01d"]
+    real = (rec.get("edges_masks", rec["edges"]) if m.edges.get("refine") else rec)[m.default_mode]["add_s_01d"]
     assert accuracy_summary(m, "eggbox").startswith(f"{real:.1f} / ")
     assert accuracy_summary(m, "no_such_object") == "-"
     r = CliRunner().invoke(app, ["models"], env={"COLUMNS": "200"})

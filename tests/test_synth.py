@@ -149,6 +149,16 @@ def test_test_split_files_match_the_ground_truth(tmp_path):
         assert list(d.bbox) == info[str(t.im_id)][0]["bbox_visib"]
         assert len(ds.gt(t.scene_id, t.im_id, 9)) == 1
     assert ds.object_info(9).diameter > 100
+    # the same boxes with Mask R-CNN-like masks: the visible mask at 28x28 in its box, near the GT mask
+    masked = load_detections(tmp_path / "detections_gt_masks.json")
+    for t in tg:
+        (d,), (m,) = dets[(t.scene_id, t.im_id)], masked[(t.scene_id, t.im_id)]
+        assert m.bbox == d.bbox and m.mask is not None and d.mask is None
+        gt = cv2.imread(str(tmp_path / "test" / "000000" / "mask_visib" / f"{t.im_id:06d}_000000.png"), 0) > 127
+        got = m.mask.decode()
+        x, y, w, h = (int(v) for v in d.bbox)
+        assert not got[:, :x].any() and not got[:y].any() and not got[:, x + w:].any() and not got[y + h:].any()
+        assert (got & gt).sum() / (got | gt).sum() > 0.85 and (got != gt).any()    # coarser, not the same
 
 
 def test_background_extraction_keeps_only_sample_photos(tmp_path):
