@@ -274,16 +274,18 @@ def test_no_detector_installed(tmp_path, monkeypatch, no_shipped_detector):
 
 
 def test_detections_round_trip_through_load_detections(lmo_root, tmp_path):
-    """The CosyPose file, loaded, written by write_detections and loaded again: the same detections."""
+    """The CosyPose file, loaded, written by write_detections and loaded again: the same detections,
+    their masks too."""
     src = load_detections(lmo_root / "detections" / "cosypose-maskrcnn-pbr_lmo-test.json")
     n = write_detections(tmp_path / "d.json", src)
     back = load_detections(tmp_path / "d.json")
     assert n == sum(len(v) for v in src.values()) and back.keys() == src.keys()
     for k in src:
         assert [(d.obj_id, d.bbox, d.score) for d in back[k]] == [(d.obj_id, d.bbox, d.score) for d in src[k]]
+        assert [d.mask for d in back[k]] == [d.mask for d in src[k]] and all(d.mask is not None for d in src[k])
         assert {d.time for d in back[k]} == {max(d.time for d in src[k])}   # one time per image
     rows = json.loads((tmp_path / "d.json").read_text())
-    assert set(rows[0]) == {"scene_id", "image_id", "category_id", "score", "bbox", "time"}
+    assert set(rows[0]) == {"scene_id", "image_id", "category_id", "score", "bbox", "time", "segmentation"}
     with pytest.raises(SixdError, match="is a folder"):
         write_detections(tmp_path, src)
 

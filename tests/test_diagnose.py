@@ -62,7 +62,8 @@ def test_diagnose_on_real_photos(tiny_bundle, lmo_root, tmp_path):
 
 def test_true_depth_and_true_rotation_columns_substitute_one_part_of_the_pose(lmo_root, monkeypatch):
     """A fake estimator answers the GT pose of the duck with one part spoiled: the rotation turned
-    by 40 deg (then only the true-R column is right) or the depth 15 % too far (only true z)."""
+    by 40 deg (then only the true-R column is right) or the depth 15 % too far (only true z). The
+    detection's box comes with its mask (the file has them), the GT box without."""
     from types import SimpleNamespace
     import cv2
     from sixd_infer.bop import BopDataset
@@ -77,7 +78,8 @@ def test_true_depth_and_true_rotation_columns_substitute_one_part_of_the_pose(lm
             self.spoil = spoil
             self.objects = {9: SimpleNamespace(obj_name="duck", keypoints_3d=np.zeros((8, 3)))}
 
-        def predict(self, img, K, box, obj, diffusion, seed, translation):
+        def predict(self, img, K, box, obj, diffusion, seed, translation, mask=None):
+            masks.append(mask)
             # the GT instance whose projected centre is nearest the box centre
             c = np.array([box[0] + box[2] / 2, box[1] + box[3] / 2])
             g = min(gts, key=lambda g: np.linalg.norm((K @ g.t)[:2] / g.t[2] - c))
@@ -85,6 +87,7 @@ def test_true_depth_and_true_rotation_columns_substitute_one_part_of_the_pose(lm
             return SimpleNamespace(R=R, t=t, success=True, keypoints_2d=np.zeros((8, 2)))
 
     dets = lmo_root / "detections" / "cosypose-maskrcnn-pbr_lmo-test.json"
+    masks = []
     for spoil, right in (("R", "add_true_rot"), ("z", "add_true_depth")):
         monkeypatch.setattr(batch, "object_estimators", lambda *a, **k: {9: Fake(spoil)})
         s = diagnose(lmo_root, dets, [9], limit=2)[9]
@@ -95,3 +98,5 @@ def test_true_depth_and_true_rotation_columns_substitute_one_part_of_the_pose(lm
                 assert s[f"{wrong}_{b}_{m}"] == 0.0, (spoil, b, m, s)
                 # the signed depth bias: 100 ln(1.15) = +14.0 % when the depth is spoiled, 0 otherwise
                 assert s[f"depth_bias_pct_{b}_{m}"] == pytest.approx(13.98 if spoil == "z" else 0.0, abs=0.01)
+    # per target: det heatmap, det diffusion (the detection's mask), gt heatmap, gt diffusion (no mask)
+    assert [m is None for m in masks] == [False, False, True, True] * (len(masks) // 4) and masks[0].shape == (480, 640)

@@ -1,5 +1,5 @@
 """Detection masks: the BOP / COCO run-length encodings against pycocotools' own strings and the real
-detections file, the mask's outline moved onto the photo's edges, the refinement with the real
+detections file (the file round trip: tests/test_detector.py), the mask's outline moved onto the photo's edges, the refinement with the real
 CosyPose masks against the LM-O ground truth, and the wiring through `sixd bop` and `sixd predict`."""
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 import trimesh
 
 from sixd_infer import edges
-from sixd_infer.bop.detections import coco_counts, load_detections, parse_rle, write_detections
+from sixd_infer.bop.detections import coco_counts, load_detections, parse_rle
 from sixd_infer.bop.inout import Rle
 from sixd_infer.errors import SixdError
 from sixd_infer.pnp import project
@@ -44,16 +44,6 @@ def test_rle_decodes_pycocotools_strings_and_bop_run_lists_alike(lmo_root):
     x, y, w, h = json.loads(first["bbox"]) if isinstance(first["bbox"], str) else first["bbox"]
     ys, xs = np.nonzero(runs)                                        # the mask lies in its box
     assert xs.min() >= x - 1 and xs.max() <= x + w + 1 and ys.min() >= y - 1 and ys.max() <= y + h + 1
-
-
-def test_detections_keep_their_masks_through_a_file(lmo_root, tmp_path):
-    dets = load_detections(lmo_root / "detections" / "cosypose-maskrcnn-pbr_lmo-test.json")
-    n = write_detections(tmp_path / "d.json", dets)
-    back = load_detections(tmp_path / "d.json")
-    assert n == sum(len(v) for v in dets.values()) and back.keys() == dets.keys()
-    for k in list(dets)[:5]:
-        for a, b in zip(dets[k], back[k]):
-            assert a == b and a.mask is not None and a.mask == b.mask
 
 
 @pytest.mark.parametrize("seg, words", [({"size": [4, 5], "counts": [3, 4]}, "sum to 7, not 4 x 5"),
