@@ -179,3 +179,17 @@ def test_bop_refines_along_the_files_masks_unless_told_not_to(lmo_root, tmp_path
     bad.write_text(json.dumps(d))
     with pytest.raises(SixdError, match="mask is 20x10 px but the images are 640x480"):
         run_bop(lmo_root, bad, tmp_path / "b.csv", objects="duck", model_dir=LMO8.parent, limit=1)
+
+
+def test_the_refinement_benchmark_prints_both_forms(lmo_root):
+    """benchmarks/bench_refine.py on one photograph: a row for each form, times and depth errors."""
+    import subprocess
+    import sys
+    if not json.loads((LMO8 / "manifest.json").read_text()).get("edges"):
+        pytest.skip("the shipped lmo8 has no edge models")
+    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_refine.py"), "--root", str(lmo_root),
+                        "--images", "1"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    rows = {line[:26].strip(): line[26:].split() for line in r.stdout.splitlines()[2:]}
+    assert set(rows) == {"the photo's edges", "along the detection's mask"}
+    assert rows["the photo's edges"][2] == "1.00" and all(float(v) > 0 for v in rows["along the detection's mask"])
