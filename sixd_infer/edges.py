@@ -7,13 +7,15 @@ normal for the strongest edge whose gradient is parallel to that normal, and sol
 motion that moves the points onto those edges (Gauss-Newton on the normal distances, Tukey
 weights, Levenberg damping, and a weak prior that holds the mesh near where it started), coarse
 to fine over the search radius. The refined pose is kept unless less of its contour lies on edges
-(by more than ACCEPT_MARGIN).
+(by more than ACCEPT_MARGIN). Given the object's visible mask (a detection's), the edges are the mask's
+outline instead of the photo's, first moved by a few px onto the photo's edges (outline_offset): a
+Mask R-CNN mask is coarse and sits inside the object; clutter and the object's inner edges drop out.
 
 numpy + cv2 only. Conventions: x_cam = R @ x_model + t, t in mm, pixels (u, v) as in OpenCV; the
 image is (H, W, 3) uint8 RGB.
 
     model = EdgeModel.from_mesh(vertices_mm, faces)
-    grad = image_gradients(image, pose_region(model, K, R, t))
+    grad = image_gradients(image, pose_region(model, K, R, t))   # [, mask (H,W) bool]
     res = refine_pose(model, grad, K, R, t)            # EdgeResult: R, t, score_before, score_after
 """
 from __future__ import annotations

@@ -318,8 +318,8 @@ class PoseEstimator:
     def refine(self, image: np.ndarray, pose: Pose, mask: np.ndarray | None = None) -> Pose:
         """The pose moved so that its mesh's outer contour lies on the image's edges (edges.refine_pose),
         in place; pose.refine records it. mask (H,W) bool: the object's visible pixels (a detection's
-        mask), which keeps only the edges along its outline (edges.image_gradients). Poses without an
-        estimate or a mesh are left alone."""
+        mask), whose outline, moved onto the image's edges, is then the edge map (edges.image_gradients).
+        Poses without an estimate or a mesh are left alone."""
         model = self.edge_model(pose.obj_id)
         if model is None or not has_estimate(pose):
             return pose
