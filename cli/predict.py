@@ -170,7 +170,10 @@ def show(pose) -> None:
         t.add_row("edges", f"{'refined' if r['accepted'] else 'kept (the refinement did not hold)'}: silhouette on "
                            f"edges {r['edge_score_before']:.0%} -> {r['edge_score_after']:.0%}, {r['steps']} steps"
                            + (f", along the mask's outline (moved {r['mask_offset_px']:+d} px onto the edges)"
-                              if r.get("mask") else ""))
+                              if r.get("mask") else "")
+                           + (f"; of the diffusion's and the heatmaps' poses, the {r['hypothesis']}'s kept (on the "
+                              f"mask's outline {r['hypothesis_scores']['diffusion']:.0%} / "
+                              f"{r['hypothesis_scores']['heatmap']:.0%})" if "hypothesis" in r else ""))
     t.add_row("time (ms)", ", ".join(f"{k} {v:.1f}" for k, v in pose.timings_ms.items()))
     console.print(t)
 

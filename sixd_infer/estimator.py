@@ -386,7 +386,7 @@ class PoseEstimator:
             k_med, z_med = combine_views(np.stack([r.norm_to_image(k) for r, k in zip(rois[v], kp[v])]), zv)
             kp_img.append(k_med)
             z.append(z_med)
-        smp_img = [None] * n
+        smp_img, kp_heat = [None] * n, list(kp_img)
         if not diffusion:
             tm["keypoints"] = (time.perf_counter() - t1) * 1e3
         else:
@@ -405,8 +405,19 @@ class PoseEstimator:
         tm["pnp"] = (time.perf_counter() - t1) * 1e3
         if refine:
             t1 = time.perf_counter()
-            for p, m in zip(poses, masks):
+            for i, (p, m) in enumerate(zip(poses, masks)):
                 self.refine(image, p, m)
+                if m is not None and diffusion:
+                    # along a mask the edge score tells a better pose from a worse one: the heatmaps' pose,
+                    # refined too, is kept where its silhouette lies more on the mask's outline
+                    alt = self._solve(oids[i], kp_heat[i], None, z[i], K, checked[i][2], {}, t1, translation)
+                    alt.views = V
+                    self.refine(image, alt, m)
+                    a, b = refined_score(p), refined_score(alt)
+                    keep = alt if b > a else p
+                    keep.refine.update(hypothesis="heatmap" if b > a else "diffusion",
+                                       hypothesis_scores={"diffusion": round(a, 4), "heatmap": round(b, 4)})
+                    poses[i] = keep
             tm["refine"] = (time.perf_counter() - t1) * 1e3
         tm["total"] = (time.perf_counter() - t0) * 1e3
         return poses, tm
@@ -432,6 +443,12 @@ class PoseEstimator:
         return Pose(oid, spec.obj_name, np.asarray(res.R, float), tvec,
                     float(score), bool(res.success), bb.tolist(), K, kp_img, smp_img, res.path, int(res.n_inliers),
                     float(res.rmse_px), res.spread_px, res.reason, tm, translation)
+
+
+def refined_score(pose) -> float:
+    """The edge score of a refined pose as it stands (after the refinement where it was taken)."""
+    r = pose.refine or {}
+    return float(r.get("edge_score_after" if r.get("accepted") else "edge_score_before", -1.0))
 
 
 def check_masks(masks, n: int, shape: tuple[int, int]) -> list:

@@ -142,9 +142,16 @@ def test_predict_with_a_mask_refines_along_it_and_finds_its_offset(lmo_root, tmp
     assert "along the mask's outline" in " ".join(r.output.replace("│", " ").split())
     p = json.loads((tmp_path / "p.json").read_text())
     assert p["refine"]["mask"] is True and p["refine"]["mask_offset_px"] in (1, 2, 3)
+    # along a mask the heatmaps' pose is refined too, and the one more on the mask's outline kept
+    sc = p["refine"]["hypothesis_scores"]
+    assert set(sc) == {"diffusion", "heatmap"} and sc[p["refine"]["hypothesis"]] == max(sc.values())
+    assert p["mode"] == p["refine"]["hypothesis"]
     pts = load_model_points(lmo_root / "models" / "obj_000010.ply")
     info = load_models_info(lmo_root / "models" / "models_info.json")[10]
     assert add_or_adds(np.array(p["R"]).reshape(3, 3), np.array(p["t"]), R, t, pts, True) < 0.1 * info.diameter
+    r = CliRunner().invoke(app, [*args, "--mask", str(tmp_path / "mask.png"), "--no-diffusion", "--out",
+                                 str(tmp_path / "h.json")])
+    assert r.exit_code == 0 and "hypothesis" not in json.loads((tmp_path / "h.json").read_text())["refine"]
     # bad masks: one line each, non-zero, no traceback
     cv2.imwrite(str(tmp_path / "small.png"), np.zeros((10, 10), np.uint8))
     cv2.imwrite(str(tmp_path / "empty.png"), np.zeros((cam["height"], cam["width"]), np.uint8))
