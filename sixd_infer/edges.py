@@ -128,6 +128,15 @@ def outline_offset(magnitude: np.ndarray, sd: np.ndarray, reach: int) -> int:
     return k_best
 
 
+def smoothed_sobel(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The x and y derivatives (h,w,c) float32 of an (h,w[,c]) float32 array: Sobel (3x3) of its Gaussian
+    smoothing (sigma 1 px), edges replicated."""
+    g = cv2.GaussianBlur(a, (0, 0), 1.0, borderType=cv2.BORDER_REPLICATE)
+    g = g.reshape(g.shape[0], g.shape[1], -1)
+    return (cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3).reshape(g.shape),
+            cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3).reshape(g.shape))
+
+
 def image_gradients(image: np.ndarray, region=None, mask: np.ndarray | None = None) -> Gradients:
     """Gradients of the (H,W,3) uint8 image within region [x0, y0, x1, y1] px (clipped; None: all).
     mask (H,W) bool, the object's visible pixels (a detection's mask): the gradients are those of the
@@ -138,20 +147,18 @@ def image_gradients(image: np.ndarray, region=None, mask: np.ndarray | None = No
         int(np.clip(np.floor(region[0]), 0, W - 1)), int(np.clip(np.floor(region[1]), 0, H - 1)),
         int(np.clip(np.ceil(region[2]), 1, W)), int(np.clip(np.ceil(region[3]), 1, H)))
     x1, y1 = max(x1, x0 + 1), max(y1, y0 + 1)
-    g = cv2.GaussianBlur(image[y0:y1, x0:x1].astype(np.float32), (0, 0), 1.0, borderType=cv2.BORDER_REPLICATE)
-    g = g.reshape(g.shape[0], g.shape[1], -1)
-    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3).reshape(g.shape)
-    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3).reshape(g.shape)
+    gx, gy = smoothed_sobel(image[y0:y1, x0:x1].astype(np.float32))
     mag = gx * gx + gy * gy
     ch = mag.argmax(-1)[..., None]
-    gxy = np.stack([np.take_along_axis(gx, ch, -1)[..., 0], np.take_along_axis(gy, ch, -1)[..., 0]], -1)
-    thr = float(np.sqrt(np.percentile(np.take_along_axis(mag, ch, -1), EDGE_PERCENTILE)))
     if mask is not None:                           # the mask's outline, moved onto the photo's edges, is the edge map
         sd = signed_distance(np.asarray(mask[y0:y1, x0:x1], bool))
-        offset = outline_offset(np.sqrt(np.take_along_axis(mag, ch, -1)[..., 0]), sd, MASK_REACH) if MASK_REACH else 0
-        m = cv2.GaussianBlur((sd <= offset).astype(np.float32), (0, 0), 1.0, borderType=cv2.BORDER_REPLICATE)
-        gxy = np.stack([cv2.Sobel(m, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(m, cv2.CV_32F, 0, 1, ksize=3)], -1)
+        magnitude = np.sqrt(np.take_along_axis(mag, ch, -1)[..., 0])
+        offset = outline_offset(magnitude, sd, MASK_REACH) if MASK_REACH else 0
+        mx, my = smoothed_sobel((sd <= offset).astype(np.float32))
+        gxy = np.stack([mx[..., 0], my[..., 0]], -1)
         return Gradients(gxy, x0, y0, max(float(np.abs(gxy).max()), 1e-6) / 4, offset)
+    gxy = np.stack([np.take_along_axis(gx, ch, -1)[..., 0], np.take_along_axis(gy, ch, -1)[..., 0]], -1)
+    thr = float(np.sqrt(np.percentile(np.take_along_axis(mag, ch, -1), EDGE_PERCENTILE)))
     return Gradients(gxy, x0, y0, thr)
 
 

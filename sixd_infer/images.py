@@ -37,28 +37,29 @@ def to_rgb8(img: np.ndarray) -> tuple[np.ndarray, str | None]:
     return np.ascontiguousarray(img), ("; ".join(notes) or None)
 
 
+def imread(path: str | Path, what: str = "image") -> np.ndarray:
+    """An image file as OpenCV decodes it (IMREAD_UNCHANGED); a SixdError naming `what` when it is
+    missing or not an image OpenCV can decode."""
+    path = Path(path)
+    if not path.is_file():
+        raise SixdError(f"{what} {path} not found")
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.size == 0:
+        raise SixdError(f"cannot read {what} {path}: not an image file OpenCV can decode")
+    return raw
+
+
 def read_rgb(path: str | Path, with_note: bool = False):
     """(H,W,3) uint8 RGB of an image file [and the conversion note]; a SixdError when it is missing or
     not an image OpenCV can decode."""
-    path = Path(path)
-    if not path.is_file():
-        raise SixdError(f"image {path} not found")
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None or raw.size == 0:
-        raise SixdError(f"cannot read image {path}: not an image file OpenCV can decode")
-    rgb, note = to_rgb8(raw)
+    rgb, note = to_rgb8(imread(path))
     return (rgb, note) if with_note else rgb
 
 
 def read_mask(path: str | Path, size: tuple[int, int]) -> np.ndarray:
     """(H,W) bool of a mask image file (any pixel above 0 is the object); size (W, H) px, the photo's.
     A SixdError when it is missing, unreadable, of another size or empty."""
-    path = Path(path)
-    if not path.is_file():
-        raise SixdError(f"mask {path} not found")
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None or raw.size == 0:
-        raise SixdError(f"cannot read mask {path}: not an image file OpenCV can decode")
+    raw = imread(path, "mask")
     if (raw.shape[1], raw.shape[0]) != tuple(size):
         raise SixdError(f"mask {path} is {raw.shape[1]}x{raw.shape[0]} px but the image is {size[0]}x{size[1]}: "
                         "give the mask of this image")
