@@ -7,7 +7,7 @@
 #
 #   bash benchmarks/make_data.sh splits OUT_DIR [MODELS_DIR]   # the 6 held-out splits, about 6 min on 2 cores
 #   bash benchmarks/make_data.sh train OUT_DIR [MODELS_DIR]    # lmo8's and the detector's training renders, about 2 h
-#   bash benchmarks/make_data.sh study OUT_DIR [MODELS_DIR]    # the renders of the stops' studies not shipped (tp, tq, tq_test)
+#   bash benchmarks/make_data.sh study OUT_DIR [MODELS_DIR]    # the renders of the stops' studies not shipped (tp, tq, tq_test, tsc_test)
 #   DRY=1 bash benchmarks/make_data.sh train OUT_DIR           # print the commands only
 #
 # Needs the `train` extra (sixd synth), OUT_DIR/bg (`python -m sixd_models.backgrounds`, README) and,
@@ -45,6 +45,8 @@ elif [ "$WHAT" = study ]; then
   Q="--per-image 8 --cluster 0.7 --clutter 12 --photo-fraction 0.8 --occluders 0.3 --distractor-meshes $D/meshes --table 0.8"
   for s in 0 1; do scene tq $s --n 600 --seed 93 $Q; done                                 # on a table plane
   split tq_test --n 200 --seed 995 $Q
+  # LM-O-like tables: 6-8 targets an image, all on one table plane (the support-plane study)
+  split tsc_test --n 200 --seed 1001 --per-image 8 --min-per-image 6 --cluster 0.7 --clutter 12 --photo-fraction 0.8 --occluders 0.3 --distractor-meshes $D/meshes --table 1.0
 else
   for s in 0 1 2; do scene tt9 $s --n 3000 --seed 61; done                                 # tabletop
   scene tt9c 0 --n 2500 --seed 63 --cluster 0.7                                            # targets hiding each other

@@ -91,6 +91,8 @@ def synth(
     seed: int = typer.Option(0, "--seed"),
     scene_id: int = typer.Option(0, "--scene-id"),
     per_image: int = typer.Option(1, "--per-image", help="Objects per image (from --obj, with repeats)."),
+    min_per_image: int = typer.Option(1, "--min-per-image", help="Fewest objects per image (the count is drawn "
+                                      "uniformly from it to --per-image)."),
     distractors: int = typer.Option(3, "--distractors", help="Max distractor shapes per image."),
     backend: str = typer.Option("auto", "--backend", help="auto, gl (moderngl EGL) or numpy."),
     split: str = typer.Option("train", "--split", help="train, or test: also writes targets + GT-box detections."),
@@ -123,9 +125,11 @@ def synth(
         ids = [resolve_obj(o) for o in obj]
         if n < 1:
             raise SixdError("--n must be >= 1")
+        if not 1 <= min_per_image <= per_image:
+            raise SixdError(f"--min-per-image must be between 1 and --per-image ({per_image}), got {min_per_image}")
         with _progress() as pg:
             task = pg.add_task("synth", total=n, info="")
-            generate(models_dir, ids, n, out, seed=seed, scene_id=scene_id, objects_per_image=(1, per_image),
+            generate(models_dir, ids, n, out, seed=seed, scene_id=scene_id, objects_per_image=(min_per_image, per_image),
                      n_distractors=(0, distractors), backend=backend, split=split, backgrounds_dir=backgrounds, poses=poses,
                      cluster=cluster, clutter=(0, clutter), photo_fraction=photo_fraction, occluders=occluders,
                      distractor_meshes=distractor_meshes, table=table, confusers=confusers, progress=lambda i, tot: pg.update(task, completed=i))

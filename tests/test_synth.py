@@ -469,3 +469,20 @@ def test_table_plane_carries_the_targets_and_zero_changes_nothing(scene, tmp_pat
         generate(MODELS, [9], 1, tmp_path / "x", table=0.5, poses="uniform")
     with pytest.raises(SixdError, match="table"):
         generate(MODELS, [9], 1, tmp_path / "y", table=2.0, poses="tabletop")
+
+
+def test_cli_synth_min_per_image(tmp_path):
+    """`sixd synth --min-per-image K --per-image N` draws K..N targets an image (K = N: exactly N); K outside
+    1..N is a one-line error."""
+    pytest.importorskip("torch")
+    import json
+    from typer.testing import CliRunner
+    from sixd_cli.main import app
+    base = ["synth", MODELS, "--obj", "duck", "--obj", "ape", "--n", "2", "--distractors", "0", "--backend", "numpy"]
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "a"), "--per-image", "3", "--min-per-image", "3"])
+    assert r.exit_code == 0, r.output
+    gt = json.loads((tmp_path / "a/train/000000/scene_gt.json").read_text())
+    assert [len(v) for v in gt.values()] == [3, 3]
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "b"), "--per-image", "2", "--min-per-image", "3"])
+    assert r.exit_code != 0 and "--min-per-image must be between 1 and --per-image" in r.output, r.output
+    assert "Traceback" not in r.output
