@@ -25,6 +25,7 @@ sys.path.insert(0, str(REPO))
 from sixd_infer import edges  # noqa: E402
 from sixd_infer.bop import BopDataset  # noqa: E402
 from sixd_infer.bop.detections import load_detections  # noqa: E402
+from sixd_infer.images import read_rgb  # noqa: E402
 
 
 def main() -> None:
@@ -38,25 +39,20 @@ def main() -> None:
     dets = load_detections(next((a.root / "detections").glob("*.json")))
     rec = json.loads((a.bundle / "manifest.json").read_text())["edges"]
     models = {int(o): edges.load_edge_model(a.bundle / m["file"]) for o, m in rec["models"].items()}
-    sd = a.root / "test" / "000002"
-    gt = json.loads((sd / "scene_gt.json").read_text())
-    cam = json.loads((sd / "scene_camera.json").read_text())
     times, errs = {"edges": [], "mask": []}, {"edges": [], "mask": []}
-    for im in sorted(gt, key=int)[: a.images]:
-        img = cv2.cvtColor(cv2.imread(str(ds.image_path(2, int(im)))), cv2.COLOR_BGR2RGB)
-        K = np.array(cam[im]["cam_K"]).reshape(3, 3)
-        for g in gt[im]:
-            d = next((d for d in dets.get((2, int(im)), []) if d.obj_id == g["obj_id"]), None)
-            if d is None or d.score < 0.5 or d.mask is None or g["obj_id"] not in models:
+    for scene, im in sorted(k for k in dets if ds.has_image(*k))[: a.images]:
+        img, K = read_rgb(ds.image_path(scene, im)), ds.K(scene, im)
+        for g in ds.gt(scene, im):
+            d = next((d for d in dets[(scene, im)] if d.obj_id == g.obj_id), None)
+            if d is None or d.score < 0.5 or d.mask is None or g.obj_id not in models:
                 continue
-            m, mask = models[g["obj_id"]], d.mask.decode()
-            R, t = np.array(g["cam_R_m2c"]).reshape(3, 3), np.array(g["cam_t_m2c"])
-            t1 = t * 1.04
+            m, mask = models[g.obj_id], d.mask.decode()
+            t1 = g.t * 1.04
             for name, mk in (("edges", None), ("mask", mask)):
                 t0 = time.perf_counter()
-                res = edges.refine_pose(m, edges.image_gradients(img, edges.pose_region(m, K, R, t1), mk), K, R, t1)
+                res = edges.refine_pose(m, edges.image_gradients(img, edges.pose_region(m, K, g.R, t1), mk), K, g.R, t1)
                 times[name].append((time.perf_counter() - t0) * 1e3)
-                errs[name].append(100 * abs(np.log(res.t[2] / t[2])))
+                errs[name].append(100 * abs(np.log(res.t[2] / g.t[2])))
     n = len(times["edges"])
     print(f"{n} targets of {a.images} LM-O photographs, GT poses pushed 4 % too far, {a.bundle.name}'s meshes")
     print(f"{'refinement':<26}{'median ms':>10}{'p90 ms':>9}{'x edges':>9}{'depth error % (median)':>24}")
