@@ -31,6 +31,7 @@ def diagnose(
     detection rate and IoU, median keypoint error (px), ADD(-S) at 0.1 d, and PnP headroom (the ADD
     that PnP reaches on GT keypoints with noise of the measured size)."""
     from sixd_infer.bop.batch import select_objects
+    from sixd_infer.bop.diagnose import VIS_BINS, by_visible_share
     from sixd_infer.bop.diagnose import diagnose as run
 
     def go():
@@ -63,6 +64,25 @@ def diagnose(
                       "% of PnP on GT keypoints + noise of the measured error; rot deg / depth %: median rotation error and "
                       "|z - z_gt| / z_gt; depth bias %: the median of 100 ln(z / z_gt), > 0 when the poses are too far; ADD % true z: the same poses moved along their ray to the true depth; ADD % true R: their t with the true "
                       "rotation.")
+        pooled = {m: [r for s in rep.values() for r in s[f"visible_rows_det_{m}"]] for m in ("heatmap", "diffusion")}
+        if any(pooled.values()):
+            v = Table(title="by visible share, all objects (the detection's box and mask)")
+            v.add_column("v")
+            for m in ("heatmap", "diffusion"):
+                for c in ("n", "ADD", "ADD z*", "bias"):
+                    v.add_column(f"{c} {m[0]}", justify="right")
+            bins = {m: {tuple(b["v"]): b for b in by_visible_share(pooled[m])} for m in pooled}
+            for lo, hi in zip(VIS_BINS[:-1], VIS_BINS[1:]):
+                cells = []
+                for m in ("heatmap", "diffusion"):
+                    b = bins[m].get((lo, hi))
+                    cells += ["-"] * 4 if b is None else [str(b["n"]), f"{b['add']:g}", f"{b['add_true_depth']:g}",
+                                                          f"{b['depth_bias_pct']:+g}"]
+                v.add_row(f"{lo:.1f}-{hi:.1f}", *cells)
+            console.print(v)
+            console.print("v: visible share |mask & silhouette| / |silhouette| at the pose from the detection's box (the "
+                          "dataset's mesh at that pose); h / d: heatmap / diffusion; ADD: ADD(-S) % at 0.1 d; ADD z*: at "
+                          "the true depth; bias: median 100 ln(z / z_gt) %. Per target in the JSON (visible_rows_det_*).")
         if json_out is not None:
             json_out.write_text(json.dumps({str(k): v for k, v in rep.items()}, indent=1) + "\n")
             console.print(f"wrote {json_out}")

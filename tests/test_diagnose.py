@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from sixd_infer.bop.diagnose import box_iou, diagnose, pnp_headroom, projected_box
+from sixd_infer.bop.diagnose import (box_iou, by_visible_share, diagnose, pnp_headroom, projected_box, silhouette,
+                                     visible_share)
 
 K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
 
@@ -98,5 +99,57 @@ def test_true_depth_and_true_rotation_columns_substitute_one_part_of_the_pose(lm
                 assert s[f"{wrong}_{b}_{m}"] == 0.0, (spoil, b, m, s)
                 # the signed depth bias: 100 ln(1.15) = +14.0 % when the depth is spoiled, 0 otherwise
                 assert s[f"depth_bias_pct_{b}_{m}"] == pytest.approx(13.98 if spoil == "z" else 0.0, abs=0.01)
+            # the detection's box came with its mask: one visible-share row per target, the same figures
+            rows = s[f"visible_rows_det_{m}"]
+            assert len(rows) == 2 and all(0 < r[0] <= 1 and r[1] == 0 for r in rows), rows
+            assert [r[2] for r in rows] == [int(spoil == "z")] * 2
+            assert [r[3] for r in rows] == pytest.approx([13.98 if spoil == "z" else 0.0] * 2, abs=0.01)
     # per target: det heatmap, det diffusion (the detection's mask), gt heatmap, gt diffusion (no mask)
     assert [m is None for m in masks] == [False, False, True, True] * (len(masks) // 4) and masks[0].shape == (480, 640)
+
+
+def test_silhouette_of_a_square_is_analytic():
+    """A 100 mm square facing the camera at 1 m, f = 500 px: a 50 x 50 px square of pixel centres,
+    where the projection puts it; nothing when the mesh is behind the camera."""
+    V = np.array([[-50, -50, 0], [50, -50, 0], [50, 50, 0], [-50, 50, 0]], float)
+    F = np.array([[0, 1, 2], [0, 2, 3]])
+    Kq = np.array([[500.0, 0, 320.0], [0, 500.0, 240.0], [0, 0, 1]])
+    s = silhouette(V, F, Kq, np.eye(3), np.array([30.0, 0, 1000.0]), (480, 640))
+    ys, xs = np.nonzero(s)
+    # corners at u = 320 + 500 (30 +- 50) / 1000 = 310 .. 360, v = 215 .. 265; pixel u's centre is u + 0.5, and
+    # OpenCV fills the pixels on the far edges too: one column and one row more than the 50 x 50 of the analytic area
+    assert (xs.min(), ys.min()) == (310, 215) and xs.max() in (359, 360) and ys.max() in (264, 265)
+    assert 2500 <= s.sum() <= 2601
+    assert not silhouette(V, F, Kq, np.eye(3), np.array([0, 0, -1000.0]), (480, 640)).any()
+
+
+def test_visible_share_and_its_bins():
+    sil = np.zeros((10, 10), bool)
+    sil[:, :4] = True
+    mask = np.zeros_like(sil)
+    mask[:5, :] = True                                   # covers half the silhouette, and more beside it
+    assert visible_share(mask, sil) == pytest.approx(0.5)
+    assert visible_share(mask, np.zeros_like(sil)) == 0.0
+    rows = [(0.1, 0, 0, 20.0), (0.2, 0, 1, 10.0), (0.85, 1, 1, 1.0), (1.0, 1, 1, -1.0), (0.95, 0, 1, 3.0)]
+    bins = by_visible_share(rows)
+    assert [(b["v"], b["n"]) for b in bins] == [([0.0, 0.3], 2), ([0.8, 0.9], 1), ([0.9, 1.0], 2)]
+    assert bins[0]["add"] == 0.0 and bins[0]["add_true_depth"] == 50.0 and bins[0]["depth_bias_pct"] == 15.0
+    assert bins[2]["add"] == 50.0 and bins[2]["depth_bias_pct"] == 1.0
+
+
+def test_silhouette_at_the_gt_pose_covers_cosypose_masks_on_real_photos(lmo_root):
+    """Independent truth for the conventions (R, t, K, pixel centres): on the LM-O photographs CosyPose's mask of
+    the driller lies inside the silhouette of the GT pose, and a transposed R fits it far worse."""
+    from sixd_infer.bop import BopDataset
+    from sixd_infer.bop.detections import load_detections, top_detections
+    ds = BopDataset(lmo_root)
+    dets = load_detections(lmo_root / "detections" / "cosypose-maskrcnn-pbr_lmo-test.json")
+    V, F = ds.model_mesh(8)
+    for im in ds.image_ids(2)[:3]:
+        g, Kim = ds.gt(2, im, 8)[0], ds.K(2, im)
+        m = top_detections(dets, 2, im, 8, 1)[0].mask.decode().astype(bool)
+        s, wrong = silhouette(V, F, Kim, g.R, g.t, m.shape), silhouette(V, F, Kim, g.R.T, g.t, m.shape)
+        assert (m & s).sum() / m.sum() > 0.97, im
+        iou = lambda a: (m & a).sum() / (m | a).sum()
+        assert iou(s) > iou(wrong) + 0.15, (im, iou(s), iou(wrong))
+        assert visible_share(m, s) == pytest.approx(iou(s), abs=0.03)       # the mask is inside the silhouette

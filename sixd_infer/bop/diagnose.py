@@ -9,6 +9,10 @@ detection's mask where the file has one), and records:
   - pose: ADD(-S) at 0.1 d (BOP's ADD for asymmetric, ADI for symmetric objects), the rotation
     error (deg, the closest symmetric equivalent), the depth error |z - z_gt| / z_gt (%) and the
     ADD(-S) the same pose would have with its t moved along its ray to the true depth.
+Where the detection has a mask, the pose from its box also gets its visible share v = |mask & silhouette| /
+|silhouette| (the silhouette: the dataset's mesh at that pose; BOP's visib_fract with the mask as the visible
+pixels), and ``by_visible_share`` bins ADD, ADD at the true depth and the depth bias by v: the loss of
+partly hidden objects, which the per-object medians hide.
 The gap between the two boxes is what the detector costs; the keypoint error on real photographs
 against the same figure on a synthetic split is the domain gap; PnP's share is the difference
 between the ADD of PnP on the predicted keypoints and the ADD a keypoint error of that size allows
@@ -19,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable
 
+import cv2
 import numpy as np
 
 from ..errors import SixdError
@@ -31,6 +36,7 @@ from .inout import BopDataset
 
 MODES = ("heatmap", "diffusion")
 BOXES = ("det", "gt")
+VIS_BINS = (0.0, 0.3, 0.5, 0.7, 0.8, 0.9, 1.0)     # visible-share bin edges; the last bin includes 1
 
 
 def projected_box(pts: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -48,6 +54,41 @@ def box_iou(a, b) -> float:
     inter = ix * iy
     union = a[2] * a[3] + b[2] * b[3] - inter
     return float(inter / union) if union > 0 else 0.0
+
+
+def silhouette(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
+               shape: tuple[int, int]) -> np.ndarray:
+    """(H,W) bool: the pixels the mesh (vertices (V,3) mm, faces (F,3)) covers at pose (R, t mm), each face
+    filled by OpenCV at 1/4 px precision (pixel centres inside, and those on a face's far edges); all False
+    where a vertex is not in front of the camera."""
+    cam = vertices @ np.asarray(R, float).T + np.asarray(t, float).reshape(3)
+    out = np.zeros(shape, np.uint8)
+    if cam[:, 2].min() <= 1e-6:
+        return out.astype(bool)
+    uv = project(vertices, R, t, K) - 0.5             # pixel u spans [u, u + 1): its centre is at u + 0.5
+    cv2.fillPoly(out, list(np.round(uv[faces] * 4).astype(np.int32)), 1, lineType=cv2.LINE_8, shift=2)
+    return out.astype(bool)
+
+
+def visible_share(mask: np.ndarray, sil: np.ndarray) -> float:
+    """|mask & sil| / |sil| for (H,W) bool arrays: the share of a pose's silhouette that a visible mask
+    covers (BOP's visib_fract with the mask for the visible pixels); 0 for an empty silhouette."""
+    n = int(np.count_nonzero(sil))
+    return float(np.count_nonzero(mask & sil)) / n if n else 0.0
+
+
+def by_visible_share(rows, edges=VIS_BINS) -> list[dict]:
+    """rows: (v, correct, correct at the true depth, 100 ln(z / z_gt)) per target -> one dict per
+    non-empty bin [lo, hi) of v (the last one closed): n, ADD %, ADD % at the true depth, median depth bias %."""
+    a = np.asarray(rows, float).reshape(-1, 4)
+    out = []
+    for i, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+        m = (a[:, 0] >= lo) & ((a[:, 0] <= hi) if i == len(edges) - 2 else (a[:, 0] < hi))
+        if m.any():
+            out.append({"v": [lo, hi], "n": int(m.sum()), "add": round(100.0 * a[m, 1].mean(), 1),
+                        "add_true_depth": round(100.0 * a[m, 2].mean(), 1),
+                        "depth_bias_pct": round(float(np.median(a[m, 3])), 2)})
+    return out
 
 
 def pnp_headroom(kp3d: np.ndarray, pts: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, err_px: float,
@@ -81,6 +122,7 @@ class ObjectBudget:
     depth_bias: dict = field(default_factory=lambda: {(b, m): [] for b in BOXES for m in MODES})  # 100 log(z/z_gt)
     correct_true_depth: dict = field(default_factory=lambda: {(b, m): [] for b in BOXES for m in MODES})
     correct_true_rot: dict = field(default_factory=lambda: {(b, m): [] for b in BOXES for m in MODES})
+    visible: dict = field(default_factory=lambda: {m: [] for m in MODES})   # det box with a mask: by_visible_share rows
 
     def summary(self) -> dict:
         """Percentages and medians; ADD over all targets (a missed detection counts as wrong)."""
@@ -100,6 +142,9 @@ class ObjectBudget:
                 out[f"add_true_rot_{b}_{m}"] = pct(self.correct_true_rot[(b, m)], self.n_targets)
         for m in MODES:
             out[f"pnp_headroom_{m}"] = pct(self.headroom[m], len(self.headroom[m]))
+        for m in MODES:
+            out[f"visible_share_median_det_{m}"] = med([r[0] for r in self.visible[m]])
+            out[f"visible_rows_det_{m}"] = [[round(r[0], 4), int(r[1]), int(r[2]), round(r[3], 3)] for r in self.visible[m]]
         return out
 
 
@@ -123,6 +168,7 @@ def diagnose(dataset_root, detections_path, objects: list[int], *, model_dir=Non
     budgets = {o: ObjectBudget(o, est[o].objects[o].obj_name) for o in objects}
     pts = {o: ds.model_points(o, max_points=2000) for o in objects}
     trees = {o: build_tree(pts[o]) for o in objects}
+    meshes: dict = {}                                     # obj_id -> (vertices, faces) of the dataset's model
     rng = np.random.default_rng(seed)
     key, img = None, None
     for i, t in enumerate(sorted(targets, key=lambda t: (t.scene_id, t.im_id))):
@@ -171,6 +217,11 @@ def diagnose(dataset_root, detections_path, objects: list[int], *, model_dir=Non
                         pose.R, t_true, g.R, g.t, pts[t.obj_id], info.symmetric, trees[t.obj_id]) < 0.1 * info.diameter))
                     bud.correct_true_rot[(b, m)].append(bool(add_or_adds(
                         g.R, pose.t, g.R, g.t, pts[t.obj_id], info.symmetric, trees[t.obj_id]) < 0.1 * info.diameter))
+                    if mask is not None:
+                        if t.obj_id not in meshes:
+                            meshes[t.obj_id] = ds.model_mesh(t.obj_id)
+                        v = visible_share(mask.astype(bool), silhouette(*meshes[t.obj_id], K, pose.R, pose.t, mask.shape))
+                        bud.visible[m].append((v, bool(ok), bud.correct_true_depth[(b, m)][-1], bud.depth_bias[(b, m)][-1]))
                 else:
                     bud.correct_true_depth[(b, m)].append(False)
                     bud.correct_true_rot[(b, m)].append(False)

@@ -259,17 +259,24 @@ def subsample_points(pts: np.ndarray, max_points: int | None) -> np.ndarray:
     return pts[idx]
 
 
-def load_model_points(path: str | Path, max_points: int | None = None) -> np.ndarray:
-    """Vertices (N, 3) float64 in mm of a model file (PLY, OBJ, ...), optionally subsampled."""
+def _load_geometry(path: str | Path):
+    """The trimesh geometry (a Trimesh, PointCloud or Scene) of a model file; SixdError when unreadable."""
     import trimesh
 
     path = Path(path)
     if not path.is_file():
         raise SixdError(f"model file not found: {path}")
     try:
-        geom = trimesh.load(str(path), process=False)
+        return trimesh.load(str(path), process=False)
     except Exception as e:  # trimesh raises many types for broken files
         raise SixdError(f"cannot read model {path}: {e}") from None
+
+
+def load_model_points(path: str | Path, max_points: int | None = None) -> np.ndarray:
+    """Vertices (N, 3) float64 in mm of a model file (PLY, OBJ, ...), optionally subsampled."""
+    import trimesh
+
+    geom = _load_geometry(path)
     if isinstance(geom, trimesh.Scene):
         parts = [np.asarray(g.vertices) for g in geom.geometry.values() if hasattr(g, "vertices")]
         verts = np.concatenate(parts) if parts else np.zeros((0, 3))
@@ -279,6 +286,19 @@ def load_model_points(path: str | Path, max_points: int | None = None) -> np.nda
     if len(verts) == 0:
         raise SixdError(f"model {path} has no vertices")
     return subsample_points(verts, max_points)
+
+
+def load_model_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (V, 3) float64 mm and triangles (F, 3) int64 of a model file (a scene's meshes merged)."""
+    import trimesh
+
+    geom = _load_geometry(path)
+    if isinstance(geom, trimesh.Scene):
+        geom = geom.dump(concatenate=True)
+    faces = np.asarray(getattr(geom, "faces", np.zeros((0, 3))), np.int64).reshape(-1, 3)
+    if len(faces) == 0:
+        raise SixdError(f"model {path} has no triangles: give a mesh, not a point cloud")
+    return np.asarray(geom.vertices, np.float64).reshape(-1, 3), faces
 
 
 # --------------------------------------------------------------------------- GT and targets
@@ -383,6 +403,11 @@ class BopDataset:
                 self._points[(int(obj_id), None)] = full
             self._points[key] = subsample_points(full, max_points)
         return self._points[key]
+
+    def model_mesh(self, obj_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """Vertices (V,3) mm and faces (F,3) of ``obj_id``'s model (read on each call: cache it)."""
+        self.object_info(obj_id)
+        return load_model_mesh(self.model_path(obj_id))
 
     # scenes and images
     def scene_ids(self) -> list[int]:
