@@ -65,7 +65,7 @@ def silhouette(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, R: np.nda
     out = np.zeros(shape, np.uint8)
     if cam[:, 2].min() <= 1e-6:
         return out.astype(bool)
-    uv = project(vertices, R, t, K) - 0.5             # pixel u spans [u, u + 1): its centre is at u + 0.5
+    uv = project(cam, np.eye(3), np.zeros(3), K) - 0.5   # pixel u spans [u, u + 1): its centre is at u + 0.5
     cv2.fillPoly(out, list(np.round(uv[faces] * 4).astype(np.int32)), 1, lineType=cv2.LINE_8, shift=2)
     return out.astype(bool)
 
@@ -168,7 +168,6 @@ def diagnose(dataset_root, detections_path, objects: list[int], *, model_dir=Non
     budgets = {o: ObjectBudget(o, est[o].objects[o].obj_name) for o in objects}
     pts = {o: ds.model_points(o, max_points=2000) for o in objects}
     trees = {o: build_tree(pts[o]) for o in objects}
-    meshes: dict = {}                                     # obj_id -> (vertices, faces) of the dataset's model
     rng = np.random.default_rng(seed)
     key, img = None, None
     for i, t in enumerate(sorted(targets, key=lambda t: (t.scene_id, t.im_id))):
@@ -211,17 +210,17 @@ def diagnose(dataset_root, detections_path, objects: list[int], *, model_dir=Non
                     bud.rot_err[(b, m)].append(min(rotation_error_deg(pose.R, g.R @ S[:3, :3])
                                                    for S in [np.eye(4)] + list(info.symmetries_discrete)))
                     bud.depth_err[(b, m)].append(100.0 * abs(pose.t[2] - g.t[2]) / g.t[2])
-                    bud.depth_bias[(b, m)].append(100.0 * float(np.log(pose.t[2] / g.t[2])))   # > 0: too far
+                    bias = 100.0 * float(np.log(pose.t[2] / g.t[2]))                     # > 0: too far
+                    bud.depth_bias[(b, m)].append(bias)
                     t_true = rescale_depth(pose.t, g.t[2])
-                    bud.correct_true_depth[(b, m)].append(bool(add_or_adds(
-                        pose.R, t_true, g.R, g.t, pts[t.obj_id], info.symmetric, trees[t.obj_id]) < 0.1 * info.diameter))
+                    ok_z = bool(add_or_adds(pose.R, t_true, g.R, g.t, pts[t.obj_id], info.symmetric,
+                                            trees[t.obj_id]) < 0.1 * info.diameter)
+                    bud.correct_true_depth[(b, m)].append(ok_z)
                     bud.correct_true_rot[(b, m)].append(bool(add_or_adds(
                         g.R, pose.t, g.R, g.t, pts[t.obj_id], info.symmetric, trees[t.obj_id]) < 0.1 * info.diameter))
                     if mask is not None:
-                        if t.obj_id not in meshes:
-                            meshes[t.obj_id] = ds.model_mesh(t.obj_id)
-                        v = visible_share(mask.astype(bool), silhouette(*meshes[t.obj_id], K, pose.R, pose.t, mask.shape))
-                        bud.visible[m].append((v, bool(ok), bud.correct_true_depth[(b, m)][-1], bud.depth_bias[(b, m)][-1]))
+                        sil = silhouette(*ds.model_mesh(t.obj_id), K, pose.R, pose.t, mask.shape)
+                        bud.visible[m].append((visible_share(mask.astype(bool), sil), bool(ok), ok_z, bias))
                 else:
                     bud.correct_true_depth[(b, m)].append(False)
                     bud.correct_true_rot[(b, m)].append(False)

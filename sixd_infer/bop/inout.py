@@ -362,6 +362,7 @@ class BopDataset:
         self._scene_cam: dict[int, dict[int, np.ndarray] | None] = {}
         self._images: dict[int, dict[int, Path]] = {}
         self._points: dict[tuple[int, int | None], np.ndarray] = {}
+        self._meshes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._camera_K: np.ndarray | None = None
 
     # paths
@@ -405,9 +406,11 @@ class BopDataset:
         return self._points[key]
 
     def model_mesh(self, obj_id: int) -> tuple[np.ndarray, np.ndarray]:
-        """Vertices (V,3) mm and faces (F,3) of ``obj_id``'s model (read on each call: cache it)."""
-        self.object_info(obj_id)
-        return load_model_mesh(self.model_path(obj_id))
+        """Vertices (V,3) mm and faces (F,3) of ``obj_id``'s model; cached per object."""
+        if int(obj_id) not in self._meshes:
+            self.object_info(obj_id)
+            self._meshes[int(obj_id)] = load_model_mesh(self.model_path(obj_id))
+        return self._meshes[int(obj_id)]
 
     # scenes and images
     def scene_ids(self) -> list[int]:
