@@ -57,6 +57,10 @@ def bop(
                                help="Where the detections file has masks (BOP'22 segmentation), the refinement takes its "
                                     "edges from each mask's outline, moved onto the photo's edges (default), or "
                                     "from the photo alone."),
+    own_masks: bool = typer.Option(False, "--own-masks/--no-own-masks",
+                                   help="Where a box has no mask, the refinement follows the mask of the pose "
+                                        "network's mask head (bundles that have one), not the photo's edges alone "
+                                        "(default off: measured lower, docs/EXPERIMENTS.md)."),
 ):
     """Estimate every target of a BOP split from detections (a file, or the installed detector run per
     image, its time in the BOP time column); rows are flushed image by image."""
@@ -75,7 +79,8 @@ def bop(
                         limit=limit, resume=resume, vis_dir=vis, diffusion=diffusion, steps=steps,
                         samples=samples, seed=seed, threads=threads, device=device,
                         precision="int8" if int8 else None, translation=translation, drop_failed=drop_failed,
-                        views=views, verify=verify, verify_gate=verify_gate, refine=refine, masks=masks, progress=cb)
+                        views=views, verify=verify, verify_gate=verify_gate, refine=refine, masks=masks, own_masks=own_masks,
+                        progress=cb)
         for m in s.messages:
             err_console.print(f"[yellow]note:[/] {escape(m)}", highlight=False, soft_wrap=True)
         t = Table(title=escape(f"sixd bop -> {out}"))

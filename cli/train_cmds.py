@@ -181,8 +181,12 @@ def train(
              "(default 0: k uniform in 1..K)."),
     train_part: Optional[str] = typer.Option(
         None, "--train-part",
-        help="Stage 1: all (default), or size-head: train the depth head alone on the frozen network's "
-             "features, so its heatmaps stay the start's (with --init-from)."),
+        help="Stage 1: all (default), size-head: train the depth head alone on the frozen network's "
+             "features, so its heatmaps stay the start's (with --init-from), or mask-head: the visible-mask "
+             "head alone (--config lite-mask)."),
+    mask_weight: Optional[float] = typer.Option(None, "--mask-weight",
+                                                help="Stage 1 with a mask head (--config lite-mask): weight of its "
+                                                     "binary cross-entropy beside the heatmap loss (default 1)."),
     device: str = typer.Option("cpu", "--device", help=DEVICE_HELP),
     workers: int = typer.Option(1, "--workers", help=WORKERS_HELP),
     freeze_blocks: Optional[int] = typer.Option(
@@ -216,19 +220,23 @@ def train(
         tc = TrainConfig(threads=threads)
         if stage2_loss not in (None, "mse", "l1"):
             raise SixdError(f"--stage2-loss {stage2_loss!r}: use mse or l1")
-        if train_part not in (None, "all", "size-head"):
-            raise SixdError(f"--train-part {train_part!r}: use all or size-head")
+        if train_part not in (None, "all", "size-head", "mask-head"):
+            raise SixdError(f"--train-part {train_part!r}: use all, size-head or mask-head")
         for flag, v in (("--occlude", occlude), ("--min-visib", min_visib),
                         ("--stage2-last-fraction", stage2_last_fraction)):
             if v is not None and not 0.0 <= v <= 1.0:
                 raise SixdError(f"{flag} {v}: give a fraction in [0, 1]")
         if freeze_blocks is not None and freeze_blocks < 0:
             raise SixdError(f"--freeze-blocks {freeze_blocks}: give a number of blocks >= 0")
+        if mask_weight is not None and not (mask_weight >= 0 and get_config(config).mask_head):
+            raise SixdError(f"--mask-weight {mask_weight}: give a weight >= 0, with a config that has a mask head "
+                            "(--config lite-mask)")
         kw = {k: v for k, v in dict(stage1_iters=stage1_iters, stage2_iters=stage2_iters, batch_size=batch, lr=lr,
                                     stage2_loss=stage2_loss, occlude=occlude,
                                     min_visib_fract=min_visib, seed=seed,
                                     stage2_last_fraction=stage2_last_fraction,
-                                    train_part=train_part, freeze_blocks=freeze_blocks).items() if v is not None}
+                                    train_part=train_part, freeze_blocks=freeze_blocks,
+                                    mask_weight=mask_weight).items() if v is not None}
         if resume:                              # stage2.pt's settings for --stage 2 when there is one
             src = out / "stage2.pt" if stage == "2" and (out / "stage2.pt").exists() else out / "stage1.pt"
             tc = resumed_config(src, tc) if src.exists() else tc

@@ -6,6 +6,7 @@ head's transposed convolutions are written as sub-pixel convolutions and attenti
 onnxruntime's fused MultiHeadAttention, for speed:
   initializer: roi (B,3,R,R) float32 RGB [0,1], obj -> heatmaps (B,N,h,h), f_app (B,C,s,s)
                [, log_size (B,) scale-invariant depth, with a size head]
+               [, mask (B,h,h) visible-pixel probabilities in the ROI's heatmap grid, with a mask head]
   encoder:     f_app (B,C,s,s) [, anchor (B,N,2) heatmap argmax], obj -> f_enc (B,T,d),
                cross_kv (B,L,T,2d) (the L decoder layers' cross-attention keys/values, once per ROI)
   step:        d_k (B,M,N,2), k (B,) float32, [f_enc (B,T,d) when anchored,] cross_kv,
@@ -58,10 +59,8 @@ class InitializerGraph(torch.nn.Module):
         self.init = init
 
     def forward(self, roi, obj):
-        hm, f_app = self.init(roi, obj)
-        if self.init.size_head is None:
-            return hm, f_app
-        return hm, f_app, self.init.log_size(f_app, obj)
+        hm, f_app, ls, mask = self.init.forward_all(roi, obj)
+        return (hm, f_app) + (() if ls is None else (ls,)) + (() if mask is None else (torch.sigmoid(mask),))
 
 
 class EncoderGraph(torch.nn.Module):
@@ -123,6 +122,7 @@ def parity(init, den, out_dir: Path, cfg, batches=(1, 3), m: int | None = None) 
             d0 = den.step(torch.from_numpy(x["d_k"]), torch.from_numpy(x["k"]), f_enc, obj, anchor=anchor)
             kv = den.step.cross_kv(f_enc)
             ls = init.log_size(f_app, obj) if init.size_head is not None else None
+            mask = None if init.mask_head is None else torch.sigmoid(init.mask_logits(torch.from_numpy(x["roi"]), obj))
         o_init = sess["initializer"].run(None, {"roi": x["roi"], "obj": x["obj"]})
         enc_feed = {"f_app": f_app.numpy(), "obj": x["obj"]}
         if anchor is not None:
@@ -139,6 +139,8 @@ def parity(init, den, out_dir: Path, cfg, batches=(1, 3), m: int | None = None) 
              "step": float(np.abs(o_d0 - d0.numpy()).max())}
         if ls is not None:
             r["log_size"] = float(np.abs(o_init[2] - ls.numpy()).max())
+        if mask is not None:
+            r["mask"] = float(np.abs(o_init[-1] - mask.numpy()).max())
         report[str(b)] = r
     return report
 
@@ -152,7 +154,8 @@ def write_graphs(init, den, cfg, out_dir: Path, export_batch: int = 2) -> None:
         _, f_app = init(roi, obj)
         f_enc = den.encoder(f_app, anchor, obj)
         kv = den.step.cross_kv(f_enc)
-    outs = ["heatmaps", "f_app"] + (["log_size"] if init.size_head is not None else [])
+    outs = (["heatmaps", "f_app"] + (["log_size"] if init.size_head is not None else [])
+            + (["mask"] if init.mask_head is not None else []))
     _export(InitializerGraph(init), (roi, obj), out_dir / "initializer.onnx", ["roi", "obj"], outs,
             {n: {0: "B"} for n in ["roi", "obj"] + outs})
     rewrite_initializer(out_dir / "initializer.onnx")

@@ -52,6 +52,10 @@ class ModelConfig:
     backbone_blocks: int | None = None
     # A scale-invariant depth head beside the heatmaps (see networks.Initializer.log_size).
     size_head: bool = False
+    # A visible-mask head beside the heatmaps: (B,R/4,R/4) logits of the object's visible pixels in
+    # the ROI (Mask R-CNN's mask branch, He et al. ICCV 2017, on the heatmaps' deconvolution features),
+    # for the edge refinement where a detection has no mask (see networks.Initializer.mask_logits).
+    mask_head: bool = False
 
     @property
     def heatmap_size(self) -> int:
@@ -105,9 +109,11 @@ class TrainConfig:
     # fraction of each stage-2 batch drawn at the last step k = K (pure MoC samples around the heatmap
     # argmax), the only step a one-step DDIM sampler (ddim_steps 1) runs; the rest k ~ U{1..K}
     stage2_last_fraction: float = 0.0
-    # stage 1's trainable part: "all", or "size-head" (the depth head alone, on the frozen backbone's
-    # features: the heatmaps, hence the keypoints and rotations, stay those of the start exactly)
+    # stage 1's trainable part: "all", "size-head" (the depth head alone, on the frozen backbone's
+    # features: the heatmaps, hence the keypoints and rotations, stay those of the start exactly) or
+    # "mask-head" (the visible-mask head alone, on the frozen deconvolution features)
     train_part: str = "all"
+    mask_weight: float = 1.0            # weight of the mask head's binary cross-entropy
     device: str = "cpu"                 # where the networks train: "cpu" or "cuda" (torch's CUDA build)
     # processes that draw training batches (spawned; each keeps its own image cache): 1 draws them in a
     # background thread of the training process, as before; more feed a GPU (batch i then comes from
@@ -127,6 +133,11 @@ PRESETS: dict[str, ModelConfig] = {
     "lite": ModelConfig(
         name="lite", roi_size=128, n_keypoints=64, backbone="efficientnet_lite0", backbone_blocks=11,
         deconv_channels=64, size_head=True,
+    ),
+    # lite with a visible-mask head (trained alone on lite's frozen features: --train-part mask-head)
+    "lite-mask": ModelConfig(
+        name="lite-mask", roi_size=128, n_keypoints=64, backbone="efficientnet_lite0", backbone_blocks=11,
+        deconv_channels=64, size_head=True, mask_head=True,
     ),
     "tiny": ModelConfig(
         name="tiny", roi_size=64, n_keypoints=8, widths=(8, 16, 16, 32), deconv_channels=16,

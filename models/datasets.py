@@ -26,6 +26,7 @@ class Instance:
     t: np.ndarray        # (3,) mm
     bbox: np.ndarray     # (4,) visible-part box [x, y, w, h] px
     obj: int = 0         # index into the network's object list
+    mask: Path | None = None   # its visible mask (BOP mask_visib PNG), where the scene has one
 
 
 def scene_dirs(root: Path) -> list[Path]:
@@ -63,13 +64,15 @@ def load_instances(roots, obj_ids, min_visib: float = 0.3, symmetries: dict | No
                 if not img.exists():
                     img = img.with_suffix(".jpg")
                 K = np.array(cam[im]["cam_K"], dtype=np.float64).reshape(3, 3)
-                for a, inf in zip(anns, info[im]):
+                for j, (a, inf) in enumerate(zip(anns, info[im])):
                     if a["obj_id"] not in index or inf["visib_fract"] < min_visib or inf["bbox_visib"][2] <= 1:
                         continue
                     R, t = np.array(a["cam_R_m2c"], float).reshape(3, 3), np.array(a["cam_t_m2c"], float)
                     if symmetries and symmetries.get(a["obj_id"]):
                         R, t = canonical_pose(R, t, symmetries[a["obj_id"]])
-                    out.append(Instance(img, K, R, t, np.array(inf["bbox_visib"], float), index[a["obj_id"]]))
+                    mask = sd / "mask_visib" / f"{int(im):06d}_{j:06d}.png"
+                    out.append(Instance(img, K, R, t, np.array(inf["bbox_visib"], float), index[a["obj_id"]],
+                                        mask if mask.is_file() else None))
     missing = sorted(set(ids) - {ids[i.obj] for i in out})
     if missing:
         raise SixdError(f"no training instances of object(s) {missing} under {list(map(str, roots))}: "
@@ -118,22 +121,26 @@ def _motion_blur(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return cv2.filter2D(x, -1, k / max(k.sum(), 1e-6))
 
 
-def _dropout(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Coarse dropout: 1-3 rectangles of 10-35 % of the side, random colour or noise."""
+def _dropout(x: np.ndarray, rng: np.random.Generator, cutouts: list | None = None) -> np.ndarray:
+    """Coarse dropout: 1-3 rectangles of 10-35 % of the side, random colour or noise (each
+    (x0, y0, w, h) ROI px appended to cutouts when given)."""
     R = x.shape[0]
     x = x.copy()
     for _ in range(int(rng.integers(1, 4))):
         w, h = (rng.uniform(0.1, 0.35, 2) * R).astype(int) + 1
         x0, y0 = int(rng.integers(0, R - w + 1)), int(rng.integers(0, R - h + 1))
+        if cutouts is not None:
+            cutouts.append((x0, y0, w, h))
         x[y0:y0 + h, x0:x0 + w] = (rng.integers(0, 256, (h, w, 3)) if rng.random() < 0.5
                                    else rng.integers(0, 256, 3)).astype(np.uint8)
     return x
 
 
-def photometric_augment(roi: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def photometric_augment(roi: np.ndarray, rng: np.random.Generator, cutouts: list | None = None) -> np.ndarray:
     """Photometric augmentation of a (R,R,3) uint8 RGB ROI, as the BOP winners (CosyPose, GDRNPP)
     apply it with p = 0.8: colour jitter, gamma, blur (Gaussian / motion / down-up sampling),
-    sharpening, sensor noise, JPEG artefacts, grayscale, invert and coarse dropout."""
+    sharpening, sensor noise, JPEG artefacts, grayscale, invert and coarse dropout (its rectangles,
+    (x0, y0, w, h) ROI px, appended to cutouts when given: they hide the object)."""
     if rng.random() > 0.8:
         return roi
     x = color_jitter(roi, rng)
@@ -162,7 +169,7 @@ def photometric_augment(roi: np.ndarray, rng: np.random.Generator) -> np.ndarray
     if rng.random() < 0.05:
         x = 255 - x
     if rng.random() < 0.3:
-        x = _dropout(x, rng)
+        x = _dropout(x, rng, cutouts)
     return np.ascontiguousarray(x)
 
 
@@ -199,13 +206,29 @@ def paste_occluder(crop: np.ndarray, roi: Roi, plane: np.ndarray, texture: np.nd
     """Paint texture (R,R,3) uint8 over the ROI pixels whose image position p has n.p > c
     (plane (nx, ny, c), image px), with a 1-px soft edge and the texture's brightness scaled by
     0.6-1.2 (the occluder's own shading) -> (R,R,3) uint8."""
-    R = crop.shape[0]
-    g = np.arange(R, dtype=np.float64)
-    uv = roi.roi_to_image(np.stack(np.meshgrid(g, g), axis=-1))            # (R,R,2) image px
-    d = (uv @ plane[:2] - plane[2]) * roi.scale                             # signed distance, ROI px
-    m = np.clip(d + 0.5, 0.0, 1.0)[..., None]
+    m = plane_cover(roi, plane)[..., None]
     occ = np.clip(texture.astype(np.float32) * rng.uniform(0.6, 1.2), 0, 255)
     return (crop * (1.0 - m) + occ * m).astype(np.uint8)
+
+
+def plane_cover(roi: Roi, plane: np.ndarray) -> np.ndarray:
+    """(S,S) share in [0, 1] of each pixel of roi (S = roi.size) that the half-plane n.p > c covers
+    (plane (nx, ny, c), image px), with a 1-px soft edge."""
+    g = np.arange(roi.size, dtype=np.float64)
+    uv = roi.roi_to_image(np.stack(np.meshgrid(g, g), axis=-1))            # (S,S,2) image px
+    d = (uv @ plane[:2] - plane[2]) * roi.scale                             # signed distance, ROI px
+    return np.clip(d + 0.5, 0.0, 1.0)
+
+
+def mask_target(mask: np.ndarray, roi: Roi, side: int, plane: np.ndarray | None = None) -> np.ndarray:
+    """(H,W) uint8 visible mask (255 inside) -> (side,side) float32 share of each cell of roi's window on
+    a side x side grid that is the object's visible part (less what a pasted occluder's half-plane
+    covers): the mask head's target, at the heatmaps' resolution."""
+    cells = Roi(cx=roi.cx, cy=roi.cy, side=roi.side, size=side)
+    m = cells.crop(mask.astype(np.float32) / 255.0)
+    if plane is not None:
+        m = m * (1.0 - plane_cover(cells, plane))
+    return m.astype(np.float32)
 
 
 def log_size(K: np.ndarray, t: np.ndarray, diameter: float, roi_side: float) -> float:
@@ -214,20 +237,30 @@ def log_size(K: np.ndarray, t: np.ndarray, diameter: float, roi_side: float) -> 
     return float(np.log(np.sqrt(K[0, 0] * K[1, 1]) * diameter / (t[2] * roi_side)))
 
 
-class ImageReader:
-    """read_rgb(path) -> (H,W,3) uint8 RGB, kept in memory after the first read when `cache`."""
+def read_gray(path: Path) -> np.ndarray:
+    """(H,W) uint8 of a grayscale image file (a BOP mask_visib PNG); a SixdError when unreadable."""
+    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if m is None:
+        raise SixdError(f"cannot read {path}: regenerate the scene with `sixd synth`")
+    return m
 
-    def __init__(self, cache: bool = True):
+
+class ImageReader:
+    """read_rgb(path) -> (H,W,3) uint8 RGB (gray: (H,W) uint8 grayscale), kept in memory after the
+    first read when `cache`."""
+
+    def __init__(self, cache: bool = True, gray: bool = False):
         self.cache: dict[Path, np.ndarray] | None = {} if cache else None
+        self.gray = gray
 
     def __getstate__(self) -> dict:
         """Pickled (to a batch process) without the images read so far."""
-        return {"cache": None if self.cache is None else {}}
+        return {"cache": None if self.cache is None else {}, "gray": self.gray}
 
     def __call__(self, path: Path) -> np.ndarray:
         img = self.cache.get(path) if self.cache is not None else None
         if img is None:
-            img = read_rgb(path)
+            img = read_gray(path) if self.gray else read_rgb(path)
             if self.cache is not None:
                 self.cache[path] = img
         return img
@@ -250,12 +283,17 @@ class RoiSampler:
         objs = np.array([i.obj for i in instances])
         self.by_obj = [np.flatnonzero(objs == o) for o in range(len(self.kp3d))]
         self.image = ImageReader(cache_images)
+        self.masks = ImageReader(cache_images, gray=True) if cfg.mask_head else None
+        if cfg.mask_head and not all(i.mask is not None for i in instances):
+            raise SixdError("the mask head trains on visible masks: some training scenes have no mask_visib/ "
+                            "PNGs (render them with `sixd synth`)")
 
     def sample(self, batch: int, rng: np.random.Generator, augment: bool = True) -> dict:
         cfg, R = self.cfg, self.cfg.roi_size
         rois = np.empty((batch, R, R, 3), np.uint8)
         kps = np.empty((batch, cfg.n_keypoints, 2), np.float32)
         sizes = np.empty(batch, np.float32)
+        masks = np.empty((batch, cfg.heatmap_size, cfg.heatmap_size), np.float32) if self.masks else None
         pools = [p for p in self.by_obj if len(p)]
         picks = [pools[o][rng.integers(len(pools[o]))] for o in rng.integers(0, len(pools), batch)]
         for b, i in enumerate(picks):
@@ -270,13 +308,20 @@ class RoiSampler:
             crop = roi.crop(self.image(it.image))
             if plane is not None:
                 crop = paste_occluder(crop, roi, plane, self._texture(rng, R), rng)
-            rois[b] = photometric_augment(crop, rng) if augment else crop
+            cut: list = []
+            rois[b] = photometric_augment(crop, rng, cut) if augment else crop
             kps[b] = roi.image_to_norm(project(self.kp3d[it.obj], it.R, it.t, it.K))
             sizes[b] = log_size(it.K, it.t, self.diameters[it.obj], roi.side)
+            if masks is not None:
+                masks[b] = mask_target(self.masks(it.mask), roi, cfg.heatmap_size, plane)
+                f = cfg.heatmap_size / R
+                for x0, y0, w, h in cut:                          # the dropout's rectangles hide it too
+                    masks[b, int(y0 * f):int(np.ceil((y0 + h) * f)), int(x0 * f):int(np.ceil((x0 + w) * f))] = 0.0
         heat = np.stack([gaussian_heatmaps(k, cfg.heatmap_size, cfg.heatmap_sigma) for k in kps])
         x = rois.astype(np.float32).transpose(0, 3, 1, 2) / 255.0
         obj = np.array([self.inst[i].obj for i in picks], np.int64)
-        return {"roi": np.ascontiguousarray(x), "heatmaps": heat, "keypoints": kps, "obj": obj, "log_size": sizes}
+        out = {"roi": np.ascontiguousarray(x), "heatmaps": heat, "keypoints": kps, "obj": obj, "log_size": sizes}
+        return out if masks is None else {**out, "mask": masks}
 
     def _texture(self, rng: np.random.Generator, size: int) -> np.ndarray:
         """(size,size,3) uint8: a random square of a random training image (its objects, clutter and

@@ -74,6 +74,8 @@ class Initializer(nn.Module):
     With cfg.size_head, `log_size(f_app)` (B,O) regresses each object's scale-invariant depth
     (CDPN's SITE, Li et al. ICCV 2019): log(f * D / (z * S)), the model diameter D mm at the
     object's depth z mm in px (focal f px) as a fraction of the ROI side S px.
+    With cfg.mask_head, `mask_logits(roi, obj)` (B,R/4,R/4) gives each ROI's own object's visible
+    pixels (logits) from the heatmaps' deconvolution features.
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -98,6 +100,10 @@ class Initializer(nn.Module):
                 nn.Conv2d(c, 128, 3, 1, 1, bias=False), nn.BatchNorm2d(128), nn.ReLU(inplace=True),
                 nn.Conv2d(128, 128, 3, 2, 1, bias=False), nn.BatchNorm2d(128), nn.ReLU(inplace=True),
                 nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(128, cfg.n_objects))
+        self.mask_head = None
+        if cfg.mask_head:       # no BatchNorm: it trains on frozen features, eval-mode statistics
+            self.mask_head = nn.Sequential(nn.Conv2d(dc, dc, 3, 1, 1), nn.ReLU(inplace=True),
+                                           nn.Conv2d(dc, cfg.n_objects, 1))
         self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
 
@@ -108,11 +114,33 @@ class Initializer(nn.Module):
         if obj is None:
             return self.head(f_app), f_app
         y = self.head[:-1](f_app)
+        return self.own_heatmaps(y, obj), f_app
+
+    def own_heatmaps(self, y, obj):
+        """Deconvolution features y (B,C,h,h), obj (B,) long -> (B,N,h,h) each ROI's own object's heatmaps
+        (only those rows of the last 1x1 conv)."""
         conv = self.head[-1]
         b, c, h, w = y.shape
         wt = conv.weight.view(-1, self.n_keypoints, c)[obj]                      # (B,N,C)
         hm = torch.bmm(wt, y.flatten(2)) + conv.bias.view(-1, self.n_keypoints)[obj].unsqueeze(-1)
-        return hm.view(b, self.n_keypoints, h, w), f_app
+        return hm.view(b, self.n_keypoints, h, w)
+
+    def forward_all(self, roi, obj):
+        """Every output for each ROI's own object (obj (B,) long): heatmaps (B,N,h,h), f_app (B,C,s,s),
+        log size (B,) or None, visible-mask logits (B,h,h) or None."""
+        f_app = self.backbone((roi - self.mean) / self.std)
+        y = self.head[:-1](f_app)
+        hm = self.own_heatmaps(y, obj)                  # (in this order: the bundles' graphs' tensor order)
+        ls = None if self.size_head is None else self.log_size(f_app, obj)
+        return hm, f_app, ls, (None if self.mask_head is None else self._mask(y, obj))
+
+    def mask_logits(self, roi, obj):
+        """ROI (B,3,R,R), obj (B,) long -> (B,h,h) logits of each ROI's own object's visible pixels."""
+        return self._mask(self.head[:-1](self.backbone((roi - self.mean) / self.std)), obj)
+
+    def _mask(self, y, obj):
+        m = self.mask_head(y)                                                   # (B,O,h,h)
+        return m[torch.arange(m.shape[0]), obj]
 
     def log_size(self, f_app, obj=None):
         """(B,C,s,s) -> (B,O) log(f D / (z S)) per object, or (B,) each ROI's own object's (obj (B,))."""

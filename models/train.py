@@ -156,17 +156,19 @@ def prepare_training(net, tcfg, recipe: dict, train_part: str = "all"):
     "size-head" every module but the size head (noted in recipe), go
     channels-last (faster in fp32 too: 1.2-1.6x a training step on a 2-core AVX2 EPYC), and build
     AdamW over the trainable parameters; the net moves to tcfg.device first -> (net, frozen, opt)."""
-    if train_part == "size-head":
-        if getattr(net, "size_head", None) is None:
-            raise SixdError("--train-part size-head: this config has no size head (use --config lite)")
-        frozen = [m for name, m in net.named_children() if name != "size_head"]
+    if train_part in ("size-head", "mask-head"):
+        head = train_part.replace("-", "_")
+        if getattr(net, head, None) is None:
+            raise SixdError(f"--train-part {train_part}: this config has no {train_part.replace('-', ' ')} "
+                            f"(use --config {'lite' if head == 'size_head' else 'lite-mask'})")
+        frozen = [m for name, m in net.named_children() if name != head]
         for m in frozen:
             for p in m.parameters():
                 p.requires_grad_(False)
         # the head's BatchNorms keep the start's statistics (eval mode; their affine parameters train):
         # updated by momentum from the last few batches they are noise that the frozen part never sees
-        frozen += [m for m in net.size_head.modules() if isinstance(m, torch.nn.BatchNorm2d)]
-        recipe["frozen"] = "all but the size head (its BatchNorm statistics too)"
+        frozen += [m for m in getattr(net, head).modules() if isinstance(m, torch.nn.BatchNorm2d)]
+        recipe["frozen"] = f"all but the {train_part.replace('-', ' ')} (its BatchNorm statistics too)"
     else:
         frozen = _freeze_early(net, tcfg.freeze_blocks)
         if frozen:
@@ -181,6 +183,11 @@ def _train_mode(init, frozen: list) -> None:
     init.train()
     for m in frozen:
         m.eval()
+
+
+def mask_loss(logits, target):
+    """Binary cross-entropy of the visible-mask logits (B,h,h) against each cell's visible share (B,h,h)."""
+    return torch.nn.functional.binary_cross_entropy_with_logits(logits.float(), target)
 
 
 def size_loss(pred, target):
@@ -286,6 +293,14 @@ def check_bundle_fits(name: str, verb: str, bundle_ids: list[int], theirs, ids: 
                         "--config to start from it")
 
 
+def with_added_mask_head(theirs, ours):
+    """A bundle's config as the run's when the run only adds a mask head to its network (the head
+    starts from random weights; everything else must match), else theirs as it is."""
+    if ours.mask_head and not theirs.mask_head:
+        return replace(theirs, mask_head=True, name=ours.name)
+    return theirs
+
+
 def _check_bundle_keypoints(path: Path, manifest, keypoints_3d) -> None:
     """Refuse a bundle whose keypoints (per object, mm) are not the run's (O,N,3): its heatmap head
     and denoiser are trained for its own."""
@@ -302,10 +317,14 @@ def _warm_start(init, path: Path, ids: list[int], cfg: ModelConfig, keypoints_3d
     if path.is_dir():
         from sixd_export.onnx_import import import_bundle
         theirs, src, _, manifest = import_bundle(path)
+        new_mask = cfg.mask_head and not theirs.mask_head              # a mask head added to a bundle's network
+        theirs = with_added_mask_head(theirs, cfg)
         check_bundle_fits(f"bundle {path}", "serves", [o.obj_id for o in manifest.objects],
                           replace(theirs, n_objects=cfg.n_objects, step_anchor=cfg.step_anchor), ids, cfg)
         _check_bundle_keypoints(path, manifest, keypoints_3d)          # step_anchor above: stage 2's choice
-        init.load_state_dict(src.state_dict())
+        missing, _ = init.load_state_dict(src.state_dict(), strict=not new_mask)
+        if any(not k.startswith("mask_head.") for k in missing):
+            raise SixdError(f"bundle {path}: its graphs lack {', '.join(missing)}")
         return {**(manifest.recipe or {}), "bundle": str(path), "imported_from": "onnx graphs"}
     ck = load_checkpoint(path)
     own = init.state_dict()
@@ -499,7 +518,7 @@ def stage1(run_dir: Path, data_roots, obj_ids, keypoints_3d: np.ndarray, cfg: Mo
         for it in range(it0, total):
             for g in opt.param_groups:
                 g["lr"] = _lr(tcfg.lr, it, total)
-            b = to_device(next(batches), dev, ("roi", "obj", "heatmaps", "log_size"))
+            b = to_device(next(batches), dev, ("roi", "obj", "heatmaps", "log_size", "mask"))
             with _autocast(tcfg):
                 loss = stage1_loss(init, b["roi"].contiguous(memory_format=torch.channels_last), b["obj"], b, tcfg)
             _optimise(opt, loss)
@@ -523,10 +542,16 @@ def stage1_loss(init, x, obj, b: dict, tcfg: TrainConfig):
         with torch.no_grad():
             f_app = init.backbone((x - init.mean) / init.std)
         return tcfg.size_weight * size_loss(init.log_size(f_app, obj), b["log_size"])
-    hm, _, ls = initializer_forward(init, x, obj)
+    if tcfg.train_part == "mask-head":
+        with torch.no_grad():
+            y = init.head[:-1](init.backbone((x - init.mean) / init.std))
+        return tcfg.mask_weight * mask_loss(init._mask(y, obj), b["mask"])
+    hm, _, ls, mask = init.forward_all(x, obj)
     loss = heatmap_loss(hm.float(), b["heatmaps"])
     if ls is not None:
         loss = loss + tcfg.size_weight * size_loss(ls, b["log_size"])
+    if mask is not None:
+        loss = loss + tcfg.mask_weight * mask_loss(mask, b["mask"])
     return loss
 
 
@@ -565,8 +590,9 @@ def _denoiser_from_bundle(den, path: Path, model_cfg: dict, objects) -> dict:
     config. -> the recipe it came from."""
     from sixd_export.onnx_import import import_bundle
     theirs, _, src, manifest = import_bundle(path)
-    check_bundle_fits(f"bundle {path}", "serves", [o.obj_id for o in manifest.objects], theirs,
-                      [o for o, _, _ in objects], config_from_dict(model_cfg))
+    ours = config_from_dict(model_cfg)
+    check_bundle_fits(f"bundle {path}", "serves", [o.obj_id for o in manifest.objects],
+                      with_added_mask_head(theirs, ours), [o for o, _, _ in objects], ours)
     _check_bundle_keypoints(path, manifest, [kp for _, kp, _ in objects])
     den.load_state_dict(src.state_dict())
     return {"bundle": str(path), "stage2_iters": (manifest.recipe or {}).get("stage2_iters")}

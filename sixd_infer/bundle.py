@@ -525,7 +525,10 @@ def load_detector_bundle(path: Path | str, verify: bool = True) -> DetectorBundl
 
 
 def model_dirs(extra: Path | str | None = None) -> list[Path]:
-    """Where bundles are looked up by object: the given dir, $SIXD_MODEL_DIR (os.pathsep list), shipped."""
+    """Where bundles are looked up by object: the given dir, $SIXD_MODEL_DIR (os.pathsep list), shipped.
+    A SixdError when the given dir is not a folder (the lookup would quietly fall back to the others)."""
+    if extra and not Path(extra).is_dir():
+        raise SixdError(f"--model-dir {extra}: no such folder; give the folder that holds the bundles")
     dirs = [Path(extra)] if extra else []
     dirs += [Path(p) for p in os.environ.get("SIXD_MODEL_DIR", "").split(os.pathsep) if p]
     return dirs + [SHIPPED_DIR]

@@ -18,7 +18,7 @@ from .errors import SixdError
 from .moc import fit_moc, heatmap_argmax, sample_moc
 from .objects import resolve_obj
 from .pnp import solve_pnp
-from .roi import check_views, roi_from_bbox, to_network_input, view_boxes
+from .roi import check_views, paste_grid, roi_from_bbox, to_network_input, view_boxes
 from .sessions import AdaptiveSession, make_session
 
 
@@ -166,6 +166,9 @@ class PoseEstimator:
             raise SixdError(f"bundle {self.bundle.path}: initializer.onnx does not match the manifest "
                             f"(roi {ins.get('roi')}, outputs {outs}); re-export the bundle")
         self.has_size_head = "log_size" in outs
+        self.init_outputs = outs
+        # a visible-mask head: the refinement's mask where a box comes without one
+        self.has_mask_head = "mask" in outs and shapes["mask"][1:] == shapes["heatmaps"][2:]
         if self.translation != "pnp" and not self.has_size_head:
             raise SixdError(f"bundle {self.bundle.path}: the manifest asks for the size head but initializer.onnx "
                             "has no log_size output; re-export the bundle")
@@ -229,12 +232,18 @@ class PoseEstimator:
     def initialize(self, rois: np.ndarray, obj_index: np.ndarray, timings: dict | None = None):
         """(B,R,R,3) uint8 RGB ROIs of objects obj_index (B,) -> heatmaps (B,N,h,h), f_app (B,C,s,s),
         log_size (B,) or None (the initializer graph)."""
+        out = self.initialize_all(rois, obj_index, timings)
+        return out["heatmaps"], out["f_app"], out.get("log_size")
+
+    def initialize_all(self, rois: np.ndarray, obj_index: np.ndarray, timings: dict | None = None) -> dict:
+        """Every output of the initializer graph by name: heatmaps, f_app [, log_size (B,)] [, mask (B,h,h)
+        visible-pixel probabilities on the heatmaps' grid]."""
         t0 = time.perf_counter()
         out = self.sessions["initializer"].run(None, self.with_obj("initializer", {"roi": to_network_input(rois)},
                                                                 obj_index))
         if timings is not None:
             timings["initializer"] = (time.perf_counter() - t0) * 1e3
-        return out[0], out[1], (out[2] if len(out) > 2 else None)
+        return dict(zip(self.init_outputs, out))
 
     def denoise(self, heatmaps: np.ndarray, f_app: np.ndarray, obj_index: np.ndarray, *, anchor=None,
                 steps: int | None = None, samples: int | None = None, seed: int = 0, timings: dict | None = None):
@@ -344,11 +353,13 @@ class PoseEstimator:
     def predict_batch(self, image: np.ndarray, K: np.ndarray, boxes, objs=None, *, diffusion: bool | None = None,
                       steps: int | None = None, samples: int | None = None, seed: int = 0,
                       translation: str | None = None, views: int | None = None,
-                      refine: bool | None = None, masks=None) -> tuple[list, dict]:
+                      refine: bool | None = None, masks=None, own_masks: bool = False) -> tuple[list, dict]:
         """All boxes of one image, of any objects of the bundle (objs: one name/id per box; default:
         the estimator's obj_id), as one batch through the graphs (views crops per box), then PnP per
         box [and the edge refinement per pose; masks: one (H,W) bool visible mask or None per box,
-        which the refinement uses].
+        which the refinement uses; own_masks: where a box has none and the network has a mask head,
+        its own mask (the box's first view, above 0.5); off by default (a mask head trained on lmo8's
+        features measured lower than the photo's edges alone: docs/EXPERIMENTS.md)].
 
         -> (list of Pose, timings in ms of the whole batch: roi, initializer, moc, encoder, ddim, pnp
         [, refine], total).
@@ -374,7 +385,8 @@ class PoseEstimator:
         crops = np.stack([r.crop(image) for r in rois])
         tm["roi"] = (time.perf_counter() - t0) * 1e3
         idx = self.object_index([o for o in oids for _ in range(V)])
-        hm, f_app, ls = self.initialize(crops, idx, tm)
+        out = self.initialize_all(crops, idx, tm)
+        hm, f_app, ls = out["heatmaps"], out["f_app"], out.get("log_size")
         t1 = time.perf_counter()
         kp = heatmap_argmax(hm)                       # (B*V,N,2), each view in its own ROI's coords
         n, first = len(checked), np.arange(len(checked)) * V
@@ -405,8 +417,16 @@ class PoseEstimator:
         tm["pnp"] = (time.perf_counter() - t1) * 1e3
         if refine:
             t1 = time.perf_counter()
+            source = ["detection" if m is not None else None for m in masks]
+            if self.has_mask_head and own_masks:
+                for i in range(n):
+                    if masks[i] is None:
+                        m = paste_grid(rois[first[i]], out["mask"][first[i]], image.shape[:2]) > 0.5
+                        masks[i], source[i] = (m, "network") if m.any() else (None, None)
             for i, (p, m) in enumerate(zip(poses, masks)):
                 self.refine(image, p, m)
+                if m is not None:
+                    p.refine["mask_source"] = source[i]
                 if m is not None and diffusion:
                     # along a mask the edge score tells a better pose from a worse one: the heatmaps' pose,
                     # refined too, is kept where its silhouette lies more on the mask's outline
@@ -415,7 +435,7 @@ class PoseEstimator:
                     self.refine(image, alt, m)
                     a, b = refined_score(p), refined_score(alt)
                     keep = alt if b > a else p
-                    keep.refine.update(hypothesis="heatmap" if b > a else "diffusion",
+                    keep.refine.update(mask_source=source[i], hypothesis="heatmap" if b > a else "diffusion",
                                        hypothesis_scores={"diffusion": round(a, 4), "heatmap": round(b, 4)})
                     poses[i] = keep
             tm["refine"] = (time.perf_counter() - t1) * 1e3

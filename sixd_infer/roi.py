@@ -73,6 +73,15 @@ class Roi:
                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
+def paste_grid(roi: Roi, values: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(g,g) float values on a g x g grid over roi's window (cell centres as for a g-px ROI: the
+    heatmaps' grid for g = R/4) -> (H,W) float32 image of them, bilinear, 0 outside the window."""
+    g = int(values.shape[0])
+    cells = Roi(cx=roi.cx, cy=roi.cy, side=roi.side, size=g)
+    return cv2.warpAffine(np.asarray(values, np.float32), cells.affine(), (int(shape[1]), int(shape[0])),
+                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
 def roi_from_bbox(bbox_xywh, size: int, pad_ratio: float = 1.5) -> Roi:
     """Square ROI around a box [x, y, w, h] px: side = pad_ratio * max(w, h).
 

@@ -233,6 +233,10 @@ CASES = [
      "step.onnx does not match the manifest (sha256)", 1),
     ("bundle graph not ONNX", lambda c: c.bundle(), "re-export the bundle", 1),
     ("bundle folder missing", lambda c: c.predict(None, None, BOX, "--model", str(c.dir / "none")), "not found", 1),
+    # a --model-dir that is not there would let the lookup fall back to the shipped bundles unnoticed
+    ("--model-dir missing", lambda c: c.predict(None, None, BOX, "--model-dir", str(c.dir / "none")),
+     "no such folder", 1),
+    ("bop --model-dir missing", lambda c: c.bop(None, "--model-dir", str(c.dir / "none")), "no such folder", 1),
     # flags and outputs
     ("--samples 1e6", lambda c: c.predict(None, None, BOX, "--samples", "1000000"), "--samples must be in 1..64", 1),
     ("--steps 0", lambda c: c.predict(None, None, BOX, "--steps", "0"), "--steps must be in 1..", 1),

@@ -410,7 +410,7 @@ def test_sampler_occludes_and_crops_around_the_visible_box(tiny_data, monkeypatc
     plane = np.array([0.0, 1.0, y + h * 0.6])
     monkeypatch.setattr(ds, "occlusion_cut", lambda bb, rng: (cut, plane))
     monkeypatch.setattr(ds.RoiSampler, "_texture", lambda self, rng, size: np.full((size, size, 3), 123, np.uint8))
-    monkeypatch.setattr(ds, "photometric_augment", lambda roi, rng: roi)
+    monkeypatch.setattr(ds, "photometric_augment", lambda roi, rng, cutouts=None: roi)
     kp3 = np.random.default_rng(0).normal(size=(8, 3)) * 20
     tc = TrainConfig(occlude=1.0, dzi_scale=0.0, dzi_shift=0.0)
     s = ds.RoiSampler(inst, kp3, PRESETS["tiny"], tc, diameters=[100.0])

@@ -71,13 +71,15 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
             steps: int | None = None, samples: int | None = None, seed: int = 0, threads: int = 2,
             device: str = "cpu", precision: str | None = None, translation: str | None = None,
             drop_failed: bool = False, views: int | None = None, verify: bool = True, verify_gate: float = 0.0,
-            refine: bool | None = None, masks: bool = True, progress: Callable[[int, int, BatchSummary], None] | None = None) -> BatchSummary:
+            refine: bool | None = None, masks: bool = True, own_masks: bool = False, progress: Callable[[int, int, BatchSummary], None] | None = None) -> BatchSummary:
     """Run every target of a BOP split; returns a summary. Rows are flushed image by image.
     A detection whose pose fails PnP's checks still gets a row when it has an estimate (R, t in
     front of the camera), scored detection score x 1e-6, so it ranks below every checked pose:
     BOP counts a missing estimate as wrong (drop_failed: write no row for it). views: test-time
     views of the heatmap path (None: each bundle's). refine: the edge refinement (None: each bundle's);
-    masks: the refinement uses the detections' masks where the file has them (False: the edges alone).
+    masks: the refinement uses the detections' masks where the file has them (False: the edges alone);
+    own_masks: where a box has no mask, the pose network's mask head gives one (bundles that have it; off
+    by default).
     detections_path None: the boxes come from the detector bundle found in the lookup dirs
     (bundle.find_detector), run per image, each object's best boxes verified by its pose bundle
     (sixd_infer.verify; verify False: the detector's scores alone; verify_gate g: only the objects
@@ -144,6 +146,8 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
             raise SixdError(f"{detections_path}: a detection's mask is {bad.width}x{bad.height} px but the images are "
                             f"{size[0]}x{size[1]} (camera.json): give that split's detections, or --no-masks")
     settings["masks"] = use_masks
+    # where a box has no mask, the pose network's own mask head gives one (bundles that have it)
+    settings["own_masks"] = bool(own_masks) and any(e.has_mask_head for e in estimators.values())
     writer = ResultsWriter(out_csv, resume=resume, settings=settings)
     if writer.repaired:
         summary.messages.append(f"resume: {writer.repaired}")
@@ -204,7 +208,7 @@ def run_bop(dataset_root, detections_path, out_csv, *, targets_path=None, object
                                               diffusion=diffusion, steps=steps, samples=samples, seed=seed,
                                               translation=translation, views=views, refine=refine,
                                               masks=[d.mask.decode() if use_masks and d.mask is not None else None
-                                                     for _, d in job])
+                                                     for _, d in job], own_masks=bool(own_masks))
                 for (oid, d), pose in zip(job, poses):
                     for s_, v in tm.items():
                         summary.timings_ms[oid][s_].append(v / len(job))
