@@ -137,6 +137,7 @@ class Manifest:
 
     initializer: roi (B,3,R,R) float32 RGB [0,1] [, obj (B,) int64] -> heatmaps (B,N,R/4,R/4),
                  f_app (B,C,s,s) [, log_size (B,) when the network has a size head]
+                 [, mask (B,R/4,R/4) visible-pixel probabilities when it has a mask head]
     encoder:     f_app [, anchor (B,N,2)] [, obj] -> f_enc (B,T,d), cross_kv (B,L,T,2d)
     step:        d_k (B,M,N,2), k (B,) float32, [f_enc,] cross_kv [, anchor (B,N,2)] [, obj] -> d0_hat (B,M,N,2)
     """
