@@ -251,6 +251,11 @@ def train(
         if init_from is not None and init_from.is_dir():   # its heatmap head is for its own keypoints
             from sixd_infer.bundle import read_manifest
             saved.update({str(o.obj_id): np.asarray(o.keypoints_3d).tolist() for o in read_manifest(init_from).objects})
+        elif init_from is not None:                         # a checkpoint's: its own keypoints, likewise
+            ck = tr.load_checkpoint(init_from)
+            theirs = [int(o) for o in ck.get("obj_ids", [ck.get("obj_id")])]
+            kps = np.asarray(ck["keypoints_3d"], np.float64).reshape(len(theirs), -1, 3)
+            saved.update({str(o): k.tolist() for o, k in zip(theirs, kps) if o in ids and len(k) == cfg.n_keypoints})
         for o, m in zip(ids, metas):
             if len(saved.get(str(o), [])) != cfg.n_keypoints:
                 mesh = load_mesh(Path(m["model_path"]))

@@ -316,6 +316,23 @@ def test_init_from_starts_from_the_source_weights_and_records_its_lineage(tiny_r
             assert torch.equal(ck["initializer"][k], v), k
 
 
+def test_cli_init_from_a_checkpoint_takes_its_keypoints(tiny_run, tiny_data, lmo_root, tmp_path):
+    """`sixd train --init-from CKPT` trains the source's heatmap head on, so the run takes the source's
+    keypoints (a new seed would otherwise draw others for a heatmap head trained on the source's)."""
+    from typer.testing import CliRunner
+    from sixd_cli.main import app
+    from sixd_models.train import load_checkpoint
+    src = load_checkpoint(tiny_run / "stage1.pt")
+    r = CliRunner().invoke(app, ["train", str(tiny_data), "--models-dir", str(lmo_root / "models"), "--out",
+                                 str(tmp_path / "b"), "--config", "tiny", "--stage", "1", "--batch", "2",
+                                 "--stage1-iters", "1", "--obj", "duck", "--seed", "5",
+                                 "--init-from", str(tiny_run / "stage1.pt")])
+    assert r.exit_code == 0, r.output
+    ck = load_checkpoint(tmp_path / "b" / "stage1.pt")
+    np.testing.assert_allclose(np.asarray(ck["keypoints_3d"]).reshape(-1, 3),
+                               np.asarray(src["keypoints_3d"]).reshape(-1, 3), atol=1e-4)
+
+
 def test_stage2_with_step_anchor_records_it_and_refuses_to_resume_without_it(tiny_run, tiny_data, tmp_path):
     """--step-anchor on a stage-1 network without it: stage2.pt's model_cfg says so (the export reads
     it), the step starts from the anchor, and resuming with the other choice is refused."""
