@@ -251,7 +251,9 @@ class BatchProcesses:
         return b
 
     def close(self) -> None:
-        self._pool.terminate()
+        """Let the batches in flight finish, then end the processes: Pool.terminate() can deadlock when it
+        kills a process while the pool's task thread is writing to it (seen in CI on 2 cores)."""
+        self._pool.close()
         self._pool.join()
 
 
