@@ -132,13 +132,14 @@ class Initializer(nn.Module):
         y = self.head[:-1](f_app)
         hm = self.own_heatmaps(y, obj)                  # (in this order: the bundles' graphs' tensor order)
         ls = None if self.size_head is None else self.log_size(f_app, obj)
-        return hm, f_app, ls, (None if self.mask_head is None else self._mask(y, obj))
+        return hm, f_app, ls, (None if self.mask_head is None else self.own_mask(y, obj))
 
     def mask_logits(self, roi, obj):
         """ROI (B,3,R,R), obj (B,) long -> (B,h,h) logits of each ROI's own object's visible pixels."""
-        return self._mask(self.head[:-1](self.backbone((roi - self.mean) / self.std)), obj)
+        return self.own_mask(self.head[:-1](self.backbone((roi - self.mean) / self.std)), obj)
 
-    def _mask(self, y, obj):
+    def own_mask(self, y, obj):
+        """Deconvolution features y (B,C,h,h), obj (B,) long -> (B,h,h) each ROI's own object's mask logits."""
         m = self.mask_head(y)                                                   # (B,O,h,h)
         return m[torch.arange(m.shape[0]), obj]
 

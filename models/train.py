@@ -547,7 +547,7 @@ def stage1_loss(init, x, obj, b: dict, tcfg: TrainConfig):
     if tcfg.train_part == "mask-head":
         with torch.no_grad():
             y = init.head[:-1](init.backbone((x - init.mean) / init.std))
-        return tcfg.mask_weight * mask_loss(init._mask(y, obj), b["mask"])
+        return tcfg.mask_weight * mask_loss(init.own_mask(y, obj), b["mask"])
     hm, _, ls, mask = init.forward_all(x, obj)
     loss = heatmap_loss(hm.float(), b["heatmaps"])
     if ls is not None:
