@@ -122,7 +122,7 @@ def parity(init, den, out_dir: Path, cfg, batches=(1, 3), m: int | None = None) 
             d0 = den.step(torch.from_numpy(x["d_k"]), torch.from_numpy(x["k"]), f_enc, obj, anchor=anchor)
             kv = den.step.cross_kv(f_enc)
             ls = init.log_size(f_app, obj) if init.size_head is not None else None
-            mask = None if init.mask_head is None else torch.sigmoid(init.mask_logits(torch.from_numpy(x["roi"]), obj))
+            mask = None if init.mask_head is None else torch.sigmoid(init.forward_all(torch.from_numpy(x["roi"]), obj)[3])
         o_init = sess["initializer"].run(None, {"roi": x["roi"], "obj": x["obj"]})
         enc_feed = {"f_app": f_app.numpy(), "obj": x["obj"]}
         if anchor is not None:

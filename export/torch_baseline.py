@@ -108,14 +108,13 @@ class TorchSession:
 
     def __init__(self, graph: str, init, den, torch, device: str = "cpu", encoder_outputs=("f_enc",)):
         self.graph, self.torch, self.device = graph, torch, device
-        t = torch
 
         def initializer(f):              # the ONNX initializer's outputs: heatmaps, f_app [, log_size] [, mask]
             if f.get("obj") is None:
                 hm, f_app = init(f["roi"], None)
                 return (hm, f_app) if init.size_head is None else (hm, f_app, init.log_size(f_app, None))
             hm, f_app, ls, mask = init.forward_all(f["roi"], f["obj"])
-            return (hm, f_app) + (() if ls is None else (ls,)) + (() if mask is None else (t.sigmoid(mask),))
+            return (hm, f_app) + (() if ls is None else (ls,)) + (() if mask is None else (torch.sigmoid(mask),))
 
         def encoder(f):                  # the ONNX encoder's outputs: f_enc [, cross_kv once per ROI]
             f_enc = den.encoder(f["f_app"], f.get("anchor"), f.get("obj"))

@@ -54,7 +54,7 @@ class ModelConfig:
     size_head: bool = False
     # A visible-mask head beside the heatmaps: (B,R/4,R/4) logits of the object's visible pixels in
     # the ROI (Mask R-CNN's mask branch, He et al. ICCV 2017, on the heatmaps' deconvolution features),
-    # for the edge refinement where a detection has no mask (see networks.Initializer.mask_logits).
+    # for the edge refinement where a detection has no mask (see networks.Initializer.own_mask).
     mask_head: bool = False
 
     @property
@@ -121,6 +121,11 @@ class TrainConfig:
     workers: int = 1
 
 
+# ImageNet-pretrained EfficientNet-Lite0 to stride 16 (its first 11 blocks, 112 channels),
+# 64 keypoints, ROI 128, a depth head: the CPU models shipped since pretrained features.
+_LITE = ModelConfig(name="lite", roi_size=128, n_keypoints=64, backbone="efficientnet_lite0", backbone_blocks=11,
+                    deconv_channels=64, size_head=True)
+
 PRESETS: dict[str, ModelConfig] = {
     "paper": ModelConfig(
         name="paper", roi_size=256, n_keypoints=128, blocks=(3, 4, 6, 3),
@@ -128,17 +133,9 @@ PRESETS: dict[str, ModelConfig] = {
         enc_layers=3, dec_layers=3, ff_dim=512, condition="none",
     ),
     "small": ModelConfig(),
-    # ImageNet-pretrained EfficientNet-Lite0 to stride 16 (its first 11 blocks, 112 channels),
-    # 64 keypoints, ROI 128, a depth head: the CPU models shipped since pretrained features.
-    "lite": ModelConfig(
-        name="lite", roi_size=128, n_keypoints=64, backbone="efficientnet_lite0", backbone_blocks=11,
-        deconv_channels=64, size_head=True,
-    ),
+    "lite": _LITE,
     # lite with a visible-mask head (trained alone on lite's frozen features: --train-part mask-head)
-    "lite-mask": ModelConfig(
-        name="lite-mask", roi_size=128, n_keypoints=64, backbone="efficientnet_lite0", backbone_blocks=11,
-        deconv_channels=64, size_head=True, mask_head=True,
-    ),
+    "lite-mask": replace(_LITE, name="lite-mask", mask_head=True),
     "tiny": ModelConfig(
         name="tiny", roi_size=64, n_keypoints=8, widths=(8, 16, 16, 32), deconv_channels=16,
         d_model=32, n_heads=2, enc_layers=1, dec_layers=1, ff_dim=64, n_kernels=3, moc_iters=5,

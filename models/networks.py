@@ -74,7 +74,7 @@ class Initializer(nn.Module):
     With cfg.size_head, `log_size(f_app)` (B,O) regresses each object's scale-invariant depth
     (CDPN's SITE, Li et al. ICCV 2019): log(f * D / (z * S)), the model diameter D mm at the
     object's depth z mm in px (focal f px) as a fraction of the ROI side S px.
-    With cfg.mask_head, `mask_logits(roi, obj)` (B,R/4,R/4) gives each ROI's own object's visible
+    With cfg.mask_head, `forward_all`'s last output (B,R/4,R/4) gives each ROI's own object's visible
     pixels (logits) from the heatmaps' deconvolution features.
     """
 
@@ -133,10 +133,6 @@ class Initializer(nn.Module):
         hm = self.own_heatmaps(y, obj)                  # (in this order: the bundles' graphs' tensor order)
         ls = None if self.size_head is None else self.log_size(f_app, obj)
         return hm, f_app, ls, (None if self.mask_head is None else self.own_mask(y, obj))
-
-    def mask_logits(self, roi, obj):
-        """ROI (B,3,R,R), obj (B,) long -> (B,h,h) logits of each ROI's own object's visible pixels."""
-        return self.own_mask(self.head[:-1](self.backbone((roi - self.mean) / self.std)), obj)
 
     def own_mask(self, y, obj):
         """Deconvolution features y (B,C,h,h), obj (B,) long -> (B,h,h) each ROI's own object's mask logits."""
