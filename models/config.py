@@ -68,13 +68,14 @@ class ModelConfig:
 
 @lru_cache(maxsize=1)
 def native_bf16() -> bool:
-    """Whether this CPU runs bfloat16 matrix maths natively (x86 AMX-BF16 or AVX512-BF16 in
-    /proc/cpuinfo); elsewhere torch emulates bf16 and autocast is slower than fp32."""
+    """Whether bf16 autocast pays on this CPU: x86 AMX-BF16 in /proc/cpuinfo (1.6-2.1x fp32 a training
+    step on a Xeon). AVX512-BF16 alone does not: on a 2-core AMD EPYC with it, a `lite` step measured
+    0.78-0.86x fp32 (benchmarks/bench_train_step.py); without either, torch emulates bf16 (~10x slower)."""
     try:
         flags = set(Path("/proc/cpuinfo").read_text().split())
     except OSError:
         return False
-    return bool(flags & {"amx_bf16", "avx512_bf16"})
+    return "amx_bf16" in flags
 
 
 @dataclass(frozen=True)

@@ -362,12 +362,13 @@ def test_stage2_with_step_anchor_records_it_and_refuses_to_resume_without_it(tin
 
 
 def test_bf16_default_follows_the_cpu_and_the_flag_overrides_it(tiny_data, lmo_root, tmp_path, monkeypatch):
-    """bf16 autocast only where the CPU has bf16 instructions (emulated elsewhere: ~10x slower than
-    fp32); --bf16/--no-bf16 override it and the checkpoint's train_cfg records what ran."""
+    """bf16 autocast only where the CPU has AMX (emulated without bf16 instructions: ~10x slower than
+    fp32; with AVX512-BF16 alone 0.8x); --bf16/--no-bf16 override it and the checkpoint's train_cfg
+    records what ran."""
     from pathlib import Path as P
     from sixd_models import config as C
     flags = set(P("/proc/cpuinfo").read_text().split()) if P("/proc/cpuinfo").exists() else set()
-    assert C.native_bf16() == bool(flags & {"amx_bf16", "avx512_bf16"})
+    assert C.native_bf16() == ("amx_bf16" in flags)
     assert TrainConfig().bf16 == C.native_bf16()
     from typer.testing import CliRunner
     from sixd_cli.main import app
