@@ -1,16 +1,20 @@
-"""Training throughput of the initializer (stage 1) on this CPU: fp32 against bf16 autocast, one process.
+"""Training throughput on this CPU, fp32 against bf16 autocast, one process: the pose network's
+initializer (stage 1) or the detector.
 
-One step is what `sixd train` runs: channels-last input, the heatmap + size loss of `stage1_loss`,
-AdamW over the trainable parameters (the pretrained backbone's stem and first blocks frozen, as
-`prepare_training` does). Random batches (the data pipeline runs in its own thread or processes in
+One step is what `sixd train` / `sixd train-detector` runs: channels-last input, the heatmap + size
+loss of `stage1_loss` (the detector: CenterNet's `detector_loss` on 6 boxes an image), AdamW over the
+trainable parameters (the pretrained backbone's stem and first blocks frozen, as `prepare_training` does). Random batches (the data pipeline runs in its own thread or processes in
 training, so it is left out). Prints a table of the median s per step, ROIs/s, and the ratio to fp32; the two precisions
 alternate in rounds, so that a shared machine's load falls on both.
 
     python benchmarks/bench_train_step.py --config lite --batch 32 --steps 5 --rounds 4
     python benchmarks/bench_train_step.py --config small --batch 32 --threads 2
+    python benchmarks/bench_train_step.py --net detector --input 448x336 --batch 16 --steps 2
 
-`sixd train` autocasts to bf16 by default only where the CPU has AMX (`models.config.native_bf16`);
-`--bf16/--no-bf16` override it. This script measures whether that default is right on a machine.
+`sixd train` and `sixd train-detector` autocast to bf16 by default only where the CPU has AMX
+(`models.config.native_bf16`); `--bf16/--no-bf16` override it. This script measures whether that
+default is right on a machine. On a 2-core AMD EPYC with AVX512-BF16 and no AMX: the pose network
+(`lite`, batch 32) 0.72-0.86x fp32 in bf16, the detector (448x336, batch 16) 1.03-1.19x.
 """
 from __future__ import annotations
 
@@ -53,9 +57,38 @@ def trainer(cfg, tcfg: TrainConfig, batch: int):
     return run
 
 
+def detector_trainer(size: str, tcfg: TrainConfig, batch: int, n_objects: int):
+    """The same for the detector at input WxH px (random images, 6 random boxes an image)."""
+    from sixd_models.detector import CenterNet, DetectorConfig, centernet_targets, detector_loss
+    w, h = (int(v) for v in size.lower().split("x"))
+    cfg = DetectorConfig(input_width=w, input_height=h, n_objects=n_objects)
+    torch.manual_seed(0)
+    net, frozen, opt = prepare_training(CenterNet(cfg), tcfg, {})
+    _train_mode(net, frozen)
+    rng = np.random.default_rng(0)
+    tg = [centernet_targets(np.c_[rng.uniform(0, w * 0.7, (6, 1)), rng.uniform(0, h * 0.7, (6, 1)),
+                                  rng.uniform(20, w * 0.3, (6, 2))], rng.integers(0, n_objects, 6), cfg)
+          for _ in range(batch)]
+    b = {k: torch.from_numpy(np.stack([t[k] for t in tg])) for k in tg[0]}
+    x = torch.from_numpy(rng.random((batch, 3, h, w), np.float32) * 255).contiguous(memory_format=torch.channels_last)
+
+    def run(n: int) -> list[float]:
+        times = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            with _autocast(tcfg):
+                out = net(x)
+            _optimise(opt, detector_loss(out, b)[0])
+            times.append(time.perf_counter() - t0)
+        return times
+    return run
+
+
 def main(argv=None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--config", default="lite", help="Model preset or JSON file (default lite).")
+    ap.add_argument("--net", choices=("pose", "detector"), default="pose")
+    ap.add_argument("--config", default="lite", help="Pose model preset or JSON file (default lite).")
+    ap.add_argument("--input", default="448x336", help="The detector's input WxH px (default 448x336, as shipped).")
     ap.add_argument("--objects", type=int, default=8, help="Objects of the network (default 8, as lmo8).")
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--steps", type=int, default=5, help="Timed steps per precision and round.")
@@ -67,8 +100,10 @@ def main(argv=None) -> list[dict]:
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     cfg = replace(get_config(a.config), n_objects=a.objects)
-    runs = {bf16: trainer(cfg, replace(TrainConfig(), bf16=bf16, threads=a.threads, freeze_blocks=a.freeze_blocks),
-                          a.batch) for bf16 in (False, True)}
+    tcfgs = {bf16: replace(TrainConfig(), bf16=bf16, threads=a.threads, freeze_blocks=a.freeze_blocks)
+             for bf16 in (False, True)}
+    runs = {bf16: (trainer(cfg, tc, a.batch) if a.net == "pose" else detector_trainer(a.input, tc, a.batch, a.objects))
+            for bf16, tc in tcfgs.items()}
     times = {bf16: [] for bf16 in runs}
     for bf16, run in runs.items():
         run(a.warmup)
@@ -80,9 +115,10 @@ def main(argv=None) -> list[dict]:
         s = float(np.median(ts))
         rows.append({"precision": "bf16 autocast" if bf16 else "fp32", "s_per_step": s, "rois_per_s": a.batch / s})
     base = rows[0]["s_per_step"]
-    print(f"config {cfg.name}, {a.objects} objects, batch {a.batch}, {a.threads} threads, torch {torch.__version__}; "
+    what = f"pose config {cfg.name}" if a.net == "pose" else f"detector at {a.input}"
+    print(f"{what}, {a.objects} objects, batch {a.batch}, {a.threads} threads, torch {torch.__version__}; "
           f"CPU bf16 default (AMX): {native_bf16()}")
-    print("| precision | s per step | ROIs/s | speed vs fp32 |")
+    print(f"| precision | s per step | {'ROIs' if a.net == 'pose' else 'images'}/s | speed vs fp32 |")
     print("|---|---|---|---|")
     for r in rows:
         print(f"| {r['precision']} | {r['s_per_step']:.3f} | {r['rois_per_s']:.1f} | {base / r['s_per_step']:.2f}x |")

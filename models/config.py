@@ -70,7 +70,8 @@ class ModelConfig:
 def native_bf16() -> bool:
     """Whether bf16 autocast pays on this CPU: x86 AMX-BF16 in /proc/cpuinfo (1.6-2.1x fp32 a training
     step on a Xeon). AVX512-BF16 alone does not: on a 2-core AMD EPYC with it, a `lite` step measured
-    0.78-0.86x fp32 (benchmarks/bench_train_step.py); without either, torch emulates bf16 (~10x slower)."""
+    0.72-0.86x fp32 and a detector step 1.03-1.19x (benchmarks/bench_train_step.py); without either,
+    torch emulates bf16 (~10x slower)."""
     try:
         flags = set(Path("/proc/cpuinfo").read_text().split())
     except OSError:
