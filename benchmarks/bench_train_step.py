@@ -31,7 +31,7 @@ from sixd_models.train import _autocast, _optimise, _train_mode, prepare_trainin
 
 
 def trainer(cfg, tcfg: TrainConfig, batch: int):
-    """A function that runs n training steps and returns their seconds each (list)."""
+    """(the network, a function that runs n training steps and returns their seconds each)."""
     torch.manual_seed(0)
     init, _ = build(cfg)
     init, frozen, opt = prepare_training(init, tcfg, {})
@@ -54,7 +54,7 @@ def trainer(cfg, tcfg: TrainConfig, batch: int):
             _optimise(opt, loss)
             times.append(time.perf_counter() - t0)
         return times
-    return run
+    return init, run
 
 
 def detector_trainer(size: str, tcfg: TrainConfig, batch: int, n_objects: int):
@@ -67,7 +67,7 @@ def detector_trainer(size: str, tcfg: TrainConfig, batch: int, n_objects: int):
     _train_mode(net, frozen)
     rng = np.random.default_rng(0)
     tg = [centernet_targets(np.c_[rng.uniform(0, w * 0.7, (6, 1)), rng.uniform(0, h * 0.7, (6, 1)),
-                                  rng.uniform(20, w * 0.3, (6, 2))], rng.integers(0, n_objects, 6), cfg)
+                                  rng.uniform(0.1 * w, 0.3 * w, (6, 2))], rng.integers(0, n_objects, 6), cfg)
           for _ in range(batch)]
     b = {k: torch.from_numpy(np.stack([t[k] for t in tg])) for k in tg[0]}
     x = torch.from_numpy(rng.random((batch, 3, h, w), np.float32) * 255).contiguous(memory_format=torch.channels_last)
@@ -81,7 +81,7 @@ def detector_trainer(size: str, tcfg: TrainConfig, batch: int, n_objects: int):
             _optimise(opt, detector_loss(out, b)[0])
             times.append(time.perf_counter() - t0)
         return times
-    return run
+    return net, run
 
 
 def main(argv=None) -> list[dict]:
@@ -105,10 +105,10 @@ def main(argv=None) -> list[dict]:
     runs = {bf16: (trainer(cfg, tc, a.batch) if a.net == "pose" else detector_trainer(a.input, tc, a.batch, a.objects))
             for bf16, tc in tcfgs.items()}
     times = {bf16: [] for bf16 in runs}
-    for bf16, run in runs.items():
+    for bf16, (_, run) in runs.items():
         run(a.warmup)
     for _ in range(a.rounds):
-        for bf16, run in runs.items():
+        for bf16, (_, run) in runs.items():
             times[bf16] += run(a.steps)
     rows = []
     for bf16, ts in times.items():

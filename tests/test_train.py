@@ -706,3 +706,34 @@ def test_cuda_training_computes_the_cpu_loss_and_its_checkpoints_load_on_the_cpu
     ck = load_checkpoint(run / "stage2.pt")
     assert ck["iteration"] == 2 and ck["train_cfg"]["device"] == "cuda" and ck["train_cfg"]["bf16"] is True
     assert all(v.device.type == "cpu" and torch.isfinite(v.float()).all() for v in ck["denoiser"].values())
+
+
+def test_the_training_benchmark_times_steps_that_train_in_the_precision_asked():
+    """benchmarks/bench_train_step.py: each trainer's steps move the weights, the bf16 one under autocast
+    (its first convolution's output bf16, the fp32 one's float32), for the pose network and the detector."""
+    import importlib.util
+    import torch
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_train_step.py"
+    spec = importlib.util.spec_from_file_location("bench_train_step", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    cfg = replace(PRESETS["tiny"], n_objects=2)
+    seen = []
+    hook = lambda m, i, o: seen.append((o[0] if isinstance(o, (tuple, list)) else o).dtype)  # noqa: E731
+    for bf16 in (False, True):
+        tc = replace(TrainConfig(), bf16=bf16, threads=1)
+        for make in (lambda: bench.trainer(cfg, tc, 2), lambda: bench.detector_trainer("64x48", tc, 2, 2)):
+            net, run = make()
+            before = {k: v.clone() for k, v in net.state_dict().items() if v.dtype.is_floating_point}
+            h = next(m for m in net.modules() if isinstance(m, torch.nn.Conv2d)).register_forward_hook(hook)
+            times = run(2)
+            h.remove()
+            assert len(times) == 2 and all(t > 0 for t in times)
+            moved = [k for k, v in net.state_dict().items() if k in before and not torch.equal(v, before[k])]
+            assert moved, "no weight moved"
+            assert seen[-1] == (torch.bfloat16 if bf16 else torch.float32)
+    rows = bench.main(["--config", "tiny", "--objects", "2", "--batch", "2", "--steps", "1", "--rounds", "1",
+                       "--warmup", "0", "--threads", "1"])
+    assert [r["precision"] for r in rows] == ["fp32", "bf16 autocast"]
+    assert all(abs(r["rois_per_s"] * r["s_per_step"] - 2) < 1e-9 for r in rows)
