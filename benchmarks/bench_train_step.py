@@ -3,9 +3,10 @@ initializer (stage 1) or the detector.
 
 One step is what `sixd train` / `sixd train-detector` runs: channels-last input, the heatmap + size
 loss of `stage1_loss` (the detector: CenterNet's `detector_loss` on 6 boxes an image), AdamW over the
-trainable parameters (the pretrained backbone's stem and first blocks frozen, as `prepare_training` does). Random batches (the data pipeline runs in its own thread or processes in
-training, so it is left out). Prints a table of the median s per step, ROIs/s, and the ratio to fp32; the two precisions
-alternate in rounds, so that a shared machine's load falls on both.
+trainable parameters (the pretrained backbone's stem and first blocks frozen, as `prepare_training`
+does). Random batches: the data pipeline runs in its own thread or processes in training, so it is
+left out. Prints a table of the median s per step, ROIs (images) per s, and the ratio to fp32; the
+two precisions alternate in rounds, so that a shared machine's load falls on both.
 
     python benchmarks/bench_train_step.py --config lite --batch 32 --steps 5 --rounds 4
     python benchmarks/bench_train_step.py --config small --batch 32 --threads 2
@@ -38,7 +39,7 @@ def trainer(cfg, tcfg: TrainConfig, batch: int):
     _train_mode(init, frozen)
     rng = np.random.default_rng(0)
     h = cfg.heatmap_size
-    b = {"roi": torch.from_numpy(rng.random((batch, 3, cfg.roi_size, cfg.roi_size), np.float32) * 255),
+    b = {"roi": torch.from_numpy(rng.random((batch, 3, cfg.roi_size, cfg.roi_size), np.float32)),
          "obj": torch.from_numpy(rng.integers(0, cfg.n_objects, batch)),
          "heatmaps": torch.from_numpy(rng.random((batch, cfg.n_keypoints, h, h), np.float32)),
          "log_size": torch.from_numpy(rng.normal(0, 0.1, batch).astype(np.float32)),
@@ -70,7 +71,7 @@ def detector_trainer(size: str, tcfg: TrainConfig, batch: int, n_objects: int):
                                   rng.uniform(0.1 * w, 0.3 * w, (6, 2))], rng.integers(0, n_objects, 6), cfg)
           for _ in range(batch)]
     b = {k: torch.from_numpy(np.stack([t[k] for t in tg])) for k in tg[0]}
-    x = torch.from_numpy(rng.random((batch, 3, h, w), np.float32) * 255).contiguous(memory_format=torch.channels_last)
+    x = torch.from_numpy(rng.random((batch, 3, h, w), np.float32)).contiguous(memory_format=torch.channels_last)
 
     def run(n: int) -> list[float]:
         times = []
