@@ -59,12 +59,15 @@ def trainer(cfg, tcfg: TrainConfig, batch: int):
 
 
 def detector_trainer(size: str, tcfg: TrainConfig, batch: int, n_objects: int):
-    """The same for the detector at input WxH px (random images, 6 random boxes an image)."""
+    """The same for the detector at input WxH px (random images, 6 random boxes an image), with the
+    detector's own training settings (DetectorTrainConfig) but tcfg's precision, threads and frozen blocks."""
     from sixd_models.detector import CenterNet, DetectorConfig, centernet_targets, detector_loss
+    from sixd_models.detector_train import DetectorTrainConfig
     w, h = (int(v) for v in size.lower().split("x"))
     cfg = DetectorConfig(input_width=w, input_height=h, n_objects=n_objects)
+    dtc = DetectorTrainConfig(bf16=tcfg.bf16, threads=tcfg.threads, freeze_blocks=tcfg.freeze_blocks)
     torch.manual_seed(0)
-    net, frozen, opt = prepare_training(CenterNet(cfg), tcfg, {})
+    net, frozen, opt = prepare_training(CenterNet(cfg), dtc, {})
     _train_mode(net, frozen)
     rng = np.random.default_rng(0)
     tg = [centernet_targets(np.c_[rng.uniform(0, w * 0.7, (6, 1)), rng.uniform(0, h * 0.7, (6, 1)),
@@ -77,9 +80,9 @@ def detector_trainer(size: str, tcfg: TrainConfig, batch: int, n_objects: int):
         times = []
         for _ in range(n):
             t0 = time.perf_counter()
-            with _autocast(tcfg):
+            with _autocast(dtc):
                 out = net(x)
-            _optimise(opt, detector_loss(out, b)[0])
+            _optimise(opt, detector_loss(out, b, dtc.size_weight, dtc.offset_weight)[0])
             times.append(time.perf_counter() - t0)
         return times
     return net, run
