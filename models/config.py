@@ -136,6 +136,9 @@ PRESETS: dict[str, ModelConfig] = {
     ),
     "small": ModelConfig(),
     "lite": _LITE,
+    # lite on the wider, deeper EfficientNet-Lite2 to stride 16 (its first 15 blocks, 120 channels; 1.2x
+    # lite's step here); its stride-4 stage ends at block 3, so train it with --freeze-blocks 4
+    "lite2": replace(_LITE, name="lite2", backbone="efficientnet_lite2", backbone_blocks=15),
     # lite with a visible-mask head (trained alone on lite's frozen features: --train-part mask-head)
     "lite-mask": replace(_LITE, name="lite-mask", mask_head=True),
     "tiny": ModelConfig(
