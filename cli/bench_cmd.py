@@ -215,7 +215,7 @@ def torch_side():
 def bench(
     bundle: str = typer.Option("duck", "--bundle", help="Bundle: object name (duck) or folder."),
     config: Optional[str] = typer.Option(None, "--config", help="Benchmark an untrained random-weight bundle of "
-                                         "this preset instead (paper, small, tiny); needs torch."),
+                                         "this preset instead (lite, lite2, small, paper, tiny); needs torch."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="stage2.pt of --bundle, for the torch baseline."),
     model_dir: Optional[Path] = typer.Option(None, "--model-dir", help="Extra folder of bundles."),
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="BOP root with real photographs "

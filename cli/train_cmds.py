@@ -148,7 +148,7 @@ def train(
     obj: List[str] = typer.Option(..., "--obj", help="Object(s); repeat to train one network for several."),
     models_dir: Path = typer.Option(..., "--models-dir", help="BOP models folder (PLY + models_info.json)."),
     out: Path = typer.Option(..., "--out", help="Run folder: checkpoints, keypoints, log.jsonl."),
-    config: str = typer.Option("small", "--config", help="paper, small, tiny or a JSON file."),
+    config: str = typer.Option("small", "--config", help="A preset (lite, lite2, lite-mask, small, paper, tiny) or a JSON file."),
     stage: str = typer.Option("all", "--stage", help="1, 2 or all."),
     stage1_iters: Optional[int] = typer.Option(None, "--stage1-iters"),
     stage2_iters: Optional[int] = typer.Option(None, "--stage2-iters"),
