@@ -192,7 +192,8 @@ def train(
     freeze_blocks: Optional[int] = typer.Option(
         None, "--freeze-blocks",
         help="Pretrained backbones: keep the stem and the first N MBConv blocks at their ImageNet weights "
-             "(default 3; 0 freezes the stem alone; the lite config has 11)."),
+             "(default: up to the end of the stride-4 stage, 3 for Lite0 as in lite, 4 for Lite2 as in lite2; "
+             "0 freezes the stem alone)."),
 ):
     """Train the initializer (stage 1) and the denoiser (stage 2). A run folder that already holds a
     checkpoint of a stage to train is continued with --resume and refused without it."""
@@ -237,6 +238,9 @@ def train(
                                     stage2_last_fraction=stage2_last_fraction,
                                     train_part=train_part, freeze_blocks=freeze_blocks,
                                     mask_weight=mask_weight).items() if v is not None}
+        if freeze_blocks is None and not resume and cfg.backbone.startswith("efficientnet_"):
+            from sixd_models.efficientnet import stride4_blocks
+            kw["freeze_blocks"] = stride4_blocks(cfg.backbone)
         if resume:                              # stage2.pt's settings for --stage 2 when there is one
             src = out / "stage2.pt" if stage == "2" and (out / "stage2.pt").exists() else out / "stage1.pt"
             tc = resumed_config(src, tc) if src.exists() else tc

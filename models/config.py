@@ -103,6 +103,7 @@ class TrainConfig:
     # no bf16 instructions (emulated; measured on a 2-core AVX2 EPYC), so the default follows the CPU
     bf16: bool = field(default_factory=native_bf16)
     freeze_blocks: int = 3              # pretrained backbones: stem + the first n blocks stay frozen
+                                        # (sixd train's default: the backbone's stride-4 stage, 3 for Lite0)
     size_weight: float = 10.0           # weight of the depth head's L1 loss on log size
     # probability that a training ROI gets a straight-edged occluder over 15-55 % of its box, textured
     # by a piece of another training image, and the ROI from the box of what stays visible (as a
@@ -137,7 +138,7 @@ PRESETS: dict[str, ModelConfig] = {
     "small": ModelConfig(),
     "lite": _LITE,
     # lite on the wider, deeper EfficientNet-Lite2 to stride 16 (its first 15 blocks, 120 channels; 1.2x
-    # lite's step here); its stride-4 stage ends at block 3, so train it with --freeze-blocks 4
+    # lite's step here); its stride-4 stage is blocks 0-3, which sixd train freezes by default
     "lite2": replace(_LITE, name="lite2", backbone="efficientnet_lite2", backbone_blocks=15),
     # lite with a visible-mask head (trained alone on lite's frozen features: --train-part mask-head)
     "lite-mask": replace(_LITE, name="lite-mask", mask_head=True),

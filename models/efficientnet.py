@@ -34,6 +34,12 @@ def _round_repeats(n: int, depth: float) -> int:
     return int(-(-n * depth // 1))
 
 
+def stride4_blocks(name: str) -> int:
+    """MBConv blocks up to the end of the stride-4 stage (stage 0, fixed at 1 block, and stage 1, scaled by
+    depth): 3 for Lite0 and Lite1, 4 for Lite2; the default of what stays frozen at ImageNet weights."""
+    return _STAGES[0][5] + _round_repeats(_STAGES[1][5], VARIANTS[name][1])
+
+
 class MBConv(nn.Module):
     """Inverted residual block (MobileNetV2): 1x1 expand, kxk depthwise, 1x1 project; ReLU6."""
 

@@ -24,6 +24,15 @@ def test_weights_load_strictly_and_output_stride_16(name, n_blocks, ch):
         assert net(torch.zeros(1, 3, 128, 128)).shape == (1, ch, 8, 8)
 
 
+def test_the_default_frozen_blocks_end_the_stride_4_stage():
+    """stride4_blocks: the blocks before the first one that halves the resolution to stride 8."""
+    from sixd_models.efficientnet import EfficientNetLite, stride4_blocks
+    for name, n in (("efficientnet_lite0", 3), ("efficientnet_lite2", 4)):
+        assert stride4_blocks(name) == n
+        strides = [b._depthwise_conv.stride[0] for b in EfficientNetLite(name)._blocks]
+        assert strides[n] == 2 and strides[:n].count(2) == 1       # stem (2) x stage 1 (2) = 4 before block n
+
+
 def test_the_lite2_preset_ends_where_lite_does():
     """lite2 keeps Lite2's blocks up to the end of the stride-16 stage (Lite's depth scaling: 1, 3, 3, 4, 4
     blocks per stage), as lite keeps Lite0's 11 (1, 2, 2, 3, 3): one more block would start the stride-32 stage."""

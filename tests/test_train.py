@@ -611,6 +611,36 @@ def test_freeze_blocks_keeps_that_many_imagenet_blocks(tiny_data, lmo_root, tmp_
     assert r.exit_code != 0 and "--freeze-blocks -1" in r.output and "Traceback" not in r.output
 
 
+@pytest.mark.parametrize("backbone, frozen", [("efficientnet_lite0", "stem + blocks 0-2"),
+                                              ("efficientnet_lite2", "stem + blocks 0-3")])
+def test_freeze_blocks_default_is_the_backbones_stride_4_stage(tiny_data, lmo_root, tmp_path, backbone, frozen):
+    """Without --freeze-blocks a Lite0 network keeps blocks 0-2 at ImageNet and a Lite2 one blocks 0-3 (its
+    stride-4 stage is one block deeper); a resumed run keeps its own number, not the backbone's default."""
+    pytest.importorskip(backbone + "_pytorch_model")
+    from typer.testing import CliRunner
+    from sixd_cli.main import app
+    from sixd_models import train as tr
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"name": "c", "roi_size": 64, "n_keypoints": 8, "backbone": backbone,
+                               "backbone_blocks": 8, "deconv_channels": 16, "size_head": True, "d_model": 32,
+                               "n_heads": 2, "enc_layers": 1, "dec_layers": 1, "ff_dim": 64}))
+    base = ["train", str(tiny_data), "--models-dir", str(lmo_root / "models"), "--config", str(cfg), "--stage", "1",
+            "--batch", "4", "--lr", "1e-2", "--obj", "duck", "--out", str(tmp_path / "run")]
+    r = CliRunner().invoke(app, base + ["--stage1-iters", "2"])
+    assert r.exit_code == 0, r.output
+    ck = tr.load_checkpoint(tmp_path / "run" / "stage1.pt")
+    assert ck["recipe"]["frozen"] == frozen and ck["train_cfg"]["freeze_blocks"] == int(frozen[-1]) + 1
+    r = CliRunner().invoke(app, base + ["--stage1-iters", "2", "--freeze-blocks", "1"])   # another run: refused
+    assert r.exit_code != 0
+    (tmp_path / "run" / "stage1.pt").unlink()
+    r = CliRunner().invoke(app, base + ["--stage1-iters", "2", "--freeze-blocks", "5"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(app, base + ["--stage1-iters", "4", "--resume"])
+    assert r.exit_code == 0, r.output
+    ck = tr.load_checkpoint(tmp_path / "run" / "stage1.pt")
+    assert ck["iteration"] == 4 and ck["train_cfg"]["freeze_blocks"] == 5
+
+
 def test_batch_processes_draw_each_batch_from_its_seed_and_iteration(tiny_data):
     """workers > 1: batch i comes from default_rng([seed, stage, i]) whatever the number of processes
     and wherever the stream starts (so a resumed run draws what an unbroken one would)."""
