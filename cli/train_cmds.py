@@ -165,8 +165,8 @@ def train(
     stage2_loss: Optional[str] = typer.Option(None, "--stage2-loss",
                                               help="Stage 2: the denoiser's loss on d0, mse or l1 (default: mse)."),
     bf16: Optional[bool] = typer.Option(None, "--bf16/--no-bf16",
-                                        help="bfloat16 autocast (default: where the CPU has bf16 instructions, "
-                                             "AMX or AVX512-BF16; elsewhere it is emulated and slower than fp32)."),
+                                        help="bfloat16 autocast (default: on where the CPU has AMX-BF16, off "
+                                             "elsewhere: AVX512-BF16 alone measured slower than fp32)."),
     step_anchor: Optional[bool] = typer.Option(None, "--step-anchor/--no-step-anchor",
                                                help="Stage 2: the denoiser's d0 prediction starts from the heatmap "
                                                     "argmax (default: the stage-1 network's config)."),
@@ -357,7 +357,7 @@ def train_detector_cmd(
                                 help="Continue the run in --out from its detector.pt (same objects and config, "
                                      "its own settings unless given again)."),
     bf16: Optional[bool] = typer.Option(None, "--bf16/--no-bf16",
-                                        help="bfloat16 autocast (default: where the CPU has bf16 instructions)."),
+                                        help="bfloat16 autocast (default: on where the CPU has AMX-BF16)."),
     device: str = typer.Option("cpu", "--device", help=DEVICE_HELP),
     workers: int = typer.Option(1, "--workers", help=WORKERS_HELP),
     init_from: Optional[Path] = typer.Option(None, "--init-from",
