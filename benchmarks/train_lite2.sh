@@ -4,16 +4,18 @@
 # new machine comes up without /work/runs (stop 42 lost a 9,500-iteration run that way).
 #
 #   bash benchmarks/make_data.sh splits $D; (tt9, tq: make_data.sh train / study)   # the renders, first
-#   bash benchmarks/train_lite2.sh train         # stage 1, 20,000 iterations; run again to continue (--resume)
+#   bash benchmarks/train_lite2.sh train         # stage 1, 12,000 iterations; run again to continue (--resume)
 #   bash benchmarks/train_lite2.sh snap TAG      # the stage-1 checkpoint now, 1 stage-2 iteration, a heatmap bundle
 #   bash benchmarks/train_lite2.sh rule TAG DIR  # the network alone on the rule's splits and the photographs
-#   bash benchmarks/train_lite2.sh stage2        # the denoiser, 3,000 iterations (lmo8's), once stage 1 is done
+#   bash benchmarks/train_lite2.sh bundle DIR    # the finished run as a bundle in DIR/lmo8, with lmo8's runtime choices
+#   bash benchmarks/train_lite2.sh full TAG DIR  # the default path on the rule's splits (GT-like masks) and the photographs
+#   bash benchmarks/train_lite2.sh stage2        # the denoiser from scratch, 600 iterations (l1, anchored, as lmo8 began), after stage 1
 #
 # rule: `sixd bop` with heatmap argmax, 1 view, no refinement (the render splits from their GT boxes, the
 # photographs from CosyPose's), `sixd eval`; one line a TAG in $RUN/ev/summary.txt (ADD(-S) % at 0.1 d).
 # Settings (environment): D data (/work/data), RUN run folder (/work/runs/lite2), M LM-O models
-# (../shared/data/lmo/models), ITERS (20000), S2_ITERS (3000). Stage 1 is fp32 (`--no-bf16`: bf16 is slower
-# on CPUs without AMX) at 0.55-0.85 s a step of 32 ROIs on 2 cores, about 4 h in all.
+# (../shared/data/lmo/models), ITERS (12000), S2_ITERS (600). Stage 1 is fp32 (`--no-bf16`: bf16 is slower
+# on CPUs without AMX) at 0.36-0.85 s a step of 32 ROIs on 2 cores (1.2-2.8 h).
 set -euo pipefail
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 D=${D:-/work/data}; RUN=${RUN:-/work/runs/lite2}; M=${M:-$ROOT/../shared/data/lmo/models}
@@ -24,11 +26,12 @@ case "$WHAT" in
 train)
   X=; [ -f "$RUN/run/stage1.pt" ] && X=--resume
   sixd train "$D/tt9" "$D/tq" $OBJ --models-dir "$M" --out "$RUN/run" --config lite2 --stage 1 \
-    --stage1-iters "${ITERS:-20000}" --batch 32 --seed 41 --occlude 0.3 --min-visib 0.15 --no-bf16 --freeze-blocks 4 $X ;;
+    --stage1-iters "${ITERS:-12000}" --batch 32 --seed 41 --occlude 0.3 --min-visib 0.15 --no-bf16 --freeze-blocks 4 $X ;;
 stage2)
   X=; [ -f "$RUN/run/stage2.pt" ] && X=--resume
   sixd train "$D/tt9" "$D/tq" $OBJ --models-dir "$M" --out "$RUN/run" --config lite2 --stage 2 \
-    --stage2-iters "${S2_ITERS:-3000}" --batch 32 --min-visib 0.15 --no-bf16 $X ;;
+    --stage2-iters "${S2_ITERS:-600}" --lr 1e-3 --batch 32 --min-visib 0.15 --no-bf16 \
+    --step-anchor --stage2-loss l1 --stage2-last-fraction 0.5 $X ;;
 snap)
   T=${2:?usage: train_lite2.sh snap TAG}; S=$RUN/snaps/$T; rm -rf "$S"; mkdir -p "$S/run"
   cp "$RUN/run/stage1.pt" "$S/run/"; cp "$RUN/run/"*.json "$S/run/" 2>/dev/null || true
@@ -36,17 +39,23 @@ snap)
     --no-bf16 > "$S/stage2.log" 2>&1
   sixd export "$S/run/stage2.pt" --out "$S/b/lite2" --default-mode heatmap --views 1 > "$S/export.log" 2>&1
   echo "$S/b" ;;
-rule)
-  T=${2:?usage: train_lite2.sh rule TAG BUNDLES_DIR}; B=${3:?usage: train_lite2.sh rule TAG BUNDLES_DIR}
-  E=$RUN/ev/$T; mkdir -p "$E"; line=$T
+bundle)
+  O=${2:?usage: train_lite2.sh bundle DIR}
+  sixd export "$RUN/run/stage2.pt" --out "$O/lmo8"
+  sixd configure "$O/lmo8" --views 11 --diffusion-views 11 --steps 1 --default-mode diffusion --translation size_head \
+    --edge-models "$M" --edge-faces 3000 --refine ;;
+rule|full)
+  T=${2:?usage: train_lite2.sh $WHAT TAG BUNDLES_DIR}; B=${3:?usage: train_lite2.sh $WHAT TAG BUNDLES_DIR}
+  E=$RUN/ev/$WHAT-$T; mkdir -p "$E"; line="$WHAT $T"
   for s in tt_test ttc_test tto_test photographs; do
     if [ $s = photographs ]; then R=$LMO; DT=$LMO/detections/cosypose-maskrcnn-pbr_lmo-test.json
-    else R=$D/$s; DT=$R/detections_gt.json; fi
-    sixd bop "$R" --detections "$DT" --out "$E/$s.csv" --model-dir "$B" --no-refine --views 1 --no-diffusion \
-      > "$E/$s.bop.log" 2>&1
+    elif [ $WHAT = rule ]; then R=$D/$s; DT=$R/detections_gt.json
+    else R=$D/$s; DT=$R/detections_gt_masks.json; fi
+    if [ $WHAT = rule ]; then F="--no-refine --views 1 --no-diffusion"; else F=; fi
+    sixd bop "$R" --detections "$DT" --out "$E/$s.csv" --model-dir "$B" $F > "$E/$s.bop.log" 2>&1
     sixd eval "$E/$s.csv" --dataset "$R" --json "$E/$s.json" > "$E/$s.eval.txt" 2>&1
     line="$line $s=$(python -c "import json,sys; print(round(json.load(open(sys.argv[1]))['mean']['add_s_01d'], 2))" "$E/$s.json")"
   done
   echo "$line" | tee -a "$RUN/ev/summary.txt" ;;
-*) echo "usage: train_lite2.sh train|stage2|snap TAG|rule TAG BUNDLES_DIR"; exit 2 ;;
+*) echo "usage: train_lite2.sh train|stage2|snap TAG|bundle DIR|rule TAG BUNDLES_DIR|full TAG BUNDLES_DIR"; exit 2 ;;
 esac
