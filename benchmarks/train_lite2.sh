@@ -8,7 +8,8 @@
 #   bash benchmarks/train_lite2.sh snap TAG      # the stage-1 checkpoint now, 1 stage-2 iteration, a heatmap bundle
 #   bash benchmarks/train_lite2.sh rule TAG DIR  # the network alone on the rule's splits and the photographs
 #   bash benchmarks/train_lite2.sh bundle DIR    # the finished run as a bundle in DIR/lmo8, with lmo8's runtime choices
-#   bash benchmarks/train_lite2.sh full TAG DIR  # the default path on the rule's splits (GT-like masks) and the photographs
+#   bash benchmarks/train_lite2.sh full TAG DIR [FLAG...]  # the default path (or with sixd bop's FLAGs) on the rule's
+#                                                # splits (GT-like masks) and the photographs
 #   bash benchmarks/train_lite2.sh stage2        # the denoiser from scratch, 600 iterations (l1, anchored, as lmo8 began), after stage 1
 #
 # rule: `sixd bop` with heatmap argmax, 1 view, no refinement (the render splits from their GT boxes, the
@@ -52,7 +53,7 @@ rule|full)
     elif [ $WHAT = rule ]; then R=$D/$s; DT=$R/detections_gt.json
     else R=$D/$s; DT=$R/detections_gt_masks.json; fi
     if [ $WHAT = rule ]; then F="--no-refine --views 1 --no-diffusion"; else F=; fi
-    sixd bop "$R" --detections "$DT" --out "$E/$s.csv" --model-dir "$B" $F > "$E/$s.bop.log" 2>&1
+    sixd bop "$R" --detections "$DT" --out "$E/$s.csv" --model-dir "$B" $F "${@:4}" > "$E/$s.bop.log" 2>&1
     sixd eval "$E/$s.csv" --dataset "$R" --json "$E/$s.json" > "$E/$s.eval.txt" 2>&1
     line="$line $s=$(python -c "import json,sys; print(round(json.load(open(sys.argv[1]))['mean']['add_s_01d'], 2))" "$E/$s.json")"
   done
