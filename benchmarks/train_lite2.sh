@@ -5,6 +5,7 @@
 #
 #   bash benchmarks/make_data.sh splits $D; (tt9, tq: make_data.sh train / study)   # the renders, first
 #   bash benchmarks/train_lite2.sh train         # stage 1, 12,000 iterations; run again to continue (--resume)
+#   bash benchmarks/train_lite2.sh finetune      # then 6,000 iterations at lr 1e-4 on lmo8's fine-tune renders, into $RUN/ft
 #   bash benchmarks/train_lite2.sh snap TAG      # the stage-1 checkpoint now, 1 stage-2 iteration, a heatmap bundle
 #   bash benchmarks/train_lite2.sh rule TAG DIR  # the network alone on the rule's splits and the photographs
 #   bash benchmarks/train_lite2.sh bundle DIR    # the finished run as a bundle in DIR/lmo8, with lmo8's runtime choices
@@ -15,34 +16,40 @@
 # rule: `sixd bop` with heatmap argmax, 1 view, no refinement (the render splits from their GT boxes, the
 # photographs from CosyPose's), `sixd eval`; one line a TAG in $RUN/ev/summary.txt (ADD(-S) % at 0.1 d).
 # Settings (environment): D data (/work/data), RUN run folder (/work/runs/lite2), M LM-O models
-# (../shared/data/lmo/models), ITERS (12000), S2_ITERS (600). Stage 1 is fp32 (`--no-bf16`: bf16 is slower
+# (../shared/data/lmo/models), ITERS (12000), FT_ITERS (6000), S2_ITERS (600), SRC ($RUN/run). Stage 1 is fp32 (`--no-bf16`: bf16 is slower
 # on CPUs without AMX) at 0.36-0.85 s a step of 32 ROIs on 2 cores (1.2-2.8 h).
 set -euo pipefail
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 D=${D:-/work/data}; RUN=${RUN:-/work/runs/lite2}; M=${M:-$ROOT/../shared/data/lmo/models}
 LMO=$ROOT/../shared/data/lmo
 OBJ="--obj ape --obj can --obj cat --obj driller --obj duck --obj eggbox --obj glue --obj holepuncher"
+SRC=${SRC:-$RUN/run}    # the run that stage2, snap and bundle take (SRC=$RUN/ft: the fine-tune)
 WHAT=${1:-}; mkdir -p "$RUN"
 case "$WHAT" in
 train)
   X=; [ -f "$RUN/run/stage1.pt" ] && X=--resume
   sixd train "$D/tt9" "$D/tq" $OBJ --models-dir "$M" --out "$RUN/run" --config lite2 --stage 1 \
     --stage1-iters "${ITERS:-12000}" --batch 32 --seed 41 --occlude 0.3 --min-visib 0.15 --no-bf16 --freeze-blocks 4 $X ;;
+finetune)   # lmo8's occlusion fine-tune (ft3) on the lite2 network: tt9, tt9c, tl, tto (make_data.sh train) + tq
+  if [ -f "$RUN/ft/stage1.pt" ]; then X=(--resume); else X=(--init-from "$RUN/run/stage1.pt"); fi
+  sixd train "$D/tt9" "$D/tt9c" "$D/tl" "$D/tto" "$D/tq" $OBJ --models-dir "$M" --out "$RUN/ft" --config lite2 --stage 1 \
+    --stage1-iters "${FT_ITERS:-6000}" --lr 1e-4 --batch 32 --seed 1 --occlude 0.3 --min-visib 0.15 --no-bf16 \
+    --freeze-blocks 4 "${X[@]}" ;;
 stage2)
-  X=; [ -f "$RUN/run/stage2.pt" ] && X=--resume
-  sixd train "$D/tt9" "$D/tq" $OBJ --models-dir "$M" --out "$RUN/run" --config lite2 --stage 2 \
+  X=; [ -f "$SRC/stage2.pt" ] && X=--resume
+  sixd train "$D/tt9" "$D/tq" $OBJ --models-dir "$M" --out "$SRC" --config lite2 --stage 2 \
     --stage2-iters "${S2_ITERS:-600}" --lr 1e-3 --batch 32 --min-visib 0.15 --no-bf16 \
     --step-anchor --stage2-loss l1 --stage2-last-fraction 0.5 $X ;;
 snap)
   T=${2:?usage: train_lite2.sh snap TAG}; S=$RUN/snaps/$T; rm -rf "$S"; mkdir -p "$S/run"
-  cp "$RUN/run/stage1.pt" "$S/run/"; cp "$RUN/run/"*.json "$S/run/" 2>/dev/null || true
+  cp "$SRC/stage1.pt" "$S/run/"; cp "$SRC/"*.json "$S/run/" 2>/dev/null || true
   sixd train "$D/tq" $OBJ --models-dir "$M" --out "$S/run" --config lite2 --stage 2 --stage2-iters 1 --batch 8 \
     --no-bf16 > "$S/stage2.log" 2>&1
   sixd export "$S/run/stage2.pt" --out "$S/b/lite2" --default-mode heatmap --views 1 > "$S/export.log" 2>&1
   echo "$S/b" ;;
 bundle)
   O=${2:?usage: train_lite2.sh bundle DIR}
-  sixd export "$RUN/run/stage2.pt" --out "$O/lmo8"
+  sixd export "$SRC/stage2.pt" --out "$O/lmo8"
   sixd configure "$O/lmo8" --views 11 --diffusion-views 11 --steps 1 --default-mode diffusion --translation size_head \
     --edge-models "$M" --edge-faces 3000 --refine ;;
 rule|full)
@@ -58,5 +65,5 @@ rule|full)
     line="$line $s=$(python -c "import json,sys; print(round(json.load(open(sys.argv[1]))['mean']['add_s_01d'], 2))" "$E/$s.json")"
   done
   echo "$line" | tee -a "$RUN/ev/summary.txt" ;;
-*) echo "usage: train_lite2.sh train|stage2|snap TAG|bundle DIR|rule TAG BUNDLES_DIR|full TAG BUNDLES_DIR"; exit 2 ;;
+*) echo "usage: train_lite2.sh train|finetune|stage2|snap TAG|bundle DIR|rule TAG BUNDLES_DIR|full TAG BUNDLES_DIR"; exit 2 ;;
 esac
