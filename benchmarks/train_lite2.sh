@@ -24,7 +24,10 @@ D=${D:-/work/data}; RUN=${RUN:-/work/runs/lite2}; M=${M:-$ROOT/../shared/data/lm
 LMO=$ROOT/../shared/data/lmo
 OBJ="--obj ape --obj can --obj cat --obj driller --obj duck --obj eggbox --obj glue --obj holepuncher"
 SRC=${SRC:-$RUN/run}    # the run that stage2, snap and bundle take (SRC=$RUN/ft: the fine-tune)
-WHAT=${1:-}; mkdir -p "$RUN"
+WHAT=${1:-}
+usage() { echo "usage: train_lite2.sh train|finetune|stage2|snap TAG|bundle DIR|rule TAG BUNDLES_DIR|full TAG BUNDLES_DIR [FLAG...]"; exit 2; }
+case "$WHAT" in snap|bundle) [ -n "${2:-}" ] || usage;; rule|full) [ -n "${3:-}" ] || usage;; train|finetune|stage2) ;; *) usage;; esac
+mkdir -p "$RUN"
 case "$WHAT" in
 train)
   X=; [ -f "$RUN/run/stage1.pt" ] && X=--resume
@@ -41,19 +44,19 @@ stage2)
     --stage2-iters "${S2_ITERS:-600}" --lr 1e-3 --batch 32 --min-visib 0.15 --no-bf16 \
     --step-anchor --stage2-loss l1 --stage2-last-fraction 0.5 $X ;;
 snap)
-  T=${2:?usage: train_lite2.sh snap TAG}; S=$RUN/snaps/$T; rm -rf "$S"; mkdir -p "$S/run"
+  T=$2; S=$RUN/snaps/$T; rm -rf "$S"; mkdir -p "$S/run"
   cp "$SRC/stage1.pt" "$S/run/"; cp "$SRC/"*.json "$S/run/" 2>/dev/null || true
   sixd train "$D/tq" $OBJ --models-dir "$M" --out "$S/run" --config lite2 --stage 2 --stage2-iters 1 --batch 8 \
     --no-bf16 > "$S/stage2.log" 2>&1
   sixd export "$S/run/stage2.pt" --out "$S/b/lite2" --default-mode heatmap --views 1 > "$S/export.log" 2>&1
   echo "$S/b" ;;
 bundle)
-  O=${2:?usage: train_lite2.sh bundle DIR}
+  O=$2
   sixd export "$SRC/stage2.pt" --out "$O/lmo8"
   sixd configure "$O/lmo8" --views 11 --diffusion-views 11 --steps 1 --default-mode diffusion --translation size_head \
     --edge-models "$M" --edge-faces 3000 --refine ;;
 rule|full)
-  T=${2:?usage: train_lite2.sh $WHAT TAG BUNDLES_DIR}; B=${3:?usage: train_lite2.sh $WHAT TAG BUNDLES_DIR}
+  T=$2; B=$3
   E=$RUN/ev/$WHAT-$T; mkdir -p "$E"; line="$WHAT $T"
   for s in tt_test ttc_test tto_test photographs; do
     if [ $s = photographs ]; then R=$LMO; DT=$LMO/detections/cosypose-maskrcnn-pbr_lmo-test.json
@@ -65,5 +68,4 @@ rule|full)
     line="$line $s=$(python -c "import json,sys; print(round(json.load(open(sys.argv[1]))['mean']['add_s_01d'], 2))" "$E/$s.json")"
   done
   echo "$line" | tee -a "$RUN/ev/summary.txt" ;;
-*) echo "usage: train_lite2.sh train|finetune|stage2|snap TAG|bundle DIR|rule TAG BUNDLES_DIR|full TAG BUNDLES_DIR"; exit 2 ;;
 esac
