@@ -17,7 +17,7 @@
 # photographs from CosyPose's), `sixd eval`; one line a TAG in $RUN/ev/summary.txt (ADD(-S) % at 0.1 d).
 # Settings (environment): D data (/work/data), RUN run folder (/work/runs/lite2), M LM-O models
 # (../shared/data/lmo/models), ITERS (12000), FT_ITERS (6000), S2_ITERS (600), SRC ($RUN/run). Stage 1 is fp32 (`--no-bf16`: bf16 is slower
-# on CPUs without AMX) at 0.36-0.85 s a step of 32 ROIs on 2 cores (1.2-2.8 h).
+# on CPUs without AMX) at 0.29-0.85 s a step of 32 ROIs on 2 cores (1-2.8 h; 79 min on the machine of stop 42).
 set -euo pipefail
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 D=${D:-/work/data}; RUN=${RUN:-/work/runs/lite2}; M=${M:-$ROOT/../shared/data/lmo/models}
