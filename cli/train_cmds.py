@@ -116,6 +116,8 @@ def synth(
                                 "needs --poses tabletop."),
     confusers: float = typer.Option(0.0, "--confusers", help="Probability (0-1) that a distractor becomes a "
                                     "look-alike of one of the objects: its own shape in the object's colours."),
+    harsh_light: float = typer.Option(0.0, "--harsh-light", help="Probability (0-1) that an image is lit by a hard "
+                                      "light from any side (little ambient, up to grazing, saturating the lit side)."),
 ):
     """Render synthetic training images in BOP format (rgb, depth, mask_visib, scene_gt*, camera)."""
     def go():
@@ -132,7 +134,7 @@ def synth(
             generate(models_dir, ids, n, out, seed=seed, scene_id=scene_id, objects_per_image=(min_per_image, per_image),
                      n_distractors=(0, distractors), backend=backend, split=split, backgrounds_dir=backgrounds, poses=poses,
                      cluster=cluster, clutter=(0, clutter), photo_fraction=photo_fraction, occluders=occluders,
-                     distractor_meshes=distractor_meshes, table=table, confusers=confusers, progress=lambda i, tot: pg.update(task, completed=i))
+                     distractor_meshes=distractor_meshes, table=table, confusers=confusers, harsh_light=harsh_light, progress=lambda i, tot: pg.update(task, completed=i))
         console.print(f"{n} images written under {out}")
         if split == "test":
             from sixd_models.synth import write_test_files

@@ -380,6 +380,17 @@ def _sample_light(rng, up=None) -> Light:
                  diffuse=float(rng.uniform(0.35, 0.9)))
 
 
+def _harsh_light(rng) -> Light:
+    """A hard directional light from any side of the camera's hemisphere, grazing included (its
+    direction's z uniform in [-1, 0): towards the camera side), ambient 0.03-0.3, diffuse 0.7-1.3
+    (a sum above 1 saturates the lit side, as an overexposed photo does)."""
+    a = rng.uniform(0, 2 * np.pi)
+    z = -rng.uniform(0.02, 1.0)
+    r = np.sqrt(1 - z * z)
+    return Light(direction=(float(r * np.cos(a)), float(r * np.sin(a)), float(z)),
+                 ambient=float(rng.uniform(0.03, 0.3)), diffuse=float(rng.uniform(0.7, 1.3)))
+
+
 def _sample_material(rng) -> Material:
     gain = rng.uniform(0.8, 1.2) * (1 + rng.normal(0, 0.06, 3))
     spec = float(rng.uniform(0.0, 0.35)) if rng.random() < 0.5 else 0.0
@@ -436,7 +447,7 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
              backgrounds_dir=None, min_visib_fract: float = 0.1, center_margin: float = 0.05,
              split: str = "train", poses: str = "uniform", cluster: float = 0.0, clutter=(0, 0),
              photo_fraction: float = 0.5, occluders: float = 0.0, distractor_meshes=None,
-             table: float = 0.0, confusers: float = 0.0) -> dict:
+             table: float = 0.0, confusers: float = 0.0, harsh_light: float = 0.0) -> dict:
     """Render n_images synthetic BOP images of the objects obj_ids (BOP ids, models_dir/obj_XXXXXX.ply).
 
     K: (3,3) intrinsics (default LM-O), image width x height px. dist_range_mm: (min, max) depth of
@@ -468,6 +479,9 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
     confusers: probability that each distractor becomes a look-alike of one of the objects (its shape,
     the object's colour layout: `confuser_mesh`), the false positives a detector meets on a real table.
     0: none, and the output is as before, byte for byte.
+    harsh_light: probability that an image's light is a hard one from any side (`_harsh_light`: little
+    ambient, a strong directional term up to grazing, overexposed where it is strongest), so that a
+    network learns an object's extent apart from its shading. 0: the output is as before, byte for byte.
 
     Writes out_dir/camera.json and out_dir/train/{scene_id:06d}/ (BOP layout; depth uint16 mm,
     depth_scale 1). scene_gt_info: bbox_obj from the full silhouette (may extend past the image),
@@ -498,6 +512,8 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
         raise SixdError(f"table must be a probability in [0, 1], got {table}")
     if not 0.0 <= float(confusers) <= 1.0:
         raise SixdError(f"confusers must be a probability in [0, 1], got {confusers}")
+    if not 0.0 <= float(harsh_light) <= 1.0:
+        raise SixdError(f"harsh_light must be a probability in [0, 1], got {harsh_light}")
     if table > 0 and poses != "tabletop":
         raise SixdError("a table plane needs --poses tabletop (the camera must look down at a table)")
     zmin, zmax = (float(x) for x in dist_range_mm)
@@ -551,6 +567,8 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
                 if occluders > 0:
                     clutter_objs += _sample_front_occluders(rng, library, meshes, targets, float(occluders), K)
                 light = _sample_light(rng, None if cam is None else cam[:, 2])
+                if harsh_light > 0 and rng.random() < harsh_light:
+                    light = _harsh_light(rng)
                 objs = [(meshes[o], R, t, m) for o, R, t, m in targets] + distractors + clutter_objs
                 out = renderer.render(objs, K, light)
                 infos = []

@@ -486,3 +486,36 @@ def test_cli_synth_min_per_image(tmp_path):
     r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "b"), "--per-image", "2", "--min-per-image", "3"])
     assert r.exit_code != 0 and "--min-per-image must be between 1 and --per-image" in r.output, r.output
     assert "Traceback" not in r.output
+
+
+def test_harsh_light_shades_the_objects_harder_and_zero_changes_nothing(scene, tmp_path):
+    """harsh_light=1: hard lights from any side (ambient <= 0.3, unit directions towards the camera side),
+    under which the objects' own pixels spread more (their luminance's coefficient of variation, mean
+    of 6 images, at least 1.3x the default light's); 0: the images as before, byte for byte."""
+    from sixd_models.synth import _harsh_light
+    kw = dict(seed=3, objects_per_image=(1, 3), n_distractors=(1, 3))
+    generate(MODELS, [9, 1], 2, tmp_path / "h0", harsh_light=0.0, **kw)
+    assert (tmp_path / "h0/train/000000/rgb/000001.png").read_bytes() == \
+        (scene[0] / "train/000000/rgb/000001.png").read_bytes()
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        L = _harsh_light(rng)
+        assert L.ambient <= 0.3 and 0.7 <= L.diffuse <= 1.3
+        assert np.linalg.norm(L.direction) == pytest.approx(1.0) and L.direction[2] < 0
+
+    def spread(p):
+        generate(MODELS, [9, 1], 6, tmp_path / str(p), seed=11, objects_per_image=(2, 2), n_distractors=(0, 0),
+                 harsh_light=p, min_visib_fract=0.3)
+        d, cv = tmp_path / str(p) / "train/000000", []
+        for im in range(6):
+            lum = cv2.imread(str(d / f"rgb/{im:06d}.png"), cv2.IMREAD_GRAYSCALE).astype(float)
+            for i in range(2):
+                m = cv2.erode((cv2.imread(str(d / f"mask_visib/{im:06d}_{i:06d}.png"), 0) > 0).astype(np.uint8),
+                              np.ones((3, 3), np.uint8)) > 0
+                if m.sum() > 100:
+                    cv.append(lum[m].std() / max(lum[m].mean(), 1.0))
+        return np.mean(cv)
+    hard, soft = spread(1.0), spread(0.0)
+    assert hard > 1.3 * soft, (hard, soft)
+    with pytest.raises(SixdError, match="harsh_light"):
+        generate(MODELS, [9], 1, tmp_path / "x", harsh_light=-0.1)
