@@ -53,8 +53,10 @@ def pasted(img, K, gts, k, renderer, meshes, light, mask):
     return res
 
 
-def measure(root, detections=None, paste=None, light=None, model_dir=None, det_box=False, objects=LMO8) -> dict:
-    """{obj_id: (n, bias %, |error| %, slope)} over the split's targets (see the module docstring)."""
+def measure(root, detections=None, paste=None, light=None, model_dir=None, det_box=False, objects=LMO8,
+            limit: int | None = None) -> dict:
+    """{obj_id: (n, bias %, |error| %, slope)} over the split's targets [of its first `limit` images]
+    (see the module docstring); objects with fewer than 3 targets are left out."""
     ds = BopDataset(root)
     dets = load_detections(detections) if detections else None
     if det_box and dets is None:
@@ -70,8 +72,12 @@ def measure(root, detections=None, paste=None, light=None, model_dir=None, det_b
         a, d, *direction = light or (0.35, 0.65, 0.0, -0.5, -1.0)
         light = Light(direction=tuple(direction), ambient=a, diffuse=d)
     rows, key, img = [], None, None
-    for t in sorted((t for t in ds.targets() if t.obj_id in est and ds.has_image(t.scene_id, t.im_id)),
-                    key=lambda t: (t.scene_id, t.im_id)):
+    targets = sorted((t for t in ds.targets() if t.obj_id in est and ds.has_image(t.scene_id, t.im_id)),
+                     key=lambda t: (t.scene_id, t.im_id))
+    if limit is not None:
+        keep = sorted({(t.scene_id, t.im_id) for t in targets})[:limit]
+        targets = [t for t in targets if (t.scene_id, t.im_id) in keep]
+    for t in targets:
         if key != (t.scene_id, t.im_id):
             key = (t.scene_id, t.im_id)
             img = read_rgb(ds.image_path(*key))

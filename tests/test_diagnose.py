@@ -1,5 +1,6 @@
 """The error budget: boxes from the projected CAD model, IoU, PnP headroom, and a run on real LM-O."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -7,6 +8,7 @@ from typer.testing import CliRunner
 
 from sixd_infer.bop.diagnose import (box_iou, by_visible_share, diagnose, pnp_headroom, projected_box, silhouette,
                                      visible_share)
+from sixd_infer.errors import SixdError
 
 K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
 
@@ -153,3 +155,24 @@ def test_silhouette_at_the_gt_pose_covers_cosypose_masks_on_real_photos(lmo_root
         iou = lambda a: (m & a).sum() / (m | a).sum()
         assert iou(s) > iou(wrong) + 0.15, (im, iou(s), iou(wrong))
         assert visible_share(m, s) == pytest.approx(iou(s), abs=0.03)       # the mask is inside the silhouette
+
+
+def test_the_size_head_bias_benchmark_on_photographs(lmo_root):
+    """benchmarks/size_head_bias.py on 8 photographs: the shipped size head's depth from the projected
+    models' boxes is within 25 % of the GT depth for every object measured and within 8 % for the median
+    object (on all 100 photographs: 2-10 % too far; a wrong diameter, box or depth would be off by far
+    more), pasting needs masks, and a bad --light is a one-line error."""
+    import subprocess
+    import sys
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from size_head_bias import measure
+    res = measure(lmo_root, limit=8)
+    assert len(res) >= 4
+    for n, bias, err, slope in res.values():
+        assert n >= 3 and abs(bias) < 25 and 0 <= err < 25
+    assert np.median([abs(v[1]) for v in res.values()]) < 8
+    with pytest.raises(SixdError, match="needs --detections"):
+        measure(lmo_root, paste="mask", limit=1)
+    r = subprocess.run([sys.executable, str(Path(__file__).resolve().parents[1] / "benchmarks" / "size_head_bias.py"),
+                        str(lmo_root), "--light", "1,2"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.strip() == "error: --light takes 5 numbers: AMBIENT,DIFFUSE,X,Y,Z"
