@@ -175,6 +175,9 @@ def train(
     occlude: Optional[float] = typer.Option(None, "--occlude",
                                             help="Probability that a training ROI gets a pasted occluder over part of "
                                                  "its box and the box of the visible rest (default 0)."),
+    surface: Optional[float] = typer.Option(None, "--surface",
+                                            help="Probability that a training ROI's object gets a new surface (fine "
+                                                 "noise or a smoothing inside its visible mask; default 0)."),
     min_visib: Optional[float] = typer.Option(None, "--min-visib",
                                               help="Train on instances at least this visible (default 0.3)."),
     stage2_last_fraction: Optional[float] = typer.Option(
@@ -225,7 +228,7 @@ def train(
             raise SixdError(f"--stage2-loss {stage2_loss!r}: use mse or l1")
         if train_part not in (None, "all", "size-head", "mask-head"):
             raise SixdError(f"--train-part {train_part!r}: use all, size-head or mask-head")
-        for flag, v in (("--occlude", occlude), ("--min-visib", min_visib),
+        for flag, v in (("--occlude", occlude), ("--surface", surface), ("--min-visib", min_visib),
                         ("--stage2-last-fraction", stage2_last_fraction)):
             if v is not None and not 0.0 <= v <= 1.0:
                 raise SixdError(f"{flag} {v}: give a fraction in [0, 1]")
@@ -235,7 +238,7 @@ def train(
             raise SixdError(f"--mask-weight {mask_weight}: give a weight >= 0, with a config that has a mask head "
                             "(--config lite-mask)")
         kw = {k: v for k, v in dict(stage1_iters=stage1_iters, stage2_iters=stage2_iters, batch_size=batch, lr=lr,
-                                    stage2_loss=stage2_loss, occlude=occlude,
+                                    stage2_loss=stage2_loss, occlude=occlude, surface=surface,
                                     min_visib_fract=min_visib, seed=seed,
                                     stage2_last_fraction=stage2_last_fraction,
                                     train_part=train_part, freeze_blocks=freeze_blocks,

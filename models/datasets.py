@@ -173,6 +173,22 @@ def photometric_augment(roi: np.ndarray, rng: np.random.Generator, cutouts: list
     return np.ascontiguousarray(x)
 
 
+def surface_augment(crop: np.ndarray, mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A new surface for the object's pixels of a (R,R,3) uint8 ROI (mask (R,R) bool, its visible
+    pixels): half the time fine luminance noise (sd 3-20 grey levels, Gaussian-filtered at 0.5-1.2 px:
+    texture and sensor grain finer than the renders' vertex colours have), else a Gaussian smoothing
+    (sigma 0.8-2 px) of the object's inside, its outline kept (the mask eroded by 2 px)."""
+    x = crop.astype(np.float32)
+    if rng.random() < 0.5:
+        n = cv2.GaussianBlur(rng.standard_normal(mask.shape).astype(np.float32), (0, 0), float(rng.uniform(0.5, 1.2)))
+        n *= float(rng.uniform(3, 20)) / max(float(n.std()), 1e-6)
+        x[mask] += n[mask][:, None]
+    else:
+        inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        x[inner] = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(0.8, 2.0)))[inner]
+    return np.clip(x, 0, 255).astype(np.uint8)
+
+
 def occlusion_cut(bbox_xywh, rng: np.random.Generator, from_below: float = 0.6,
                   cut: tuple[float, float] = (0.15, 0.55)) -> tuple[np.ndarray, np.ndarray]:
     """A straight-edged occluder over part of a visible box [x,y,w,h] px, as objects standing in
@@ -284,6 +300,11 @@ class RoiSampler:
         self.by_obj = [np.flatnonzero(objs == o) for o in range(len(self.kp3d))]
         self.image = ImageReader(cache_images)
         self.masks = ImageReader(cache_images, gray=True) if cfg.mask_head else None
+        # the surface augmentation's masks, read each time (cached, 36 k masks would take 11 GB)
+        self.surface_masks = ImageReader(False, gray=True) if tcfg.surface > 0 else None
+        if tcfg.surface > 0 and not all(i.mask is not None for i in instances):
+            raise SixdError("--surface changes the objects' visible pixels: some training scenes have no "
+                            "mask_visib/ PNGs (render them with `sixd synth`)")
         if cfg.mask_head and not all(i.mask is not None for i in instances):
             raise SixdError("the mask head trains on visible masks: some training scenes have no mask_visib/ "
                             "PNGs (render them with `sixd synth`)")
@@ -306,6 +327,8 @@ class RoiSampler:
             else:
                 roi = roi_from_bbox(box, R, cfg.pad_ratio)
             crop = roi.crop(self.image(it.image))
+            if augment and self.surface_masks is not None and rng.random() < self.tcfg.surface:   # 0: the old draws
+                crop = surface_augment(crop, roi.crop(self.surface_masks(it.mask)) > 127, rng)
             if plane is not None:
                 crop = paste_occluder(crop, roi, plane, self._texture(rng, R), rng)
             cut: list = []

@@ -458,10 +458,14 @@ def test_cli_occlude_and_min_visib_are_recorded_and_checked(tiny_data, lmo_root,
     assert r.exit_code != 0 and "--occlude 1.5" in r.output and "Traceback" not in r.output
     r = CliRunner().invoke(app, base + ["--stage2-last-fraction", "-0.1"])
     assert r.exit_code != 0 and "--stage2-last-fraction -0.1" in r.output and "Traceback" not in r.output
-    r = CliRunner().invoke(app, base + ["--occlude", "0.5", "--min-visib", "0.2", "--stage2-last-fraction", "0.5"])
+    r = CliRunner().invoke(app, base + ["--surface", "1.5"])
+    assert r.exit_code != 0 and "--surface 1.5" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(app, base + ["--occlude", "0.5", "--min-visib", "0.2", "--stage2-last-fraction", "0.5",
+                                        "--surface", "0.25"])
     assert r.exit_code == 0, r.output
     tc = load_checkpoint(tmp_path / "r" / "stage1.pt")["train_cfg"]
     assert tc["occlude"] == 0.5 and tc["min_visib_fract"] == 0.2 and tc["stage2_last_fraction"] == 0.5
+    assert tc["surface"] == 0.25
 
 
 def test_cli_resume_keeps_the_runs_own_settings_unless_given_again(tiny_data, lmo_root, tmp_path):
@@ -767,3 +771,43 @@ def test_the_training_benchmark_times_steps_that_train_in_the_precision_asked():
                        "--warmup", "0", "--threads", "1"])
     assert [r["precision"] for r in rows] == ["fp32", "bf16 autocast"]
     assert all(abs(r["rois_per_s"] * r["s_per_step"] - 2) < 1e-9 for r in rows)
+
+
+def test_surface_augment_changes_the_objects_inside_only():
+    """surface_augment on a smooth ROI with a disc mask: either fine noise inside the mask (its sd there
+    rises past 2 grey levels) or a smoothing of the disc's inside (a checker's sd falls), never a pixel
+    outside the mask changed, and the smoothing leaves the 2 px next to the outline as they were; both
+    forms occur over 12 draws."""
+    from sixd_models.datasets import surface_augment
+    yy, xx = np.mgrid[:64, :64]
+    mask = (xx - 32) ** 2 + (yy - 32) ** 2 < 20 ** 2
+    crop = np.repeat(np.where((xx // 2 + yy // 2) % 2 == 0, 90, 170).astype(np.uint8)[:, :, None], 3, 2)
+    inner = (xx - 32) ** 2 + (yy - 32) ** 2 < 16 ** 2
+    ring = mask & ((xx - 32) ** 2 + (yy - 32) ** 2 >= 18 ** 2)
+    forms = set()
+    for seed in range(12):
+        out = surface_augment(crop, mask, np.random.default_rng(seed)).astype(float)
+        assert (out[~mask] == crop[~mask]).all()
+        d = out[inner] - crop[inner].astype(float)
+        if np.abs(out[inner].std() - crop[inner].std()) > 20:          # the checker smoothed away
+            forms.add("smooth")
+            assert out[inner].std() < 0.6 * crop[inner].std() and (out[ring] == crop[ring]).all()
+        else:
+            forms.add("noise")
+            assert d.std() > 2.0
+    assert forms == {"noise", "smooth"}
+
+
+def test_sampler_surface_zero_draws_as_before(tiny_data):
+    """surface=0 (the default) draws the same batches as a TrainConfig without it; surface=1 draws
+    other ROIs."""
+    from sixd_models import datasets as ds
+    inst = ds.load_instances([tiny_data], 9, 0.0)
+    kp3 = np.random.default_rng(0).normal(size=(8, 3)) * 20
+    a = ds.RoiSampler(inst, kp3, PRESETS["tiny"], TrainConfig(), diameters=[100.0]).sample(4, np.random.default_rng(5))
+    b = ds.RoiSampler(inst, kp3, PRESETS["tiny"], TrainConfig(surface=0.0), diameters=[100.0]).sample(
+        4, np.random.default_rng(5))
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    c = ds.RoiSampler(inst, kp3, PRESETS["tiny"], TrainConfig(surface=1.0), diameters=[100.0]).sample(
+        4, np.random.default_rng(5))
+    assert not np.array_equal(a["roi"], c["roi"])
