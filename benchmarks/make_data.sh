@@ -7,7 +7,7 @@
 #
 #   bash benchmarks/make_data.sh splits OUT_DIR [MODELS_DIR]   # the 6 held-out splits, about 6 min on 2 cores
 #   bash benchmarks/make_data.sh train OUT_DIR [MODELS_DIR]    # lmo8's and the detector's training renders, about 2 h
-#   bash benchmarks/make_data.sh study OUT_DIR [MODELS_DIR]    # the renders of the stops' studies not shipped (tp, tq, tq_test, tsc_test)
+#   bash benchmarks/make_data.sh study OUT_DIR [MODELS_DIR]    # the renders of the stops' studies not shipped (tp, tq, tq_test, tsc_test, th_test, thl)
 #   DRY=1 bash benchmarks/make_data.sh train OUT_DIR           # print the commands only
 #
 # Needs the `train` extra (sixd synth), OUT_DIR/bg (`python -m sixd_models.backgrounds`, README) and,
@@ -47,6 +47,11 @@ elif [ "$WHAT" = study ]; then
   split tq_test --n 200 --seed 995 $Q
   # LM-O-like tables: 6-8 targets an image, all on one table plane (the support-plane study)
   split tsc_test --n 200 --seed 1001 --per-image 8 --min-per-image 6 --cluster 0.7 --clutter 12 --photo-fraction 0.8 --occluders 0.3 --distractor-meshes $D/meshes --table 1.0
+  # hard lights (stop 43): tt_test's recipe and seed lit hard, and the fine-tune renders thl (half of them lit hard)
+  split th_test --n 300 --seed 779 --harsh-light 1.0
+  scene thl 0 --n 3000 --seed 161 --harsh-light 0.5
+  scene thl 1 --n 1500 --seed 173 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.5 --harsh-light 0.5
+  scene thl 2 --n 1500 --seed 163 --cluster 0.7 --harsh-light 0.5
 else
   for s in 0 1 2; do scene tt9 $s --n 3000 --seed 61; done                                 # tabletop
   scene tt9c 0 --n 2500 --seed 63 --cluster 0.7                                            # targets hiding each other
