@@ -175,17 +175,23 @@ def photometric_augment(roi: np.ndarray, rng: np.random.Generator, cutouts: list
 
 def surface_augment(crop: np.ndarray, mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """A new surface for the object's pixels of a (R,R,3) uint8 ROI (mask (R,R) bool, its visible
-    pixels): half the time fine luminance noise (sd 3-20 grey levels, Gaussian-filtered at 0.5-1.2 px:
-    texture and sensor grain finer than the renders' vertex colours have), else a Gaussian smoothing
-    (sigma 0.8-2 px) of the object's inside, its outline kept (the mask eroded by 2 px)."""
+    pixels), one of three forms alike often: fine luminance noise (sd 3-20 grey levels, Gaussian-filtered
+    at 0.5-1.2 px: grain finer than the renders' vertex colours have), its inside smoothed (Gaussian,
+    sigma 0.8-2 px) or its inside sharpened (unsharp masking, amount 0.8-3 at sigma 1-2.5 px: the crisp
+    print and edges of a real object); smoothing and sharpening keep the outline (the mask eroded by 2 px)."""
     x = crop.astype(np.float32)
-    if rng.random() < 0.5:
+    form = rng.random()
+    if form < 1 / 3:
         n = cv2.GaussianBlur(rng.standard_normal(mask.shape).astype(np.float32), (0, 0), float(rng.uniform(0.5, 1.2)))
         n *= float(rng.uniform(3, 20)) / max(float(n.std()), 1e-6)
         x[mask] += n[mask][:, None]
     else:
         inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-        x[inner] = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(0.8, 2.0)))[inner]
+        if form < 2 / 3:
+            x[inner] = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(0.8, 2.0)))[inner]
+        else:
+            blur = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(1.0, 2.5)))
+            x[inner] += float(rng.uniform(0.8, 3.0)) * (x[inner] - blur[inner])
     return np.clip(x, 0, 255).astype(np.uint8)
 
 

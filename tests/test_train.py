@@ -774,10 +774,10 @@ def test_the_training_benchmark_times_steps_that_train_in_the_precision_asked():
 
 
 def test_surface_augment_changes_the_objects_inside_only():
-    """surface_augment on a smooth ROI with a disc mask: either fine noise inside the mask (its sd there
-    rises past 2 grey levels) or a smoothing of the disc's inside (a checker's sd falls), never a pixel
-    outside the mask changed, and the smoothing leaves the 2 px next to the outline as they were; both
-    forms occur over 12 draws."""
+    """surface_augment on a checker ROI with a disc mask: fine noise inside the mask (its sd there rises
+    by 2-20 grey levels), the disc's inside smoothed (the checker's sd falls) or sharpened (it rises by
+    more than 20), never a pixel outside the mask changed, and the smoothing and the sharpening leave the
+    2 px next to the outline as they were; all three forms occur over 24 draws."""
     from sixd_models.datasets import surface_augment
     yy, xx = np.mgrid[:64, :64]
     mask = (xx - 32) ** 2 + (yy - 32) ** 2 < 20 ** 2
@@ -785,17 +785,20 @@ def test_surface_augment_changes_the_objects_inside_only():
     inner = (xx - 32) ** 2 + (yy - 32) ** 2 < 16 ** 2
     ring = mask & ((xx - 32) ** 2 + (yy - 32) ** 2 >= 18 ** 2)
     forms = set()
-    for seed in range(12):
+    for seed in range(24):
         out = surface_augment(crop, mask, np.random.default_rng(seed)).astype(float)
         assert (out[~mask] == crop[~mask]).all()
-        d = out[inner] - crop[inner].astype(float)
-        if np.abs(out[inner].std() - crop[inner].std()) > 20:          # the checker smoothed away
+        change = out[inner].std() - crop[inner].std()
+        if change < -20:
             forms.add("smooth")
             assert out[inner].std() < 0.6 * crop[inner].std() and (out[ring] == crop[ring]).all()
+        elif change > 20:
+            forms.add("sharpen")
+            assert (out[ring] == crop[ring]).all()
         else:
             forms.add("noise")
-            assert d.std() > 2.0
-    assert forms == {"noise", "smooth"}
+            assert (out[inner] - crop[inner]).std() > 2.0
+    assert forms == {"noise", "smooth", "sharpen"}
 
 
 def test_sampler_surface_zero_draws_as_before(tiny_data):
