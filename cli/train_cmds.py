@@ -177,7 +177,7 @@ def train(
                                                  "its box and the box of the visible rest (default 0)."),
     surface: Optional[float] = typer.Option(None, "--surface",
                                             help="Probability that a training ROI's object gets a new surface (fine "
-                                                 "noise or a smoothing inside its visible mask; default 0)."),
+                                                 "noise, a smoothing or a sharpening inside its visible mask; default 0)."),
     min_visib: Optional[float] = typer.Option(None, "--min-visib",
                                               help="Train on instances at least this visible (default 0.3)."),
     stage2_last_fraction: Optional[float] = typer.Option(

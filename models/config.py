@@ -109,8 +109,8 @@ class TrainConfig:
     # by a piece of another training image, and the ROI from the box of what stays visible (as a
     # detector sees an occluded object; datasets.occlusion_cut); the targets stay the whole object's
     occlude: float = 0.0
-    # probability that a training ROI's object pixels (its visible mask) get a new surface: fine noise
-    # or a smoothing (datasets.surface_augment), so that the detail inside an object says nothing of its
+    # probability that a training ROI's object pixels (its visible mask) get a new surface: fine noise,
+    # a smoothing or a sharpening (datasets.surface_augment), so that the detail inside an object says nothing of its
     # depth (on smooth vertex-colour renders it did: finer detail read as farther, docs/EXPERIMENTS.md)
     surface: float = 0.0
     # fraction of each stage-2 batch drawn at the last step k = K (pure MoC samples around the heatmap
