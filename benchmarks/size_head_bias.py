@@ -31,16 +31,16 @@ from sixd_infer.bop.detections import load_detections, top_detections
 from sixd_infer.bop.diagnose import box_iou, projected_box
 from sixd_infer.bop.inout import BopDataset
 from sixd_infer.errors import SixdError
+from sixd_infer.estimator import size_head_depth
 from sixd_infer.images import read_rgb
 from sixd_infer.roi import roi_from_bbox
 
 LMO8 = [1, 5, 6, 8, 9, 10, 11, 12]
 
 
-def pasted(img, K, gts, k, renderer, meshes, light, mask):
-    """img (H,W,3) uint8 with GT instance k's pixels replaced by its rendering (all of gts drawn, so that
-    the annotated objects hide each other), within the silhouette [and mask (H,W) bool]."""
-    out = renderer.render([(meshes[g.obj_id], g.R, g.t) for g in gts], K, light)
+def pasted(img, out, k, mask):
+    """img (H,W,3) uint8 with GT instance k's pixels replaced by its rendering `out` (the image's annotated
+    objects drawn together, so that they hide each other), within its silhouette [and mask (H,W) bool]."""
     region = out.inst == k
     if mask is not None:
         region &= mask
@@ -61,17 +61,16 @@ def measure(root, detections=None, paste=None, light=None, model_dir=None, det_b
     dets = load_detections(detections) if detections else None
     if det_box and dets is None:
         raise SixdError("--det-box needs --detections")
-    if paste and dets is None and paste == "mask":
+    if paste == "mask" and dets is None:
         raise SixdError("--paste mask needs --detections (their masks say what the photo shows)")
     est = object_estimators(objects, model_dir, None, threads=2)
     renderer = meshes = None
     if paste:
         from sixd_models.render import Light, load_mesh, make_renderer
-        h, w = read_rgb(ds.image_path(*next((t.scene_id, t.im_id) for t in ds.targets()))).shape[:2]
-        renderer, meshes = make_renderer(w, h), {o: load_mesh(ds.model_path(o)) for o in objects}
+        meshes = {o: load_mesh(ds.model_path(o)) for o in objects}
         a, d, *direction = light or (0.35, 0.65, 0.0, -0.5, -1.0)
         light = Light(direction=tuple(direction), ambient=a, diffuse=d)
-    rows, key, img = [], None, None
+    rows, key, img, drawn = [], None, None, None
     targets = sorted((t for t in ds.targets() if t.obj_id in est and ds.has_image(t.scene_id, t.im_id)),
                      key=lambda t: (t.scene_id, t.im_id))
     if limit is not None:
@@ -80,7 +79,7 @@ def measure(root, detections=None, paste=None, light=None, model_dir=None, det_b
     for t in targets:
         if key != (t.scene_id, t.im_id):
             key = (t.scene_id, t.im_id)
-            img = read_rgb(ds.image_path(*key))
+            img, drawn = read_rgb(ds.image_path(*key)), None
         K, e = ds.K(*key), est[t.obj_id]
         gts = [g for g in ds.gt(*key) if g.obj_id in est]
         k = next(i for i, g in enumerate(gts) if g.obj_id == t.obj_id)
@@ -100,21 +99,24 @@ def measure(root, detections=None, paste=None, light=None, model_dir=None, det_b
                 if det[0].mask is None:
                     continue
                 m = cv2.dilate(det[0].mask.decode().astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
-            view = pasted(img, K, gts, k, renderer, meshes, light, m)
+            if drawn is None:                             # one rendering of the image's objects
+                renderer = renderer or make_renderer(img.shape[1], img.shape[0])
+                drawn = renderer.render([(meshes[q.obj_id], q.R, q.t) for q in gts], K, light)
+            view = pasted(img, drawn, k, m)
         r = roi_from_bbox(box, e.roi_size, e.pad_ratio)
         _, _, ls = e.initialize(r.crop(view)[None], e.object_index([t.obj_id]))
         if ls is None:
             raise SixdError(f"the bundle of object {t.obj_id} has no size head")
-        f, D = np.sqrt(K[0, 0] * K[1, 1]), ds.object_info(t.obj_id).diameter
-        rows.append((t.obj_id, float(np.log(f * D / (g.t[2] * r.side))), float(ls[0])))
+        z = size_head_depth(float(ls[0]), K, ds.object_info(t.obj_id).diameter, r.side)
+        rows.append((t.obj_id, float(ls[0]), float(np.log(z / g.t[2]))))
     a = np.array(rows).reshape(-1, 3)
     res = {}
     for o in objects:
         b = a[a[:, 0] == o]
         if len(b) >= 3:
-            err = b[:, 2] - b[:, 1]
-            res[o] = (len(b), -100 * float(np.median(err)), 100 * float(np.median(np.abs(err))),
-                      float(np.polyfit(b[:, 1], b[:, 2], 1)[0]))
+            true_ls = b[:, 1] + b[:, 2]                   # log_size is -ln z + const: the GT's, by the error
+            res[o] = (len(b), 100 * float(np.median(b[:, 2])), 100 * float(np.median(np.abs(b[:, 2]))),
+                      float(np.polyfit(true_ls, b[:, 1], 1)[0]))
     return res
 
 

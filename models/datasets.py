@@ -305,15 +305,13 @@ class RoiSampler:
         objs = np.array([i.obj for i in instances])
         self.by_obj = [np.flatnonzero(objs == o) for o in range(len(self.kp3d))]
         self.image = ImageReader(cache_images)
+        # visible masks: the mask head's targets (cached) and --surface's regions (read each time where the
+        # mask head does not cache them: 36 k cached masks would take 11 GB)
         self.masks = ImageReader(cache_images, gray=True) if cfg.mask_head else None
-        # the surface augmentation's masks, read each time (cached, 36 k masks would take 11 GB)
-        self.surface_masks = ImageReader(False, gray=True) if tcfg.surface > 0 else None
-        if tcfg.surface > 0 and not all(i.mask is not None for i in instances):
-            raise SixdError("--surface changes the objects' visible pixels: some training scenes have no "
-                            "mask_visib/ PNGs (render them with `sixd synth`)")
-        if cfg.mask_head and not all(i.mask is not None for i in instances):
-            raise SixdError("the mask head trains on visible masks: some training scenes have no mask_visib/ "
-                            "PNGs (render them with `sixd synth`)")
+        self.surface_masks = (self.masks or ImageReader(False, gray=True)) if tcfg.surface > 0 else None
+        if (cfg.mask_head or tcfg.surface > 0) and not all(i.mask is not None for i in instances):
+            raise SixdError(f"{'the mask head trains on' if cfg.mask_head else '--surface changes'} visible masks: "
+                            "some training scenes have no mask_visib/ PNGs (render them with `sixd synth`)")
 
     def sample(self, batch: int, rng: np.random.Generator, augment: bool = True) -> dict:
         cfg, R = self.cfg, self.cfg.roi_size
