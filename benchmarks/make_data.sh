@@ -7,7 +7,7 @@
 #
 #   bash benchmarks/make_data.sh splits OUT_DIR [MODELS_DIR]   # the 6 held-out splits, about 6 min on 2 cores
 #   bash benchmarks/make_data.sh train OUT_DIR [MODELS_DIR]    # lmo8's and the detector's training renders, about 2 h
-#   bash benchmarks/make_data.sh study OUT_DIR [MODELS_DIR]    # the renders of the stops' studies not shipped (tp, tq, tq_test, tsc_test, th_test, thl)
+#   bash benchmarks/make_data.sh study OUT_DIR [MODELS_DIR]    # the renders of the stops' studies not shipped (tp, tq, tq_test, tsc_test, th_test, thl, td_test, thd)
 #   DRY=1 bash benchmarks/make_data.sh train OUT_DIR           # print the commands only
 #
 # Needs the `train` extra (sixd synth), OUT_DIR/bg (`python -m sixd_models.backgrounds`, README) and,
@@ -52,6 +52,12 @@ elif [ "$WHAT" = study ]; then
   scene thl 0 --n 3000 --seed 161 --harsh-light 0.5
   scene thl 1 --n 1500 --seed 173 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.5 --harsh-light 0.5
   scene thl 2 --n 1500 --seed 163 --cluster 0.7 --harsh-light 0.5
+  # surface detail fixed to the objects (stop 44): tt_test's recipe and seed with detail on every target,
+  # and thl's renders with detail on half the targets (thd)
+  split td_test --n 300 --seed 779 --detail 1.0
+  scene thd 0 --n 3000 --seed 161 --harsh-light 0.5 --detail 0.5
+  scene thd 1 --n 1500 --seed 173 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.5 --harsh-light 0.5 --detail 0.5
+  scene thd 2 --n 1500 --seed 163 --cluster 0.7 --harsh-light 0.5 --detail 0.5
 else
   for s in 0 1 2; do scene tt9 $s --n 3000 --seed 61; done                                 # tabletop
   scene tt9c 0 --n 2500 --seed 63 --cluster 0.7                                            # targets hiding each other

@@ -118,6 +118,8 @@ def synth(
                                     "look-alike of one of the objects: its own shape in the object's colours."),
     harsh_light: float = typer.Option(0.0, "--harsh-light", help="Probability (0-1) that an image is lit by a hard "
                                       "light from any side (little ambient, up to grazing, saturating the lit side)."),
+    detail: float = typer.Option(0.0, "--detail", help="Probability (0-1) that a target gets fine surface detail "
+                                 "fixed to its surface (noise at 1.5-12 mm, finer in px the farther it is)."),
 ):
     """Render synthetic training images in BOP format (rgb, depth, mask_visib, scene_gt*, camera)."""
     def go():
@@ -134,7 +136,8 @@ def synth(
             generate(models_dir, ids, n, out, seed=seed, scene_id=scene_id, objects_per_image=(min_per_image, per_image),
                      n_distractors=(0, distractors), backend=backend, split=split, backgrounds_dir=backgrounds, poses=poses,
                      cluster=cluster, clutter=(0, clutter), photo_fraction=photo_fraction, occluders=occluders,
-                     distractor_meshes=distractor_meshes, table=table, confusers=confusers, harsh_light=harsh_light, progress=lambda i, tot: pg.update(task, completed=i))
+                     distractor_meshes=distractor_meshes, table=table, confusers=confusers, harsh_light=harsh_light,
+                     detail=detail, progress=lambda i, tot: pg.update(task, completed=i))
         console.print(f"{n} images written under {out}")
         if split == "test":
             from sixd_models.synth import write_test_files

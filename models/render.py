@@ -12,8 +12,10 @@ plane (z < `near` mm) is clipped, so objects behind or around the camera are saf
 
 Shading (both backends, per pixel), with L the unit direction from the surface towards the light and
 V the unit direction towards the camera, n the interpolated normal flipped to face the camera:
-    c = albedo * gain * (ambient + diffuse * max(n.L, 0)) + specular * max(n.h, 0)^shininess,
+    c = albedo * gain * (1 + detail * d(x)) * (ambient + diffuse * max(n.L, 0)) + specular * max(n.h, 0)^shininess,
     h = normalize(L + V); rgb = round(255 * clip(c, 0, 1)).
+d(x) in [-1, 1] is fine surface detail fixed to the object (`surface_detail`): three octaves of value noise
+(Perlin SIGGRAPH 1985) at the model point x (mm), so its size in px shrinks with depth as a real surface's does.
 """
 
 from __future__ import annotations
@@ -64,11 +66,20 @@ class Light:
 @dataclass
 class Material:
     """Per-object shading: colour gain (3,) multiplies the vertex colours; specular >= 0 (white
-    highlight strength), shininess: Blinn-Phong exponent."""
+    highlight strength), shininess: Blinn-Phong exponent; detail in [0, 1): relative amplitude of the
+    surface detail (0: none), detail_mm: its coarsest wavelength in mm, detail_seed: its pattern."""
 
     color_gain: tuple = (1.0, 1.0, 1.0)
     specular: float = 0.0
     shininess: float = 20.0
+    detail: float = 0.0
+    detail_mm: float = 4.0
+    detail_seed: int = 0
+
+    @property
+    def detail_offset(self) -> np.ndarray:
+        """(3,) offset (noise cells) that makes each detail_seed a different pattern."""
+        return np.random.default_rng([int(self.detail_seed), 5_813]).uniform(0.0, 4096.0, 3)
 
 
 @dataclass
@@ -160,6 +171,44 @@ def opencv_projection(K, width: int, height: int, near: float = NEAR_MM, far: fl
     P[2, 3] = -2 * far * near / (far - near)
     P[3, 2] = 1.0
     return P
+
+
+_HASH_MUL = np.array([73856093, 19349663, 83492791], np.uint32)
+
+
+def _hash3(q: np.ndarray) -> np.ndarray:
+    """(N,3) int64 lattice cells -> (N,) float64 in [0, 1): an integer hash (uint32 arithmetic, the
+    same as the GL shader's, so both backends draw the same pattern)."""
+    u = (q & 0xFFFFFFFF).astype(np.uint32)
+    h = (u[:, 0] * _HASH_MUL[0]) ^ (u[:, 1] * _HASH_MUL[1]) ^ (u[:, 2] * _HASH_MUL[2])
+    h ^= h >> np.uint32(16)
+    h *= np.uint32(0x7FEB352D)
+    h ^= h >> np.uint32(15)
+    h *= np.uint32(0x846CA68B)
+    h ^= h >> np.uint32(16)
+    return (h >> np.uint32(8)).astype(np.float64) / 16777216.0
+
+
+def _value_noise(p: np.ndarray) -> np.ndarray:
+    """(N,3) points in noise cells -> (N,) trilinear-smoothstep value noise in [0, 1]."""
+    i = np.floor(p)
+    f = p - i
+    w = f * f * (3.0 - 2.0 * f)
+    b = i.astype(np.int64)
+    acc = np.zeros(len(p))
+    for k in range(8):
+        o = np.array([k & 1, (k >> 1) & 1, (k >> 2) & 1])
+        ww = np.where(o == 1, w, 1.0 - w).prod(1)
+        acc += _hash3(b + o) * ww
+    return acc
+
+
+def surface_detail(x: np.ndarray, wavelength_mm: float, offset) -> np.ndarray:
+    """(N,3) model points (mm) -> (N,) detail in [-1, 1]: octaves at wavelength_mm, /2, /4 with
+    weights 1, 1/2, 1/4 (normalised), centred and stretched 3x (std about 0.6), clipped."""
+    p = np.asarray(x, np.float64) / float(wavelength_mm) + np.asarray(offset, np.float64)
+    v = sum(0.5 ** o * _value_noise(p * 2.0 ** o) for o in range(3)) / 1.75
+    return np.clip(3.0 * (2.0 * v - 1.0), -1.0, 1.0)
 
 
 def mask_bbox(mask: np.ndarray) -> list[int]:
@@ -378,7 +427,8 @@ class NumpyRenderer(_RendererBase):
                     continue
                 f = mesh.faces[src_all[tid[sel]]]
                 b = bo[sel][:, :, None]
-                X = (b * mesh.vertices[f].astype(np.float64)).sum(1) @ R.T + t
+                Xm = (b * mesh.vertices[f].astype(np.float64)).sum(1)
+                X = Xm @ R.T + t
                 n = (b * mesh.normals[f].astype(np.float64)).sum(1) @ R.T
                 alb = (b * mesh.colors[f].astype(np.float64)).sum(1)
                 Vd = -X / np.linalg.norm(X, axis=1, keepdims=True)
@@ -386,6 +436,8 @@ class NumpyRenderer(_RendererBase):
                 n = np.where(nl > 1e-12, n / np.maximum(nl, 1e-12), Vd)
                 n = np.where((n * Vd).sum(1, keepdims=True) < 0, -n, n)
                 lam = np.maximum(n @ Lv, 0.0)[:, None]
+                if mat.detail > 0:
+                    alb = alb * (1.0 + mat.detail * surface_detail(Xm, mat.detail_mm, mat.detail_offset))[:, None]
                 c = alb * np.asarray(mat.color_gain, np.float64) * (light.ambient + light.diffuse * lam)
                 if mat.specular > 0:
                     h = Lv + Vd
@@ -419,9 +471,11 @@ in vec3 in_col;
 out vec3 v_pos;
 out vec3 v_nrm;
 out vec3 v_col;
+out vec3 v_obj;
 void main() {
     vec3 pc = R * in_pos + t;
     v_pos = pc;
+    v_obj = in_pos;
     v_nrm = R * in_nrm;
     v_col = in_col;
     gl_Position = P * vec4(pc, 1.0);
@@ -437,17 +491,46 @@ uniform vec3 gain;
 uniform float specular;
 uniform float shininess;
 uniform float inst;
+uniform float detail;
+uniform float detail_mm;
+uniform vec3 detail_off;
 in vec3 v_pos;
 in vec3 v_nrm;
 in vec3 v_col;
+in vec3 v_obj;
 layout(location = 0) out vec4 f_rgb;
 layout(location = 1) out vec2 f_zi;
+float hash3(ivec3 q) {
+    uvec3 u = uvec3(q);
+    uint h = (u.x * 73856093u) ^ (u.y * 19349663u) ^ (u.z * 83492791u);
+    h ^= h >> 16; h *= 0x7feb352du; h ^= h >> 15; h *= 0x846ca68bu; h ^= h >> 16;
+    return float(h >> 8) / 16777216.0;
+}
+float vnoise(vec3 p) {
+    vec3 i = floor(p);
+    vec3 f = p - i;
+    vec3 w = f * f * (3.0 - 2.0 * f);
+    ivec3 b = ivec3(i);
+    float acc = 0.0;
+    for (int k = 0; k < 8; k++) {
+        ivec3 o = ivec3(k & 1, (k >> 1) & 1, (k >> 2) & 1);
+        vec3 ww = mix(1.0 - w, w, vec3(o));
+        acc += hash3(b + o) * ww.x * ww.y * ww.z;
+    }
+    return acc;
+}
 void main() {
     vec3 V = normalize(-v_pos);
     vec3 n = length(v_nrm) > 1e-12 ? normalize(v_nrm) : V;
     if (dot(n, V) < 0.0) n = -n;
     float lam = max(dot(n, light_dir), 0.0);
-    vec3 c = v_col * gain * (ambient + diffuse * lam);
+    vec3 alb = v_col;
+    if (detail > 0.0) {
+        vec3 p = v_obj / detail_mm + detail_off;
+        float v = (vnoise(p) + 0.5 * vnoise(2.0 * p) + 0.25 * vnoise(4.0 * p)) / 1.75;
+        alb *= 1.0 + detail * clamp(3.0 * (2.0 * v - 1.0), -1.0, 1.0);
+    }
+    vec3 c = alb * gain * (ambient + diffuse * lam);
     if (specular > 0.0) {
         vec3 h = normalize(light_dir + V);
         c += vec3(specular * pow(max(dot(n, h), 0.0), shininess));
@@ -522,6 +605,9 @@ class GLRenderer(_RendererBase):
             pr["specular"].value = float(mat.specular)
             pr["shininess"].value = float(mat.shininess)
             pr["inst"].value = float(oi)
+            pr["detail"].value = float(mat.detail)
+            pr["detail_mm"].value = float(mat.detail_mm)
+            pr["detail_off"].value = tuple(float(x) for x in mat.detail_offset)
             vao.render(moderngl.TRIANGLES)
 
     def render(self, objects, K, light: Light | None = None) -> RenderOutput:

@@ -19,6 +19,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 
@@ -391,6 +393,18 @@ def _harsh_light(rng) -> Light:
                  ambient=float(rng.uniform(0.03, 0.3)), diffuse=float(rng.uniform(0.7, 1.3)))
 
 
+def _with_detail(rng, targets, p: float):
+    """targets [(obj_id, R, t, Material)] with, for each with probability p, surface detail added to its
+    Material: amplitude U(0.1, 0.35), coarsest wavelength log-uniform in 1.5-12 mm, a random pattern."""
+    out = []
+    for o, R, t, m in targets:
+        if rng.random() < p:
+            m = replace(m, detail=float(rng.uniform(0.1, 0.35)), detail_mm=float(np.exp(rng.uniform(np.log(1.5), np.log(12.0)))),
+                        detail_seed=int(rng.integers(1 << 30)))
+        out.append((o, R, t, m))
+    return out
+
+
 def _sample_material(rng) -> Material:
     gain = rng.uniform(0.8, 1.2) * (1 + rng.normal(0, 0.06, 3))
     spec = float(rng.uniform(0.0, 0.35)) if rng.random() < 0.5 else 0.0
@@ -447,7 +461,8 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
              backgrounds_dir=None, min_visib_fract: float = 0.1, center_margin: float = 0.05,
              split: str = "train", poses: str = "uniform", cluster: float = 0.0, clutter=(0, 0),
              photo_fraction: float = 0.5, occluders: float = 0.0, distractor_meshes=None,
-             table: float = 0.0, confusers: float = 0.0, harsh_light: float = 0.0) -> dict:
+             table: float = 0.0, confusers: float = 0.0, harsh_light: float = 0.0,
+             detail: float = 0.0) -> dict:
     """Render n_images synthetic BOP images of the objects obj_ids (BOP ids, models_dir/obj_XXXXXX.ply).
 
     K: (3,3) intrinsics (default LM-O), image width x height px. dist_range_mm: (min, max) depth of
@@ -482,6 +497,11 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
     harsh_light: probability that an image's light is a hard one from any side (`_harsh_light`: little
     ambient, a strong directional term up to grazing, overexposed where it is strongest), so that a
     network learns an object's extent apart from its shading. 0: the output is as before, byte for byte.
+    detail: probability that each target gets fine surface detail fixed to its surface (`_with_detail`:
+    value noise of amplitude 0.1-0.35 and coarsest wavelength 1.5-12 mm, which shrinks in px with depth
+    as a real surface's texture does, unlike the scanned vertex colours' few mm), so that a network
+    cannot read the density of an object's detail as its depth. Drawn from a stream of its own, so the
+    scenes are those of detail 0; 0: the output is as before, byte for byte.
 
     Writes out_dir/camera.json and out_dir/train/{scene_id:06d}/ (BOP layout; depth uint16 mm,
     depth_scale 1). scene_gt_info: bbox_obj from the full silhouette (may extend past the image),
@@ -514,6 +534,8 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
         raise SixdError(f"confusers must be a probability in [0, 1], got {confusers}")
     if not 0.0 <= float(harsh_light) <= 1.0:
         raise SixdError(f"harsh_light must be a probability in [0, 1], got {harsh_light}")
+    if not 0.0 <= float(detail) <= 1.0:
+        raise SixdError(f"detail must be a probability in [0, 1], got {detail}")
     if table > 0 and poses != "tabletop":
         raise SixdError("a table plane needs --poses tabletop (the camera must look down at a table)")
     zmin, zmax = (float(x) for x in dist_range_mm)
@@ -569,6 +591,8 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
                 light = _sample_light(rng, None if cam is None else cam[:, 2])
                 if harsh_light > 0 and rng.random() < harsh_light:
                     light = _harsh_light(rng)
+                if detail > 0:
+                    targets = _with_detail(np.random.default_rng([seed, scene_id, im_id, 4_000_037]), targets, detail)
                 objs = [(meshes[o], R, t, m) for o, R, t, m in targets] + distractors + clutter_objs
                 out = renderer.render(objs, K, light)
                 infos = []

@@ -196,3 +196,33 @@ def test_load_mesh_fields(duck):
     assert duck.faces.shape == (15820, 3) and duck.faces.dtype == np.int32
     assert duck.colors.shape == (7912, 3) and 0 <= duck.colors.min() and duck.colors.max() <= 1
     np.testing.assert_allclose(np.linalg.norm(duck.normals, axis=1), 1.0, atol=1e-4)
+
+
+def test_surface_detail_is_fixed_to_the_object(renderer):
+    """A white fronto-parallel square lit by ambient light only: each pixel's value is
+    255 * (1 + a d(x)) at the model point x that its ray meets (back-projection), at two depths."""
+    from sixd_models.render import Light, Material, surface_detail
+
+    sq = mesh_from_trimesh(trimesh.Trimesh([[-60, -60, 0], [60, -60, 0], [60, 60, 0], [-60, 60, 0]],
+                                           [[0, 1, 2], [0, 2, 3]], process=False), color=(0.7, 0.7, 0.7))
+    mat = Material(detail=0.3, detail_mm=6.0, detail_seed=3)
+    light = Light(ambient=1.0, diffuse=0.0)
+    for z in (500.0, 1000.0):
+        out = renderer.render([(sq, np.eye(3), [0, 0, z], mat)], K, light)
+        vs, us = np.nonzero(out.inst == 0)
+        x = np.stack([us, vs, np.ones_like(us)], 1) @ np.linalg.inv(K).T * z - [0, 0, z]  # model frame
+        want = 255 * 0.7 * (1 + 0.3 * surface_detail(x, 6.0, mat.detail_offset))
+        assert np.abs(out.rgb[vs, us, 0] - want).max() <= 2.0
+        assert want.std() > 10            # the detail is there, not a constant
+    plain = renderer.render([(sq, np.eye(3), [0, 0, 500])], K, light)
+    assert (plain.rgb[plain.inst == 0, 0] == round(0.7 * 255)).all()   # detail 0: no change
+
+
+def test_surface_detail_patterns_differ_by_seed():
+    from sixd_models.render import Material, surface_detail
+
+    x = np.random.default_rng(0).uniform(-50, 50, (2000, 3))
+    a = surface_detail(x, 4.0, Material(detail_seed=1).detail_offset)
+    b = surface_detail(x, 4.0, Material(detail_seed=2).detail_offset)
+    assert -1 <= a.min() and a.max() <= 1 and abs(a.mean()) < 0.1
+    assert abs(np.corrcoef(a, b)[0, 1]) < 0.2

@@ -519,3 +519,32 @@ def test_harsh_light_shades_the_objects_harder_and_zero_changes_nothing(scene, t
     assert hard > 1.3 * soft, (hard, soft)
     with pytest.raises(SixdError, match="harsh_light"):
         generate(MODELS, [9], 1, tmp_path / "x", harsh_light=-0.1)
+
+
+def test_detail_keeps_the_scenes_and_adds_fine_texture_on_the_targets(tmp_path):
+    """detail=1: the same scenes (GT, masks, every pixel away from the targets) as detail 0, with more fine
+    texture on the targets' own pixels (mean absolute difference of Gaussians, sigma 1 and 6 px, inside
+    their eroded masks higher, 1.05x at least: detail 0 gives 1.0 exactly);
+    out of range is an error."""
+    kw = dict(seed=5, objects_per_image=(2, 2), n_distractors=(1, 1), min_visib_fract=0.3, backend="numpy",
+              dist_range_mm=(500.0, 700.0))
+    generate(MODELS, [9, 8], 2, tmp_path / "d0", detail=0.0, **kw)
+    generate(MODELS, [9, 8], 2, tmp_path / "d1", detail=1.0, **kw)
+    a, b = tmp_path / "d0/train/000000", tmp_path / "d1/train/000000"
+    assert (a / "scene_gt.json").read_text() == (b / "scene_gt.json").read_text()
+    lap = {0: [], 1: []}
+    for im in range(2):
+        ga, gb = (cv2.imread(str(d / f"rgb/{im:06d}.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32) for d in (a, b))
+        near = np.zeros(ga.shape, bool)
+        for i in range(2):
+            ma = cv2.imread(str(a / f"mask_visib/{im:06d}_{i:06d}.png"), 0) > 0
+            assert (ma == (cv2.imread(str(b / f"mask_visib/{im:06d}_{i:06d}.png"), 0) > 0)).all()
+            near |= cv2.dilate(ma.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+            m = cv2.erode(ma.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+            for k, g in ((0, ga), (1, gb)):
+                dog = cv2.GaussianBlur(g, (0, 0), 1.0) - cv2.GaussianBlur(g, (0, 0), 6.0)
+                lap[k].append(np.abs(dog)[m].mean())
+        assert (ga[~near] == gb[~near]).all()
+    assert np.mean(lap[1]) > 1.05 * np.mean(lap[0]), lap
+    with pytest.raises(SixdError, match="detail"):
+        generate(MODELS, [9], 1, tmp_path / "x", detail=1.5)
