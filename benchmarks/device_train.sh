@@ -18,7 +18,8 @@
 # Settings (environment): TRAIN_S stage-1 seconds after the speed pilot (default 300, and never more
 # than leaves RESERVE_S (90) for stage 2 and the export inside TOTAL_S (540) from the start), PROCS render
 # processes (14), N_PER_PROC images each (150), BATCH (64), LR (2e-4), INIT (sixd_infer/bundles/lmo8),
-# SEED (11), DEVICE (cuda), S2_ITERS stage-2 iterations from the start's denoiser (0: keep it as it
+# SEED (11), SYNTH_X (more `sixd synth` options for every scene, e.g. "--harsh-light 0.5 --detail 0.5"),
+# TRAIN_X (more `sixd train` options, e.g. "--surface 0.5"), DEVICE (cuda), S2_ITERS stage-2 iterations from the start's denoiser (0: keep it as it
 # is, the default), S2_LR (2e-4), CONFIG (lite; lite2 for EfficientNet-Lite2); INIT=none trains from ImageNet
 # (stage 1 at LR 1e-3 unless given, stage 2 from scratch for S2_ITERS, default then 1000); for run-detector DBATCH (32), DLR (1e-4), DINIT
 # (sixd_infer/bundles/lmo-detector), and the detector's four render recipes (look-alikes as tcf's two scenes without the mesh files, tto's, tv / tw's) in turn. Data: seeds 301+i, scene i, the four recipes of lmo8's renders in turn.
@@ -82,7 +83,7 @@ RECIPES=("" "--cluster 0.7" "--cluster 0.5 --clutter 12 --photo-fraction 0.8"
                                        "--distractors 10 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --confusers 1.0") # tcf 2's, no meshes
 for i in $(seq 0 $((PROCS - 1))); do
   sixd synth "$W/models" $OBJ --per-image 6 --distractors 5 --backgrounds "$W/bg" --poses tabletop --backend numpy \
-    --out "$W/data" --scene-id "$i" --n "$N_PER_PROC" --seed $((301 + i)) ${RECIPES[$((i % 4))]} > "$W/synth_$i.log" 2>&1 &
+    --out "$W/data" --scene-id "$i" --n "$N_PER_PROC" --seed $((301 + i)) ${RECIPES[$((i % 4))]} ${SYNTH_X:-} > "$W/synth_$i.log" 2>&1 &
 done
 wait
 stamp "rendered $(ls "$W"/data/train/*/rgb/* | wc -l) images"
@@ -110,7 +111,7 @@ if [ "$WHAT" = run-detector ]; then
 fi
 
 T="sixd train $W/data $OBJ --models-dir $W/models --out $W/run --config $CONFIG --device $DEVICE --workers $WORKERS
-   --batch $BATCH --lr $LR --occlude 0.3 --min-visib 0.15 --seed $SEED"
+   --batch $BATCH --lr $LR --occlude 0.3 --min-visib 0.15 --seed $SEED ${TRAIN_X:-}"
 $T --stage 1 --stage1-iters $PILOT "${FROM[@]}" > "$W/train1.log" 2>&1
 iterations_for "$W/run/stage1.pt"
 $T --stage 1 --stage1-iters "$N" --resume >> "$W/train1.log" 2>&1
