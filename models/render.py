@@ -14,8 +14,8 @@ Shading (both backends, per pixel), with L the unit direction from the surface t
 V the unit direction towards the camera, n the interpolated normal flipped to face the camera:
     c = albedo * gain * (1 + detail * d(x)) * (ambient + diffuse * max(n.L, 0)) + specular * max(n.h, 0)^shininess,
     h = normalize(L + V); rgb = round(255 * clip(c, 0, 1)).
-d(x) in [-1, 1] is fine surface detail fixed to the object (`surface_detail`): three octaves of value noise
-(Perlin SIGGRAPH 1985) at the model point x (mm), so its size in px shrinks with depth as a real surface's does.
+d(x) in [-1, 1] is fine surface detail fixed to the object (`surface_detail`): three octaves of value noise (a
+lattice noise, after Perlin, SIGGRAPH 1985) at the model point x (mm), so its size in px shrinks with depth as a real surface's does.
 """
 
 from __future__ import annotations
