@@ -548,3 +548,23 @@ def test_detail_keeps_the_scenes_and_adds_fine_texture_on_the_targets(tmp_path):
     assert np.mean(lap[1]) > 1.05 * np.mean(lap[0]), lap
     with pytest.raises(SixdError, match="detail"):
         generate(MODELS, [9], 1, tmp_path / "x", detail=1.5)
+
+
+def test_cli_synth_detail_reaches_the_renderer(tmp_path):
+    """`sixd synth --detail 1` changes the targets' pixels and not the scene; --detail 2 is a one-line error."""
+    pytest.importorskip("torch")
+    import json
+    from typer.testing import CliRunner
+    from sixd_cli.main import app
+    base = ["synth", MODELS, "--obj", "duck", "--n", "1", "--distractors", "0", "--backend", "numpy", "--seed", "4"]
+    for d in ("0", "1"):
+        r = CliRunner().invoke(app, base + ["--out", str(tmp_path / d), "--detail", d])
+        assert r.exit_code == 0, r.output
+    a, b = (tmp_path / d / "train/000000" for d in ("0", "1"))
+    assert json.loads((a / "scene_gt.json").read_text()) == json.loads((b / "scene_gt.json").read_text())
+    m = cv2.imread(str(a / "mask_visib/000000_000000.png"), 0) > 0
+    far = cv2.dilate(m.astype(np.uint8), np.ones((9, 9), np.uint8)) == 0
+    ia, ib = (cv2.imread(str(d / "rgb/000000.png")).astype(int) for d in (a, b))
+    assert np.abs(ia - ib)[m].mean() > 2 and (ia[far] == ib[far]).all()
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "x"), "--detail", "2"])
+    assert r.exit_code != 0 and "detail" in r.output and "Traceback" not in r.output, r.output
