@@ -14,8 +14,9 @@ Shading (both backends, per pixel), with L the unit direction from the surface t
 V the unit direction towards the camera, n the interpolated normal flipped to face the camera:
     c = albedo * gain * (1 + detail * d(x)) * (ambient + diffuse * max(n.L, 0)) + specular * max(n.h, 0)^shininess,
     h = normalize(L + V); rgb = round(255 * clip(c, 0, 1)).
-d(x) in [-1, 1] is fine surface detail fixed to the object (`surface_detail`): three octaves of value noise (a
-lattice noise, after Perlin, SIGGRAPH 1985) at the model point x (mm), so its size in px shrinks with depth as a real surface's does.
+d(x) in [-1, 1] is fine surface detail fixed to the object (`surface_detail`): three octaves of value noise
+(a lattice noise, after Perlin, SIGGRAPH 1985) at the model point x (mm), so its size in px shrinks with
+depth as a real surface's does.
 """
 
 from __future__ import annotations
@@ -606,8 +607,9 @@ class GLRenderer(_RendererBase):
             pr["shininess"].value = float(mat.shininess)
             pr["inst"].value = float(oi)
             pr["detail"].value = float(mat.detail)
-            pr["detail_mm"].value = float(mat.detail_mm)
-            pr["detail_off"].value = tuple(float(x) for x in mat.detail_offset)
+            if mat.detail > 0:
+                pr["detail_mm"].value = float(mat.detail_mm)
+                pr["detail_off"].value = tuple(float(x) for x in mat.detail_offset)
             vao.render(moderngl.TRIANGLES)
 
     def render(self, objects, K, light: Light | None = None) -> RenderOutput:

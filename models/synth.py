@@ -17,9 +17,8 @@ import json
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
-
 from dataclasses import replace
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -399,7 +398,8 @@ def _with_detail(rng, targets, p: float):
     out = []
     for o, R, t, m in targets:
         if rng.random() < p:
-            m = replace(m, detail=float(rng.uniform(0.1, 0.35)), detail_mm=float(np.exp(rng.uniform(np.log(1.5), np.log(12.0)))),
+            m = replace(m, detail=float(rng.uniform(0.1, 0.35)),
+                        detail_mm=float(np.exp(rng.uniform(np.log(1.5), np.log(12.0)))),
                         detail_seed=int(rng.integers(1 << 30)))
         out.append((o, R, t, m))
     return out
