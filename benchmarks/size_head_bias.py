@@ -14,6 +14,7 @@ is the object's appearance alone, so the bias it removes is the appearance's (do
 stop 43). Needs the `train` extra (the renderer) for `--paste`.
 
     python benchmarks/size_head_bias.py ../shared/data/lmo
+    python benchmarks/size_head_bias.py ../shared/data/lmo --model-dir RUN/b --objects 5,8,9   # a pilot's bundle
     python benchmarks/size_head_bias.py ../shared/data/lmo --paste mask \
         --detections ../shared/data/lmo/detections/cosypose-maskrcnn-pbr_lmo-test.json --light 0.2,0.9,0,-1,-0.3
 """
@@ -128,12 +129,16 @@ def main(argv=None) -> int:
     p.add_argument("--light", help="AMBIENT,DIFFUSE,X,Y,Z of the pasted rendering (camera frame, towards the light)")
     p.add_argument("--det-box", action="store_true", help="the detection's box instead of the projected model's")
     p.add_argument("--model-dir", help="bundles folder (default: the shipped ones)")
+    p.add_argument("--objects", default=",".join(map(str, LMO8)), help="object ids, comma-separated (default: LM-O's 8)")
     a = p.parse_args(argv)
     try:
         light = None if a.light is None else [float(v) for v in a.light.split(",")]
         if light is not None and len(light) != 5:
             raise SixdError("--light takes 5 numbers: AMBIENT,DIFFUSE,X,Y,Z")
-        res = measure(a.root, a.detections, a.paste, light, a.model_dir, a.det_box)
+        if not all(v.strip().isdigit() for v in a.objects.split(",")):
+            raise SixdError("--objects takes object ids, comma-separated: e.g. 5,8,9")
+        objects = [int(v) for v in a.objects.split(",")]
+        res = measure(a.root, a.detections, a.paste, light, a.model_dir, a.det_box, objects)
     except (SixdError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

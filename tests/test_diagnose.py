@@ -171,8 +171,12 @@ def test_the_size_head_bias_benchmark_on_photographs(lmo_root):
     for n, bias, err, slope in res.values():
         assert n >= 3 and abs(bias) < 25 and 0 <= err < 25
     assert np.median([abs(v[1]) for v in res.values()]) < 8
+    assert measure(lmo_root, objects=[9], limit=8) == {9: res[9]}            # one object's bundle alone
     with pytest.raises(SixdError, match="needs --detections"):
         measure(lmo_root, paste="mask", limit=1)
     r = subprocess.run([sys.executable, str(Path(__file__).resolve().parents[1] / "benchmarks" / "size_head_bias.py"),
                         str(lmo_root), "--light", "1,2"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and r.stderr.strip() == "error: --light takes 5 numbers: AMBIENT,DIFFUSE,X,Y,Z"
+    r = subprocess.run([sys.executable, str(Path(__file__).resolve().parents[1] / "benchmarks" / "size_head_bias.py"),
+                        str(lmo_root), "--objects", "duck"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.strip() == "error: --objects takes object ids, comma-separated: e.g. 5,8,9"
