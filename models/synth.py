@@ -26,7 +26,8 @@ import numpy as np
 from sixd_infer.errors import SixdError
 from sixd_infer.objects import LMO_K
 
-from .render import Light, Material, Mesh, RenderOutput, load_mesh, make_renderer, mask_bbox, mesh_from_trimesh
+from .render import (Light, Material, Mesh, RenderOutput, _light_vec, _parse_objects, load_mesh, make_renderer, mask_bbox,
+                     mesh_from_trimesh)
 
 
 # Fast PNG settings (zlib level 1, SUB filter; Huffman-only for the noisy RGB): ~3x faster than defaults.
@@ -462,7 +463,7 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
              split: str = "train", poses: str = "uniform", cluster: float = 0.0, clutter=(0, 0),
              photo_fraction: float = 0.5, occluders: float = 0.0, distractor_meshes=None,
              table: float = 0.0, confusers: float = 0.0, harsh_light: float = 0.0,
-             detail: float = 0.0) -> dict:
+             detail: float = 0.0, shadows: float = 0.0) -> dict:
     """Render n_images synthetic BOP images of the objects obj_ids (BOP ids, models_dir/obj_XXXXXX.ply).
 
     K: (3,3) intrinsics (default LM-O), image width x height px. dist_range_mm: (min, max) depth of
@@ -502,6 +503,11 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
     as a real surface's texture does, unlike the scanned vertex colours' few mm), so that a network
     cannot read the density of an object's detail as its depth. Drawn from a stream of its own, so the
     scenes are those of detail 0; 0: the output is as before, byte for byte.
+    shadows: probability that an image's shapes cast shadows from its directional light onto one another,
+    onto themselves and onto the table plane (`cast_shadows`: a shadow map from the light's side, soft-edged,
+    taking 55-95 % of the direct light), as every real object on a lit table has and a PBR render draws.
+    Drawn from a stream of its own, so the scenes are those of shadows 0; 0: the output is as before, byte
+    for byte.
 
     Writes out_dir/camera.json and out_dir/train/{scene_id:06d}/ (BOP layout; depth uint16 mm,
     depth_scale 1). scene_gt_info: bbox_obj from the full silhouette (may extend past the image),
@@ -536,6 +542,8 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
         raise SixdError(f"harsh_light must be a probability in [0, 1], got {harsh_light}")
     if not 0.0 <= float(detail) <= 1.0:
         raise SixdError(f"detail must be a probability in [0, 1], got {detail}")
+    if not 0.0 <= float(shadows) <= 1.0:
+        raise SixdError(f"shadows must be a probability in [0, 1], got {shadows}")
     if table > 0 and poses != "tabletop":
         raise SixdError("a table plane needs --poses tabletop (the camera must look down at a table)")
     zmin, zmax = (float(x) for x in dist_range_mm)
@@ -563,7 +571,7 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
         library += mesh_distractor_library(distractor_meshes, np.random.default_rng([seed, scene_id, 2_000_003]))
     backgrounds = BackgroundSampler(W, H, backgrounds_dir, photo_fraction)
     confuser_cache: dict = {}
-    if table > 0:
+    if table > 0 or shadows > 0:
         vs, us = np.mgrid[0:H, 0:W].astype(np.float64)
         rays = np.stack([us, vs, np.ones_like(us)], -1) @ np.linalg.inv(K).T
 
@@ -613,6 +621,20 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
                 out = RenderOutput(out.rgb, np.where(hidden | (out.inst < 0), pz, out.depth).astype(np.float32),
                                    np.where(hidden, -1, out.inst).astype(out.inst.dtype))
                 bg = (out.inst < 0) & (pz > 0)
+            if shadows > 0:
+                srng = np.random.default_rng([seed, scene_id, im_id, 5_000_011])
+                if srng.random() < shadows:
+                    w = cast_shadows(renderer, objs, K, light, out.depth, rays, srng)
+                    amb = renderer.render([(m_, R_, t_, replace(mt, specular=0.0)) for m_, R_, t_, mt in _parse_objects(objs)],
+                                          K, replace(light, diffuse=0.0)).rgb
+                    ws = w[..., None]
+                    out = RenderOutput(np.clip(np.rint(out.rgb * (1 - ws) + amb * ws), 0, 255).astype(np.uint8),
+                                       out.depth, out.inst)
+                    if plane_d is not None:
+                        lam = max(float(cam[:, 2] @ _light_vec(light)), 0.0)
+                        f = (light.ambient + light.diffuse * lam * (1 - w)) / max(light.ambient + light.diffuse * lam, 1e-9)
+                        prgb = np.clip(np.rint(prgb * f[..., None]), 0, 255).astype(np.uint8)
+            if plane_d is not None:
                 img[bg] = prgb[bg]
             fg = out.inst >= 0
             img[fg] = out.rgb[fg]
@@ -788,6 +810,47 @@ def _table_texture(rng, backgrounds: "BackgroundSampler") -> np.ndarray:
     if u < 0.75 and backgrounds.files:
         return backgrounds.texture(rng, 512, 512)
     return backgrounds.procedural(rng)
+
+
+def cast_shadows(renderer, objects, K, light: Light, depth: np.ndarray, rays: np.ndarray, rng,
+                 penumbra_px=(0.7, 2.5), strength=(0.55, 0.95)) -> np.ndarray:
+    """(H,W) float32 in [0, 1]: the share of the directional light's direct term that the shapes `objects`
+    [(mesh, R, t[, Material])] (camera frame, mm) take from each pixel whose surface point is known
+    (depth (H,W) camera z mm > 0; rays (H,W,3) K^-1 [u, v, 1]). A shadow map (Williams, SIGGRAPH 1978):
+    the shapes rendered by `renderer` from a pinhole 50 bounding radii away along the light's direction
+    (nearly the directional light's parallel rays), a point shadowed where the map holds something nearer
+    to the light than itself by more than 3 of the map's texels; then its edge softened by a Gaussian of
+    sigma U(penumbra_px) px and its strength U(strength) (light that other sources bring)."""
+    objs = _parse_objects(objects)
+    H, W = depth.shape
+    w = np.zeros((H, W), np.float32)
+    if not objs:
+        return w
+    L = _light_vec(light)
+    cen = np.array([R @ m.center + t for m, R, t, _ in objs])
+    c0 = cen.mean(0)
+    rs = float(max(np.linalg.norm(c - c0) + m.radius for c, (m, _, _, _) in zip(cen, objs)))
+    dist = 50.0 * rs
+    C = c0 + dist * L
+    zl = -L
+    a = np.array([1.0, 0.0, 0.0]) if abs(zl[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    xl = np.cross(a, zl)
+    xl /= np.linalg.norm(xl)
+    Rl = np.stack([xl, np.cross(zl, xl), zl])                  # camera frame -> light frame (rows)
+    f = 0.5 * min(W, H) * dist / (1.05 * rs)
+    Kl = np.array([[f, 0.0, 0.5 * (W - 1)], [0.0, f, 0.5 * (H - 1)], [0.0, 0.0, 1.0]])
+    zmap = renderer.render([(m, Rl @ R, Rl @ (t - C), mt) for m, R, t, mt in objs], Kl, Light()).depth
+    vis = depth > 0
+    X = (rays[vis] * depth[vis, None] - C) @ Rl.T
+    u = np.rint(Kl[0, 0] * X[:, 0] / X[:, 2] + Kl[0, 2]).astype(np.int64)
+    v = np.rint(Kl[1, 1] * X[:, 1] / X[:, 2] + Kl[1, 2]).astype(np.int64)
+    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    zm = np.zeros(len(X))
+    zm[inside] = zmap[v[inside], u[inside]]
+    texel = dist / f
+    w[vis] = ((zm > 0) & (zm < X[:, 2] - 3.0 * texel)).astype(np.float32)
+    w = cv2.GaussianBlur(w, (0, 0), float(rng.uniform(*penumbra_px)))
+    return (w * float(rng.uniform(*strength))).astype(np.float32)
 
 
 def _table_plane(rng, rays: np.ndarray, up: np.ndarray, ex: np.ndarray, ey: np.ndarray, d: float,

@@ -568,3 +568,68 @@ def test_cli_synth_detail_reaches_the_renderer(tmp_path):
     assert np.abs(ia - ib)[m].mean() > 2 and (ia[far] == ib[far]).all()
     r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "x"), "--detail", "2"])
     assert r.exit_code != 0 and "detail" in r.output and "Traceback" not in r.output, r.output
+
+
+def test_cast_shadows_match_rays_traced_to_the_light():
+    """cast_shadows against rays traced to the light (independent truth, the slab test of a ray against an
+    axis-aligned box, Kay & Kajiya SIGGRAPH 1986): a 120 x 80 x 10 mm plate 200 mm in front of a wall at
+    z = 1000 mm, lit from up-right of the camera; a wall point is shadowed exactly when its ray towards the
+    light meets the plate. Hard edges and full strength here, so the map is 0 or 1; at least
+    99 % of the pixels away (> 1.5 px) from the true shadow's edge agree, and the shadow is there (> 400 px)."""
+    import trimesh
+    from sixd_models.render import Light, NumpyRenderer, mesh_from_trimesh
+    from sixd_models.synth import cast_shadows
+    W, H = 160, 120
+    K = np.array([[400.0, 0, 79.5], [0, 400.0, 59.5], [0, 0, 1]])
+    tm = trimesh.creation.box(extents=(120, 80, 10))
+    plate = mesh_from_trimesh(tm)
+    t = np.array([10.0, -5.0, 800.0])
+    light = Light(direction=(0.25, -0.3, -1.0))
+    vs, us = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([us, vs, np.ones_like(us)], -1) @ np.linalg.inv(K).T
+    depth = np.full((H, W), 1000.0, np.float32)
+    w = cast_shadows(NumpyRenderer(W, H), [(plate, np.eye(3), t)], K, light, depth, rays,
+                     np.random.default_rng(0), penumbra_px=(1e-3, 1e-3), strength=(1.0, 1.0))
+    L = np.asarray(light.direction) / np.linalg.norm(light.direction)
+    X = (rays * 1000.0).reshape(-1, 3)
+    lo, hi = t - np.array([60.0, 40.0, 5.0]), t + np.array([60.0, 40.0, 5.0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a, b = (lo - X) / L, (hi - X) / L
+    near, far = np.minimum(a, b).max(1), np.maximum(a, b).min(1)
+    truth = ((near <= far) & (far > 0)).reshape(H, W)
+    dist_in = cv2.distanceTransform(truth.astype(np.uint8), cv2.DIST_L2, 3)
+    dist_out = cv2.distanceTransform((~truth).astype(np.uint8), cv2.DIST_L2, 3)
+    away = np.maximum(dist_in, dist_out) > 1.5
+    assert truth.sum() > 400 and set(np.unique(w)) <= {0.0, 1.0}
+    assert ((w > 0.5) == truth)[away].mean() >= 0.99
+    assert cast_shadows(NumpyRenderer(W, H), [], K, light, depth, rays, np.random.default_rng(0)).max() == 0
+
+
+def test_shadows_darken_the_same_scenes_and_zero_changes_nothing(scene, tmp_path):
+    """shadows=1: the same scenes (GT, masks) as shadows 0, no pixel brighter, some darker (a table under
+    the targets, where their shadows fall); shadows=0: the images as before, byte for byte; out of range is
+    an error; `sixd synth --shadows` reaches it."""
+    pytest.importorskip("torch")
+    from typer.testing import CliRunner
+    from sixd_cli.main import app
+    generate(MODELS, [9, 1], 2, tmp_path / "s0", seed=3, objects_per_image=(1, 3), n_distractors=(1, 3),
+             shadows=0.0)
+    assert (tmp_path / "s0/train/000000/rgb/000001.png").read_bytes() == \
+        (scene[0] / "train/000000/rgb/000001.png").read_bytes()
+    base = ["synth", MODELS, "--obj", "duck", "--obj", "driller", "--n", "2", "--per-image", "2", "--distractors",
+            "1", "--backend", "numpy", "--seed", "4", "--poses", "tabletop", "--table", "1.0"]
+    for s in ("0", "1"):
+        r = CliRunner().invoke(app, base + ["--out", str(tmp_path / s), "--shadows", s])
+        assert r.exit_code == 0, r.output
+    a, b = (tmp_path / s / "train/000000" for s in ("0", "1"))
+    assert (a / "scene_gt.json").read_text() == (b / "scene_gt.json").read_text()
+    dark = 0
+    for im in range(2):
+        assert all((cv2.imread(str(a / f"mask_visib/{im:06d}_{i:06d}.png")) ==
+                    cv2.imread(str(b / f"mask_visib/{im:06d}_{i:06d}.png"))).all() for i in range(2))
+        ia, ib = (cv2.imread(str(d / f"rgb/{im:06d}.png")).astype(int) for d in (a, b))
+        assert (ib <= ia + 12).all()       # the sensor noise is added after the shading: a little either way
+        dark += int(((ia - ib).mean(-1) > 20).sum())
+    assert dark > 200, dark
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "x"), "--shadows", "1.5"])
+    assert r.exit_code != 0 and "shadows" in r.output and "Traceback" not in r.output, r.output
