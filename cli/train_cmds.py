@@ -122,6 +122,8 @@ def synth(
                                  "fixed to its surface (noise at 1.5-12 mm, finer in px the farther it is)."),
     shadows: float = typer.Option(0.0, "--shadows", help="Probability (0-1) that an image's shapes cast shadows "
                                   "from its light onto one another, themselves and the table (a shadow map)."),
+    plain_clutter: float = typer.Option(0.0, "--plain-clutter", help="Probability (0-1) that a clutter shape or "
+                                        "front occluder keeps a plain colour instead of a photo texture."),
 ):
     """Render synthetic training images in BOP format (rgb, depth, mask_visib, scene_gt*, camera)."""
     def go():
@@ -139,7 +141,7 @@ def synth(
                      n_distractors=(0, distractors), backend=backend, split=split, backgrounds_dir=backgrounds, poses=poses,
                      cluster=cluster, clutter=(0, clutter), photo_fraction=photo_fraction, occluders=occluders,
                      distractor_meshes=distractor_meshes, table=table, confusers=confusers, harsh_light=harsh_light,
-                     detail=detail, shadows=shadows, progress=lambda i, tot: pg.update(task, completed=i))
+                     detail=detail, shadows=shadows, plain_clutter=plain_clutter, progress=lambda i, tot: pg.update(task, completed=i))
         console.print(f"{n} images written under {out}")
         if split == "test":
             from sixd_models.synth import write_test_files

@@ -463,7 +463,7 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
              split: str = "train", poses: str = "uniform", cluster: float = 0.0, clutter=(0, 0),
              photo_fraction: float = 0.5, occluders: float = 0.0, distractor_meshes=None,
              table: float = 0.0, confusers: float = 0.0, harsh_light: float = 0.0,
-             detail: float = 0.0, shadows: float = 0.0) -> dict:
+             detail: float = 0.0, shadows: float = 0.0, plain_clutter: float = 0.0) -> dict:
     """Render n_images synthetic BOP images of the objects obj_ids (BOP ids, models_dir/obj_XXXXXX.ply).
 
     K: (3,3) intrinsics (default LM-O), image width x height px. dist_range_mm: (min, max) depth of
@@ -508,6 +508,10 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
     taking 55-95 % of the direct light), as every real object on a lit table has and a PBR render draws.
     Drawn from a stream of its own, so the scenes are those of shadows 0; 0: the output is as before, byte
     for byte.
+    plain_clutter: probability that each clutter shape and front occluder keeps a plain colour (a random tint
+    of its white or two-tone albedo, under the scene's light) instead of a photo texture, as the painted and
+    plastic things that stand beside and in front of LM-O's objects are. Drawn from a stream of its own,
+    so the scenes are those of plain_clutter 0; 0: the output is as before, byte for byte.
 
     Writes out_dir/camera.json and out_dir/train/{scene_id:06d}/ (BOP layout; depth uint16 mm,
     depth_scale 1). scene_gt_info: bbox_obj from the full silhouette (may extend past the image),
@@ -544,6 +548,8 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
         raise SixdError(f"detail must be a probability in [0, 1], got {detail}")
     if not 0.0 <= float(shadows) <= 1.0:
         raise SixdError(f"shadows must be a probability in [0, 1], got {shadows}")
+    if not 0.0 <= float(plain_clutter) <= 1.0:
+        raise SixdError(f"plain_clutter must be a probability in [0, 1], got {plain_clutter}")
     if table > 0 and poses != "tabletop":
         raise SixdError("a table plane needs --poses tabletop (the camera must look down at a table)")
     zmin, zmax = (float(x) for x in dist_range_mm)
@@ -601,6 +607,10 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
                     light = _harsh_light(rng)
                 if detail > 0:
                     targets = _with_detail(np.random.default_rng([seed, scene_id, im_id, 4_000_037]), targets, detail)
+                textured = list(range(len(clutter_objs)))
+                if plain_clutter > 0 and clutter_objs:
+                    clutter_objs, textured = _plain_clutter(np.random.default_rng([seed, scene_id, im_id, 6_000_029]),
+                                                            clutter_objs, float(plain_clutter))
                 objs = [(meshes[o], R, t, m) for o, R, t, m in targets] + distractors + clutter_objs
                 out = renderer.render(objs, K, light)
                 infos = []
@@ -639,7 +649,7 @@ def generate(models_dir, obj_ids: list[int], n_images: int, out_dir, seed: int =
             fg = out.inst >= 0
             img[fg] = out.rgb[fg]
             if clutter_objs:
-                _texture_clutter(rng, img, out, backgrounds, range(len(objs) - len(clutter_objs), len(objs)))
+                _texture_clutter(rng, img, out, backgrounds, [len(objs) - len(clutter_objs) + j for j in textured])
             img = _postprocess(rng, img, noise_bank)
             depth = np.clip(np.rint(out.depth), 0, 65535).astype(np.uint16)
             name = f"{im_id:06d}"
@@ -769,6 +779,19 @@ def _sample_front_occluders(rng, library, meshes, targets, p: float, K):
         out.append((mesh, s * random_rotation(rng), t, Material(color_gain=(g, g, g), specular=float(rng.uniform(0, 0.3)),
                                                                shininess=float(rng.uniform(5, 60)))))
     return out
+
+
+def _plain_clutter(rng, clutter_objs, p: float):
+    """(clutter_objs with, for each with probability p, its Material's colour gain a random tint U(0.05, 1) per
+    channel, [indices of the others]: the shapes `_texture_clutter` is to give a photo texture)."""
+    out, textured = [], []
+    for j, (m, R, t, mat) in enumerate(clutter_objs):
+        if rng.random() < p:
+            mat = replace(mat, color_gain=tuple(float(x) for x in rng.uniform(0.05, 1.0, 3)))
+        else:
+            textured.append(j)
+        out.append((m, R, t, mat))
+    return out, textured
 
 
 def _rest_on_table(targets, meshes, up: np.ndarray):

@@ -633,3 +633,33 @@ def test_shadows_darken_the_same_scenes_and_zero_changes_nothing(scene, tmp_path
     assert dark > 200, dark
     r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "x"), "--shadows", "1.5"])
     assert r.exit_code != 0 and "shadows" in r.output and "Traceback" not in r.output, r.output
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "y"), "--plain-clutter", "2"])   # reaches generate
+    assert r.exit_code != 0 and "plain_clutter" in r.output and "Traceback" not in r.output, r.output
+
+
+def test_plain_clutter_tints_the_shapes_it_keeps_from_the_photo_textures(scene, tmp_path):
+    """_plain_clutter: p = 1 tints every shape (its colour gain a new U(0.05, 1) tint) and leaves none to
+    photo-texture, p = 0 changes nothing and textures all; through generate the scenes (GT, masks) are
+    those of 0, the images differ, and 0 gives the images as before, byte for byte."""
+    from sixd_models.render import Material
+    from sixd_models.synth import _plain_clutter
+    objs = [(None, np.eye(3), np.zeros(3), Material(color_gain=(1.1, 1.1, 1.1))) for _ in range(5)]
+    same, tex = _plain_clutter(np.random.default_rng(0), objs, 0.0)
+    assert tex == [0, 1, 2, 3, 4] and all(a[3] == b[3] for a, b in zip(same, objs))
+    plain, tex = _plain_clutter(np.random.default_rng(0), objs, 1.0)
+    assert tex == [] and all(0.05 <= g <= 1.0 for o in plain for g in o[3].color_gain)
+    assert len({o[3].color_gain for o in plain}) == 5
+    generate(MODELS, [9, 1], 2, tmp_path / "p0", seed=3, objects_per_image=(1, 3), n_distractors=(1, 3),
+             plain_clutter=0.0)
+    assert (tmp_path / "p0/train/000000/rgb/000001.png").read_bytes() == \
+        (scene[0] / "train/000000/rgb/000001.png").read_bytes()
+    kw = dict(seed=5, objects_per_image=(2, 2), n_distractors=(0, 0), clutter=(4, 4), backend="numpy",
+              backgrounds_dir=None, photo_fraction=0.0)
+    generate(MODELS, [9, 8], 2, tmp_path / "a", plain_clutter=0.0, **kw)
+    generate(MODELS, [9, 8], 2, tmp_path / "b", plain_clutter=1.0, **kw)
+    a, b = tmp_path / "a/train/000000", tmp_path / "b/train/000000"
+    assert (a / "scene_gt.json").read_text() == (b / "scene_gt.json").read_text()
+    assert (a / "mask_visib/000000_000000.png").read_bytes() == (b / "mask_visib/000000_000000.png").read_bytes()
+    assert (a / "rgb/000000.png").read_bytes() != (b / "rgb/000000.png").read_bytes()
+    with pytest.raises(SixdError, match="plain_clutter"):
+        generate(MODELS, [9], 1, tmp_path / "x", plain_clutter=2.0)
