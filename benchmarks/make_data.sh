@@ -7,7 +7,7 @@
 #
 #   bash benchmarks/make_data.sh splits OUT_DIR [MODELS_DIR]   # the 6 held-out splits, about 6 min on 2 cores
 #   bash benchmarks/make_data.sh train OUT_DIR [MODELS_DIR]    # lmo8's and the detector's training renders, about 2 h
-#   bash benchmarks/make_data.sh study OUT_DIR [MODELS_DIR]    # the renders of the stops' studies not shipped (tp, tq, tq_test, tsc_test, th_test, thl, td_test, thd)
+#   bash benchmarks/make_data.sh study OUT_DIR [MODELS_DIR]    # the renders of the stops' studies not shipped (tp, tq, tq_test, tsc_test, th_test, thl, td_test, thd, tsh_test, ttb_test, ttbs_test, tlp_test, top_test)
 #   DRY=1 bash benchmarks/make_data.sh train OUT_DIR           # print the commands only
 #
 # Needs the `train` extra (sixd synth), OUT_DIR/bg (`python -m sixd_models.backgrounds`, README) and,
@@ -58,6 +58,17 @@ elif [ "$WHAT" = study ]; then
   scene thd 0 --n 3000 --seed 161 --harsh-light 0.5 --detail 0.5
   scene thd 1 --n 1500 --seed 173 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.5 --harsh-light 0.5 --detail 0.5
   scene thd 2 --n 1500 --seed 163 --cluster 0.7 --harsh-light 0.5 --detail 0.5
+  # cast shadows and plain-coloured clutter (stop 46): the same scenes with and without each
+  split tsh_test  --n 300 --seed 779 --shadows 1.0                                        # tt_test's, shadowed
+  split ttb_test  --n 200 --seed 1003 --table 1.0 --cluster 0.7                           # on a table plane
+  split ttbs_test --n 200 --seed 1003 --table 1.0 --cluster 0.7 --shadows 1.0              # the same, shadowed
+  split tlp_test  --n 200 --seed 787 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --plain-clutter 1.0   # tl_test's
+  split top_test  --n 200 --seed 991 --cluster 0.7 --clutter 12 --photo-fraction 0.8 --occluders 0.7 --plain-clutter 1.0  # tto_test's
+  # the pilot's renders (stop 46): thl's three recipes and seeds on a table plane (0.8) with shadows (0.8)
+  T="--table 0.8 --shadows 0.8"
+  scene tss 0 --n 3000 --seed 161 $T
+  scene tss 1 --n 1500 --seed 173 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.5 --distractor-meshes $D/meshes $T
+  scene tss 2 --n 1500 --seed 163 --cluster 0.7 $T
 else
   for s in 0 1 2; do scene tt9 $s --n 3000 --seed 61; done                                 # tabletop
   scene tt9c 0 --n 2500 --seed 63 --cluster 0.7                                            # targets hiding each other
