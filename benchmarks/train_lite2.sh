@@ -15,6 +15,9 @@
 #
 # rule: `sixd bop` with heatmap argmax, 1 view, no refinement (the render splits from their GT boxes, the
 # photographs from CosyPose's), `sixd eval`; one line a TAG in $RUN/ev/summary.txt (ADD(-S) % at 0.1 d).
+# Other runs of the same shape take CONFIG (lite2), FREEZE (4), SEED (41) and DATA (the stage-1 and stage-2
+# renders: "$D/tt9 $D/tq"), e.g. stop 46's plan, lite on shadowed tables from ImageNet:
+#   CONFIG=lite FREEZE=3 DATA="$D/tss $D/tss2" RUN=/work/runs/lmo9 ITERS=20000 bash benchmarks/train_lite2.sh train
 # Settings (environment): D data (/work/data), RUN run folder (/work/runs/lite2), M LM-O models
 # (../shared/data/lmo/models), ITERS (12000), FT_ITERS (6000), S2_ITERS (600), SRC ($RUN/run). Stage 1 is fp32 (`--no-bf16`: bf16 is slower
 # on CPUs without AMX) at 0.29-0.85 s a step of 32 ROIs on 2 cores (1-2.8 h; 79 min on the machine of stop 42).
@@ -24,6 +27,7 @@ D=${D:-/work/data}; RUN=${RUN:-/work/runs/lite2}; M=${M:-$ROOT/../shared/data/lm
 LMO=$ROOT/../shared/data/lmo
 OBJ="--obj ape --obj can --obj cat --obj driller --obj duck --obj eggbox --obj glue --obj holepuncher"
 SRC=${SRC:-$RUN/run}    # the run that stage2, snap and bundle take (SRC=$RUN/ft: the fine-tune)
+CONFIG=${CONFIG:-lite2}; FREEZE=${FREEZE:-4}; SEED=${SEED:-41}; DATA=${DATA:-"$D/tt9 $D/tq"}
 WHAT=${1:-}
 usage() { echo "usage: train_lite2.sh train|finetune|stage2|snap TAG|bundle DIR|rule TAG BUNDLES_DIR|full TAG BUNDLES_DIR [FLAG...]"; exit 2; }
 case "$WHAT" in snap|bundle) [ -n "${2:-}" ] || usage;; rule|full) [ -n "${3:-}" ] || usage;; train|finetune|stage2) ;; *) usage;; esac
@@ -31,24 +35,24 @@ mkdir -p "$RUN"
 case "$WHAT" in
 train)
   X=; [ -f "$RUN/run/stage1.pt" ] && X=--resume
-  sixd train "$D/tt9" "$D/tq" $OBJ --models-dir "$M" --out "$RUN/run" --config lite2 --stage 1 \
-    --stage1-iters "${ITERS:-12000}" --batch 32 --seed 41 --occlude 0.3 --min-visib 0.15 --no-bf16 --freeze-blocks 4 $X ;;
+  sixd train $DATA $OBJ --models-dir "$M" --out "$RUN/run" --config "$CONFIG" --stage 1 \
+    --stage1-iters "${ITERS:-12000}" --batch 32 --seed "$SEED" --occlude 0.3 --min-visib 0.15 --no-bf16 --freeze-blocks "$FREEZE" $X ;;
 finetune)   # lmo8's occlusion fine-tune (ft3) on the lite2 network: tt9, tt9c, tl, tto (make_data.sh train) + tq
   if [ -f "$RUN/ft/stage1.pt" ]; then X=(--resume); else X=(--init-from "$RUN/run/stage1.pt"); fi
-  sixd train "$D/tt9" "$D/tt9c" "$D/tl" "$D/tto" "$D/tq" $OBJ --models-dir "$M" --out "$RUN/ft" --config lite2 --stage 1 \
+  sixd train "$D/tt9" "$D/tt9c" "$D/tl" "$D/tto" "$D/tq" $OBJ --models-dir "$M" --out "$RUN/ft" --config "$CONFIG" --stage 1 \
     --stage1-iters "${FT_ITERS:-6000}" --lr 1e-4 --batch 32 --seed 1 --occlude 0.3 --min-visib 0.15 --no-bf16 \
-    --freeze-blocks 4 "${X[@]}" ;;
+    --freeze-blocks "$FREEZE" "${X[@]}" ;;
 stage2)
   X=; [ -f "$SRC/stage2.pt" ] && X=--resume
-  sixd train "$D/tt9" "$D/tq" $OBJ --models-dir "$M" --out "$SRC" --config lite2 --stage 2 \
+  sixd train $DATA $OBJ --models-dir "$M" --out "$SRC" --config "$CONFIG" --stage 2 \
     --stage2-iters "${S2_ITERS:-600}" --lr 1e-3 --batch 32 --min-visib 0.15 --no-bf16 \
     --step-anchor --stage2-loss l1 --stage2-last-fraction 0.5 $X ;;
 snap)
   T=$2; S=$RUN/snaps/$T; rm -rf "$S"; mkdir -p "$S/run"
   cp "$SRC/stage1.pt" "$S/run/"; cp "$SRC/"*.json "$S/run/" 2>/dev/null || true
-  sixd train "$D/tq" $OBJ --models-dir "$M" --out "$S/run" --config lite2 --stage 2 --stage2-iters 1 --batch 8 \
+  sixd train ${DATA##* } $OBJ --models-dir "$M" --out "$S/run" --config "$CONFIG" --stage 2 --stage2-iters 1 --batch 8 \
     --no-bf16 > "$S/stage2.log" 2>&1
-  sixd export "$S/run/stage2.pt" --out "$S/b/lite2" --default-mode heatmap --views 1 > "$S/export.log" 2>&1
+  sixd export "$S/run/stage2.pt" --out "$S/b/$CONFIG" --default-mode heatmap --views 1 > "$S/export.log" 2>&1
   echo "$S/b" ;;
 bundle)
   O=$2
