@@ -18,7 +18,7 @@
 # Settings (environment): TRAIN_S stage-1 seconds after the speed pilot (default 300, and never more
 # than leaves RESERVE_S (90) for stage 2 and the export inside TOTAL_S (540) from the start), PROCS render
 # processes (14), N_PER_PROC images each (150), BATCH (64), LR (2e-4), INIT (sixd_infer/bundles/lmo8),
-# SEED (11), SYNTH_X (more `sixd synth` options for every scene, e.g. "--table 0.8 --shadows 0.8", the scenes of stop 46's pilot that moved the photographs' depth),
+# SEED (11), SYNTH_X (more `sixd synth` options for every scene, e.g. "--table 0.8", the table scenes of stop 46's pilot that moved the photographs' depth),
 # TRAIN_X (more `sixd train` options, e.g. "--surface 0.5"), DEVICE (cuda), S2_ITERS stage-2 iterations from the start's denoiser (0: keep it as it
 # is, the default), S2_LR (2e-4), CONFIG (lite; lite2 for EfficientNet-Lite2); INIT=none trains from ImageNet
 # (stage 1 at LR 1e-3 unless given, stage 2 from scratch for S2_ITERS, default then 1000); for run-detector DBATCH (32), DLR (1e-4), DINIT

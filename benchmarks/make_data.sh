@@ -69,10 +69,13 @@ elif [ "$WHAT" = study ]; then
   scene tss 0 --n 3000 --seed 161 $T
   scene tss 1 --n 1500 --seed 173 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.5 --distractor-meshes $D/meshes $T
   scene tss 2 --n 1500 --seed 163 --cluster 0.7 $T
-  # more of them with fresh seeds, for an 8-object run from ImageNet (train_lite2.sh's CONFIG=lite plan)
-  scene tss2 0 --n 3000 --seed 261 $T
-  scene tss2 1 --n 1500 --seed 273 --cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.5 --distractor-meshes $D/meshes $T
-  scene tss2 2 --n 1500 --seed 263 --cluster 0.7 $T
+  # the same without the shadows (the same scenes: the pilot that showed it is the table), and more of those with
+  # fresh seeds, for an 8-object run from ImageNet (train_lite2.sh's CONFIG=lite plan)
+  for n in tst:161:173:163 tst2:261:273:263; do IFS=: read -r N A B C2 <<< "$n"
+    scene $N 0 --n 3000 --seed $A --table 0.8
+    scene $N 1 --n 1500 --seed $B --cluster 0.5 --clutter 12 --photo-fraction 0.8 --occluders 0.5 --distractor-meshes $D/meshes --table 0.8
+    scene $N 2 --n 1500 --seed $C2 --cluster 0.7 --table 0.8
+  done
 else
   for s in 0 1 2; do scene tt9 $s --n 3000 --seed 61; done                                 # tabletop
   scene tt9c 0 --n 2500 --seed 63 --cluster 0.7                                            # targets hiding each other

@@ -16,8 +16,8 @@
 # rule: `sixd bop` with heatmap argmax, 1 view, no refinement (the render splits from their GT boxes, the
 # photographs from CosyPose's), `sixd eval`; one line a TAG in $RUN/ev/summary.txt (ADD(-S) % at 0.1 d).
 # Other runs of the same shape take CONFIG (lite2), FREEZE (4), SEED (41) and DATA (the stage-1 and stage-2
-# renders: "$D/tt9 $D/tq"), e.g. stop 46's plan, lite on shadowed tables from ImageNet:
-#   CONFIG=lite FREEZE=3 DATA="$D/tss $D/tss2" RUN=/work/runs/lmo9 ITERS=20000 bash benchmarks/train_lite2.sh train
+# renders: "$D/tt9 $D/tq"), e.g. stop 46's plan, lite on table renders from ImageNet (make_data.sh study: tst, tst2):
+#   CONFIG=lite FREEZE=3 DATA="$D/tst $D/tst2" RUN=/work/runs/lmo9 ITERS=20000 bash benchmarks/train_lite2.sh train
 # Settings (environment): D data (/work/data), RUN run folder (/work/runs/lite2), M LM-O models
 # (../shared/data/lmo/models), ITERS (12000), FT_ITERS (6000), S2_ITERS (600), SRC ($RUN/run). Stage 1 is fp32 (`--no-bf16`: bf16 is slower
 # on CPUs without AMX) at 0.29-0.85 s a step of 32 ROIs on 2 cores (1-2.8 h; 79 min on the machine of stop 42).
