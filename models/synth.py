@@ -852,7 +852,8 @@ def cast_shadows(renderer, objects, K, light: Light, depth: np.ndarray, rays: np
     L = _light_vec(light)
     cen = np.array([R @ m.center + t for m, R, t, _ in objs])
     c0 = cen.mean(0)
-    rs = float(max(np.linalg.norm(c - c0) + m.radius for c, (m, _, _, _) in zip(cen, objs)))
+    rs = float(max(np.linalg.norm(c - c0) + np.linalg.norm(R, 2) * m.radius          # R may carry a scale
+                   for c, (m, R, _, _) in zip(cen, objs)))
     dist = 50.0 * rs
     C = c0 + dist * L
     zl = -L

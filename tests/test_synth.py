@@ -603,6 +603,10 @@ def test_cast_shadows_match_rays_traced_to_the_light():
     assert truth.sum() > 400 and set(np.unique(w)) <= {0.0, 1.0}
     assert ((w > 0.5) == truth)[away].mean() >= 0.99
     assert cast_shadows(NumpyRenderer(W, H), [], K, light, depth, rays, np.random.default_rng(0)).max() == 0
+    unit = mesh_from_trimesh(trimesh.creation.box(extents=(1, 1, 1)))       # scaled through R, as the distractors are
+    w2 = cast_shadows(NumpyRenderer(W, H), [(unit, np.diag([120.0, 80.0, 10.0]), t)], K, light, depth, rays,
+                      np.random.default_rng(0), penumbra_px=(1e-3, 1e-3), strength=(1.0, 1.0))
+    assert ((w2 > 0.5) == truth)[away].mean() >= 0.99
 
 
 def test_shadows_darken_the_same_scenes_and_zero_changes_nothing(scene, tmp_path):
