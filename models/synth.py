@@ -866,9 +866,10 @@ def cast_shadows(renderer, objects, K, light: Light, depth: np.ndarray, rays: np
     zmap = renderer.render([(m, Rl @ R, Rl @ (t - C), mt) for m, R, t, mt in objs], Kl, Light()).depth
     vis = depth > 0
     X = (rays[vis] * depth[vis, None] - C) @ Rl.T
-    u = np.rint(Kl[0, 0] * X[:, 0] / X[:, 2] + Kl[0, 2]).astype(np.int64)
-    v = np.rint(Kl[1, 1] * X[:, 1] / X[:, 2] + Kl[1, 2]).astype(np.int64)
-    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    z = np.maximum(X[:, 2], 1e-6)                              # a far table point may lie behind the light's pinhole
+    u = np.rint(Kl[0, 0] * X[:, 0] / z + Kl[0, 2]).astype(np.int64)
+    v = np.rint(Kl[1, 1] * X[:, 1] / z + Kl[1, 2]).astype(np.int64)
+    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (X[:, 2] > 0)
     zm = np.zeros(len(X))
     zm[inside] = zmap[v[inside], u[inside]]
     texel = dist / f
