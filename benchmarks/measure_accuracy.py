@@ -13,7 +13,11 @@ default CosyPose detections of ../shared/data/lmo. The record keeps, per object 
 figures of the bundle's own translation (chosen on the synthetic split, see --choose) under
 "heatmap" / "diffusion", and every translation's under "by_translation"; the heatmap path runs the
 bundle's test-time views (manifest `views`, recorded as "heatmap_views"), the diffusion path its
-`diffusion_views` and DDIM steps (recorded as "diffusion_views", "ddim_steps").
+`diffusion_views` and DDIM steps (recorded as "diffusion_views", "ddim_steps"). These records are the
+network's own poses: where the bundle refines on edges by default they are measured with `--no-refine`.
+A bundle with edge refinement also gets the default path's records, in its default mode: "edges" (the
+photo's edges alone: synthetic `detections_gt.json`, real `--no-masks`) and "edges_masks" (along each
+detection's mask: synthetic `detections_gt_masks.json` of `sixd synth --split test`, real the CosyPose masks).
 """
 from __future__ import annotations
 
@@ -30,12 +34,18 @@ REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo"
 REAL_DETS = "detections/cosypose-maskrcnn-pbr_lmo-test.json"
 
 
-def measure(bundle: Path, root: Path, dets: Path, diffusion: bool, translation: str, int8: bool) -> dict:
-    """{obj_name: eval figures} and the mean, for one split, mode and translation."""
+EDGES_DESC = "edges (the bundle's meshes), on by default"
+MASKS_DESC = ("edges along each detection's visible mask (its outline moved onto the photo's edges), the diffusion and "
+              "the heatmap poses both refined, the one more on the mask kept; on by default where the detections have masks")
+
+
+def measure(bundle: Path, root: Path, dets: Path, diffusion: bool | None, translation: str | None, int8: bool,
+            refine: bool = False, masks: bool = True) -> dict:
+    """{obj_name: eval figures} and the mean, for one split, mode and translation (None: the bundle's)."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "r.csv"
         run_bop(root, dets, out, model_dir=bundle.parent, diffusion=diffusion, translation=translation,
-                precision="int8" if int8 else "fp32")
+                precision="int8" if int8 else "fp32", refine=refine, masks=masks)
         e = evaluate(out, root)
     return {o["name"]: {k: o[k] for k in ("add_s_01d", "auc_add_s", "n_targets", "n_missing")}
             for o in e["objects"].values()} | {"_mean": e["mean"]["add_s_01d"]}
@@ -47,6 +57,8 @@ def main() -> None:
     ap.add_argument("--synthetic", type=Path, required=True, help="held-out `sixd synth --split test` root")
     ap.add_argument("--synthetic-desc", default="held-out synthetic split")
     ap.add_argument("--real", type=Path, default=REAL)
+    ap.add_argument("--real-detections", type=Path, default=None,
+                    help=f"the real split's detections (default: REAL/{REAL_DETS}, with masks)")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--int8", action="store_true", help="the bundle is an int8 variant")
     ap.add_argument("--translations", default=",".join(TRANSLATIONS))
@@ -55,8 +67,9 @@ def main() -> None:
     names = [o.obj_name for o in b.manifest.objects]
     has_size = b.manifest.model_config.get("size_head", False)
     trs = [t for t in a.translations.split(",") if t == "pnp" or has_size]
+    real_dets = a.real_detections or a.real / REAL_DETS
     splits = {"synthetic": (a.synthetic, a.synthetic / "detections_gt.json", a.synthetic_desc + ", GT visible boxes"),
-              "real_lmo": (a.real, a.real / REAL_DETS, "the 100 real LM-O photographs in ../shared/data/lmo, "
+              "real_lmo": (a.real, real_dets, "the 100 real LM-O photographs in ../shared/data/lmo, "
                                                       "BOP'22 default CosyPose detections")}
     figures = {}
     for split, (root, dets, _) in splits.items():
@@ -70,6 +83,24 @@ def main() -> None:
                   figures[("synthetic", "diffusion", t)]["_mean"])
     best_mode = max(("heatmap", "diffusion"), key=lambda m: figures[("synthetic", m, best_tr)]["_mean"])
     flag = " --int8" if a.int8 else ""
+    refines = bool(b.manifest.edges.get("refine"))
+    own = " --no-refine" if refines else ""
+    # the default path (the bundle's mode, translation and refinement) where the bundle refines on edges
+    default_path = {}
+    if refines:
+        mode = b.manifest.default_mode
+        masked = {"synthetic": a.synthetic / "detections_gt_masks.json", "real_lmo": real_dets}
+        for split, (root, dets, _) in splits.items():
+            for key, d, use_masks, extra in (("edges", dets, False, " --no-masks" if split == "real_lmo" else ""),
+                                             ("edges_masks", masked[split], True, "")):
+                if not d.exists():
+                    print(f"{split:9s} {key}: {d} is not there; not measured", flush=True)
+                    continue
+                r = measure(a.bundle, root, d, None, None, a.int8, refine=True, masks=use_masks)
+                default_path[(split, key)] = (r, mode, f"sixd bop {root} --detections {d} --out r.csv{extra}{flag}; "
+                                                       f"sixd eval r.csv --dataset {root}")
+                print(f"{split:9s} {key:12s} {mode:9s} mean {r['_mean']:5.1f}  " +
+                      " ".join(f"{n} {r[n]['add_s_01d']:.1f}" for n in names if n in r), flush=True)
     # int8 kernels differ by CPU (onnxruntime's u8s8 paths without VNNI saturate), so the record says where
     from sixd_export.bench import machine_info
     mi = machine_info()
@@ -79,7 +110,7 @@ def main() -> None:
         acc[n] = {}
         for split, (root, dets, desc) in splits.items():
             rec = {"data": desc, "command": f"sixd bop {root} --detections {dets} --out r.csv [--no-diffusion|--diffusion]"
-                                            f" --translation {best_tr}{flag}; sixd eval r.csv --dataset {root}",
+                                            f" --translation {best_tr}{own}{flag}; sixd eval r.csv --dataset {root}",
                    "translation": best_tr, "heatmap_views": b.manifest.views,
                    "diffusion_views": b.manifest.diffusion_views, "ddim_steps": b.manifest.diffusion["ddim_steps"],
                    "cpu": cpu}
@@ -88,8 +119,13 @@ def main() -> None:
                     rec[mode] = figures[(split, mode, best_tr)][n]
             rec["by_translation"] = {f"{mode}/{t}": round(figures[(split, mode, t)][n]["add_s_01d"], 2)
                                      for mode in ("heatmap", "diffusion") for t in trs if n in figures[(split, mode, t)]}
+            for key in ("edges", "edges_masks"):
+                if (split, key) in default_path and n in default_path[(split, key)][0]:
+                    r, mode, cmd = default_path[(split, key)]
+                    rec[key] = {mode: r[n], "command": cmd, "refine": EDGES_DESC if key == "edges" else MASKS_DESC}
             acc[n][split] = rec
     summary = {f"{s}/{m}/{t}": round(float(v["_mean"]), 2) for (s, m, t), v in figures.items()}
+    summary |= {f"{s}/{k}": round(float(v[0]["_mean"]), 2) for (s, k), v in default_path.items()}
     a.out.write_text(json.dumps(acc, indent=1))
     side = a.out.with_suffix(".summary.json")
     side.write_text(json.dumps({"chosen": {"translation": best_tr, "default_mode": best_mode}, "means": summary}, indent=1))
