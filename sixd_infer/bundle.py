@@ -527,9 +527,20 @@ def load_detector_bundle(path: Path | str, verify: bool = True) -> DetectorBundl
 
 def model_dirs(extra: Path | str | None = None) -> list[Path]:
     """Where bundles are looked up by object: the given dir, $SIXD_MODEL_DIR (os.pathsep list), shipped.
-    A SixdError when the given dir is not a folder (the lookup would quietly fall back to the others)."""
-    if extra and not Path(extra).is_dir():
-        raise SixdError(f"--model-dir {extra}: no such folder; give the folder that holds the bundles")
+    A SixdError when the given dir is not a folder, is a bundle itself, or holds no readable bundle (the
+    lookup would quietly fall back to the others: the shipped models would answer for it)."""
+    if extra:
+        ex = Path(extra)
+        if not ex.is_dir():
+            raise SixdError(f"--model-dir {extra}: no such folder; give the folder that holds the bundles")
+        pose, notes, dets = _scan(ex)
+        if not pose and not dets:
+            if (ex / MANIFEST).exists():
+                raise SixdError(f"--model-dir {extra} is a bundle, not a folder of bundles: give the folder that "
+                                f"holds it ({ex.absolute().parent})")
+            why = f" ({notes[0]})" if notes else ""
+            raise SixdError(f"--model-dir {extra} holds no readable bundle{why}: give the folder that holds the "
+                            "bundles (`sixd export … --out FOLDER/NAME`)")
     dirs = [Path(extra)] if extra else []
     dirs += [Path(p) for p in os.environ.get("SIXD_MODEL_DIR", "").split(os.pathsep) if p]
     return dirs + [SHIPPED_DIR]

@@ -237,6 +237,11 @@ CASES = [
     ("--model-dir missing", lambda c: c.predict(None, None, BOX, "--model-dir", str(c.dir / "none")),
      "no such folder", 1),
     ("bop --model-dir missing", lambda c: c.bop(None, "--model-dir", str(c.dir / "none")), "no such folder", 1),
+    # nor one that holds no bundle, or one given the bundle itself in place of its folder
+    ("--model-dir empty", lambda c: (c.dir / "e").mkdir(exist_ok=True) or c.predict(None, None, BOX, "--model-dir", str(c.dir / "e")),
+     "holds no readable bundle", 1),
+    ("bop --model-dir a bundle", lambda c: c.bop(None, "--model-dir", str(REPO / "sixd_infer" / "bundles" / "lmo8")),
+     "is a bundle, not a folder of bundles", 1),
     # flags and outputs
     ("--samples 1e6", lambda c: c.predict(None, None, BOX, "--samples", "1000000"), "--samples must be in 1..64", 1),
     ("--steps 0", lambda c: c.predict(None, None, BOX, "--steps", "0"), "--steps must be in 1..", 1),

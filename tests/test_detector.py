@@ -32,6 +32,7 @@ from sixd_infer.verify import REFINE, blend_boxes, heatmap_confidence, pose_box
 REPO = Path(__file__).resolve().parents[1]
 DUCK = REPO / "tests" / "data" / "duck_manifest.json"             # a single-object v2 pose manifest
 EXAMPLE = REPO / "examples" / "eggbox"
+LMO8_DIR = REPO / "sixd_infer" / "bundles" / "lmo8"
 W, H, S = 320, 240, 8                      # graph input px and stride: 40 x 30 cells
 runner = CliRunner()
 
@@ -412,8 +413,9 @@ def test_predict_object_not_found_and_no_detector(eggbox_detector, tmp_path, mon
     args = ["predict", str(EXAMPLE / "000000.png"), "--camera", str(EXAMPLE / "camera.json")]
     r = runner.invoke(app, args + ["--obj", "duck", "--model-dir", str(eggbox_detector.parent)])
     _one_line_error(r, "no duck found", "--bbox")
-    (tmp_path / "empty").mkdir()
-    r = runner.invoke(app, args + ["--obj", "eggbox", "--model-dir", str(tmp_path / "empty")])
+    (tmp_path / "poses").mkdir()      # a folder with the pose bundle and no detector
+    (tmp_path / "poses" / "lmo8").symlink_to(LMO8_DIR)
+    r = runner.invoke(app, args + ["--obj", "eggbox", "--model-dir", str(tmp_path / "poses")])
     _one_line_error(r, "no box", "no detector is installed", "--bbox")
 
 
@@ -438,8 +440,10 @@ def test_bop_without_detections_runs_the_detector(eggbox_detector, lmo_root, tmp
     with pytest.raises(SixdError, match="other settings.*verify"):       # a resume without verification: refused
         run_bop(lmo_root, None, out, objects="eggbox", model_dir=eggbox_detector.parent, limit=2, threads=1,
                 resume=True, verify=False)
+    (tmp_path / "poses").mkdir()      # a folder with the pose bundle and no detector
+    (tmp_path / "poses" / "lmo8").symlink_to(LMO8_DIR)
     r = runner.invoke(app, ["bop", str(lmo_root), "--out", str(tmp_path / "r2.csv"), "--objects", "eggbox",
-                            "--model-dir", str(tmp_path), "--limit", "1"])
+                            "--model-dir", str(tmp_path / "poses"), "--limit", "1"])
     _one_line_error(r, "no detector is installed")
     # --int8: the int8 pose bundle and the int8 detector, never the fp32 detector beside it
     import shutil
