@@ -267,6 +267,7 @@ def test_lookup_never_takes_a_detector_for_a_pose_bundle(model_dir, no_shipped_d
 def test_no_detector_installed(tmp_path, monkeypatch, no_shipped_detector):
     monkeypatch.delenv("SIXD_MODEL_DIR", raising=False)
     clear_index()
+    (tmp_path / "lmo8").symlink_to(LMO8_DIR)     # a lookup folder with a pose bundle and no detector
     with pytest.raises(SixdError, match="no detector is installed"):
         Detector.from_bundle(None, tmp_path)
 
