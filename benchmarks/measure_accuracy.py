@@ -86,9 +86,9 @@ def main() -> None:
     refines = bool(b.manifest.edges.get("refine"))
     own = " --no-refine" if refines else ""
     # the default path (the bundle's mode, translation and refinement) where the bundle refines on edges
-    default_path = {}
+    default_path = {}           # (split, key) -> (figures, command), in the bundle's default mode
+    default_mode = b.manifest.default_mode
     if refines:
-        mode = b.manifest.default_mode
         masked = {"synthetic": a.synthetic / "detections_gt_masks.json", "real_lmo": real_dets}
         for split, (root, dets, _) in splits.items():
             for key, d, use_masks, extra in (("edges", dets, False, " --no-masks" if split == "real_lmo" else ""),
@@ -97,9 +97,9 @@ def main() -> None:
                     print(f"{split:9s} {key}: {d} is not there; not measured", flush=True)
                     continue
                 r = measure(a.bundle, root, d, None, None, a.int8, refine=True, masks=use_masks)
-                default_path[(split, key)] = (r, mode, f"sixd bop {root} --detections {d} --out r.csv{extra}{flag}; "
-                                                       f"sixd eval r.csv --dataset {root}")
-                print(f"{split:9s} {key:12s} {mode:9s} mean {r['_mean']:5.1f}  " +
+                default_path[(split, key)] = (r, f"sixd bop {root} --detections {d} --out r.csv{extra}{flag}; "
+                                                 f"sixd eval r.csv --dataset {root}")
+                print(f"{split:9s} {key:12s} {default_mode:9s} mean {r['_mean']:5.1f}  " +
                       " ".join(f"{n} {r[n]['add_s_01d']:.1f}" for n in names if n in r), flush=True)
     # int8 kernels differ by CPU (onnxruntime's u8s8 paths without VNNI saturate), so the record says where
     from sixd_export.bench import machine_info
@@ -121,8 +121,8 @@ def main() -> None:
                                      for mode in ("heatmap", "diffusion") for t in trs if n in figures[(split, mode, t)]}
             for key in ("edges", "edges_masks"):
                 if (split, key) in default_path and n in default_path[(split, key)][0]:
-                    r, mode, cmd = default_path[(split, key)]
-                    rec[key] = {mode: r[n], "command": cmd, "refine": EDGES_DESC if key == "edges" else MASKS_DESC}
+                    r, cmd = default_path[(split, key)]
+                    rec[key] = {default_mode: r[n], "command": cmd, "refine": EDGES_DESC if key == "edges" else MASKS_DESC}
             acc[n][split] = rec
     summary = {f"{s}/{m}/{t}": round(float(v["_mean"]), 2) for (s, m, t), v in figures.items()}
     summary |= {f"{s}/{k}": round(float(v[0]["_mean"]), 2) for (s, k), v in default_path.items()}
