@@ -321,13 +321,18 @@ def _warm_start(init, path: Path, ids: list[int], cfg: ModelConfig, keypoints_3d
         theirs, src, _, manifest = import_bundle(path)
         new_mask = cfg.mask_head and not theirs.mask_head              # a mask head added to a bundle's network
         theirs = with_added_mask_head(theirs, cfg)
-        check_bundle_fits(f"bundle {path}", "serves", [o.obj_id for o in manifest.objects],
-                          replace(theirs, n_objects=cfg.n_objects, step_anchor=cfg.step_anchor), ids, cfg)
+        # the initializer is convolutional up to a global pooling, so its tensors fit any ROI size: a
+        # config that differs in roi_size alone (and its name) fine-tunes the network at a new resolution
+        resized = theirs.roi_size != cfg.roi_size
+        same = replace(theirs, n_objects=cfg.n_objects, step_anchor=cfg.step_anchor,
+                       **({"roi_size": cfg.roi_size, "name": cfg.name} if resized else {}))
+        check_bundle_fits(f"bundle {path}", "serves", [o.obj_id for o in manifest.objects], same, ids, cfg)
         _check_bundle_keypoints(path, manifest, keypoints_3d)          # step_anchor above: stage 2's choice
         missing, _ = init.load_state_dict(src.state_dict(), strict=not new_mask)
         if any(not k.startswith("mask_head.") for k in missing):
             raise SixdError(f"bundle {path}: its graphs lack {', '.join(missing)}")
-        return {**(manifest.recipe or {}), "bundle": str(path), "imported_from": "onnx graphs"}
+        return {**(manifest.recipe or {}), "bundle": str(path), "imported_from": "onnx graphs",
+                **({"roi_size_from": theirs.roi_size} if resized else {})}
     ck = load_checkpoint(path)
     own = init.state_dict()
     own.update({k: v for k, v in ck["initializer"].items() if k in own and own[k].shape == v.shape})

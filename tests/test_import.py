@@ -103,6 +103,37 @@ def test_stage1_from_a_bundle_starts_from_its_weights(tiny_bundle, tiny_run, tin
     assert np.abs(hm - hm_graph).max() <= 0.05 * np.abs(hm_graph).max()
 
 
+def test_stage1_from_a_bundle_at_another_roi_size_keeps_its_weights(tiny_bundle, tiny_run, tiny_data, tmp_path):
+    """A config that differs from the bundle's in roi_size alone fine-tunes the same network at the new
+    resolution: with lr 0 the convolutions are the bundle's, the heatmaps come out at R/4, the recipe says
+    which ROI size it came from; any other difference is still refused."""
+    from sixd_infer.errors import SixdError
+    src = tr.load_checkpoint(tiny_run / "stage1.pt")
+    tc = replace(TrainConfig(**src["train_cfg"]), stage1_iters=1, lr=0.0)
+    tiny = PRESETS["tiny"]
+    big = replace(tiny, name="tiny96", roi_size=tiny.roi_size + 32)
+    tr.stage1(tmp_path / "a", [tiny_data], 9, src["keypoints_3d"], big, tc, src["metas"], init_from=tiny_bundle)
+    ck = tr.load_checkpoint(tmp_path / "a" / "stage1.pt")
+    assert ck["model_cfg"]["roi_size"] == big.roi_size
+    assert ck["recipe"]["init_from_recipe"]["roi_size_from"] == tiny.roi_size
+    _, init, _, _ = import_bundle(tiny_bundle)
+    n = 0
+    for k, v in init.state_dict().items():
+        if "conv" in k and k.endswith("weight"):
+            assert torch.equal(ck["initializer"][k], v), k
+            n += 1
+    assert n > 0
+    net, _ = tr.build(replace(big, n_objects=1))
+    net.load_state_dict(ck["initializer"])
+    net.eval()
+    with torch.no_grad():
+        hm = net(torch.rand(1, 3, big.roi_size, big.roi_size), torch.zeros(1, dtype=torch.long))[0]
+    assert hm.shape[-2:] == (big.heatmap_size, big.heatmap_size)
+    other = replace(big, deconv_channels=tiny.deconv_channels * 2)
+    with pytest.raises(SixdError, match="deconv_channels"):
+        tr.stage1(tmp_path / "b", [tiny_data], 9, src["keypoints_3d"], other, tc, src["metas"], init_from=tiny_bundle)
+
+
 def test_stage1_from_a_bundle_for_other_objects_is_refused(tiny_bundle, tiny_run, tiny_data, tmp_path):
     from sixd_infer.errors import SixdError
     from sixd_models.datasets import object_meta
