@@ -295,6 +295,15 @@ def check_bundle_fits(name: str, verb: str, bundle_ids: list[int], theirs, ids: 
                         "--config to start from it")
 
 
+def at_roi_size(theirs, ours):
+    """A bundle's config as the run's when the run differs from it in roi_size alone (and its name):
+    the networks are convolutional up to a global pooling and the denoiser's positional encoding is
+    computed from the size, so every tensor fits and the run fine-tunes them at the new resolution."""
+    if theirs.roi_size != ours.roi_size:
+        return replace(theirs, roi_size=ours.roi_size, name=ours.name)
+    return theirs
+
+
 def with_added_mask_head(theirs, ours):
     """A bundle's config as the run's when the run only adds a mask head to its network (the head
     starts from random weights; everything else must match), else theirs as it is."""
@@ -321,12 +330,10 @@ def _warm_start(init, path: Path, ids: list[int], cfg: ModelConfig, keypoints_3d
         theirs, src, _, manifest = import_bundle(path)
         new_mask = cfg.mask_head and not theirs.mask_head              # a mask head added to a bundle's network
         theirs = with_added_mask_head(theirs, cfg)
-        # the initializer is convolutional up to a global pooling, so its tensors fit any ROI size: a
-        # config that differs in roi_size alone (and its name) fine-tunes the network at a new resolution
         resized = theirs.roi_size != cfg.roi_size
-        same = replace(theirs, n_objects=cfg.n_objects, step_anchor=cfg.step_anchor,
-                       **({"roi_size": cfg.roi_size, "name": cfg.name} if resized else {}))
-        check_bundle_fits(f"bundle {path}", "serves", [o.obj_id for o in manifest.objects], same, ids, cfg)
+        check_bundle_fits(f"bundle {path}", "serves", [o.obj_id for o in manifest.objects],
+                          replace(at_roi_size(theirs, cfg), n_objects=cfg.n_objects, step_anchor=cfg.step_anchor),
+                          ids, cfg)
         _check_bundle_keypoints(path, manifest, keypoints_3d)          # step_anchor above: stage 2's choice
         missing, _ = init.load_state_dict(src.state_dict(), strict=not new_mask)
         if any(not k.startswith("mask_head.") for k in missing):
@@ -599,10 +606,11 @@ def _denoiser_from_bundle(den, path: Path, model_cfg: dict, objects) -> dict:
     theirs, _, src, manifest = import_bundle(path)
     ours = config_from_dict(model_cfg)
     check_bundle_fits(f"bundle {path}", "serves", [o.obj_id for o in manifest.objects],
-                      with_added_mask_head(theirs, ours), [o for o, _, _ in objects], ours)
+                      with_added_mask_head(at_roi_size(theirs, ours), ours), [o for o, _, _ in objects], ours)
     _check_bundle_keypoints(path, manifest, [kp for _, kp, _ in objects])
     den.load_state_dict(src.state_dict())
-    return {"bundle": str(path), "stage2_iters": (manifest.recipe or {}).get("stage2_iters")}
+    return {"bundle": str(path), "stage2_iters": (manifest.recipe or {}).get("stage2_iters"),
+            **({"roi_size_from": theirs.roi_size} if theirs.roi_size != ours.roi_size else {})}
 
 
 def stage2(run_dir: Path, data_roots, tcfg: TrainConfig, progress: Progress | None = None,

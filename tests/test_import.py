@@ -129,6 +129,15 @@ def test_stage1_from_a_bundle_at_another_roi_size_keeps_its_weights(tiny_bundle,
     with torch.no_grad():
         hm = net(torch.rand(1, 3, big.roi_size, big.roi_size), torch.zeros(1, dtype=torch.long))[0]
     assert hm.shape[-2:] == (big.heatmap_size, big.heatmap_size)
+    # stage 2 there from the same bundle: its denoiser, on the larger feature grid
+    s2 = tr.load_checkpoint(tiny_run / "stage2.pt")
+    tr.stage2(tmp_path / "a", [tiny_data], replace(TrainConfig(**s2["train_cfg"]), stage2_iters=1, lr=0.0),
+              init_from=tiny_bundle)
+    ck2 = tr.load_checkpoint(tmp_path / "a" / "stage2.pt")
+    assert ck2["recipe"]["denoiser_init_from"]["roi_size_from"] == tiny.roi_size
+    for k, v in s2["denoiser"].items():
+        if v.dtype.is_floating_point and v.numel() > 1:
+            assert torch.allclose(ck2["denoiser"][k], v, atol=1e-6), k
     other = replace(big, deconv_channels=tiny.deconv_channels * 2)
     with pytest.raises(SixdError, match="deconv_channels"):
         tr.stage1(tmp_path / "b", [tiny_data], 9, src["keypoints_3d"], other, tc, src["metas"], init_from=tiny_bundle)
