@@ -52,7 +52,7 @@ snap)
   cp "$SRC/stage1.pt" "$S/run/"; cp "$SRC/"*.json "$S/run/" 2>/dev/null || true
   sixd train ${DATA##* } $OBJ --models-dir "$M" --out "$S/run" --config "$CONFIG" --stage 2 --stage2-iters 1 --batch 8 \
     --no-bf16 > "$S/stage2.log" 2>&1
-  sixd export "$S/run/stage2.pt" --out "$S/b/$CONFIG" --default-mode heatmap --views 1 > "$S/export.log" 2>&1
+  sixd export "$S/run/stage2.pt" --out "$S/b/$(basename "$CONFIG" .json)" --default-mode heatmap --views 1 > "$S/export.log" 2>&1
   echo "$S/b" ;;
 bundle)
   O=$2
