@@ -16,6 +16,8 @@ data's occluder paste (p 0.3) and photometric augmentation, written once to .npy
     python benchmarks/refiner_pilot.py train RUN --iters 5000 OUT            # batch 32, AdamW 3e-4, cosine
     python benchmarks/refiner_pilot.py apply SPLIT IN.csv RUN/ckpt.pt OUT.csv --iters 2 [--depth-only]
     python benchmarks/refiner_pilot.py stat SPLIT A.csv [B.csv ...]          # depth / centre errors against GT
+    python benchmarks/refiner_pilot.py bop RUN/ckpt.pt SPLIT --detections D.json --out r.csv   # `sixd bop` with
+        # the refiner run on each pose's t before the edge refinement (the default path's place for it)
 """
 from __future__ import annotations
 
@@ -238,6 +240,44 @@ def refine_results(a):
     write_results(a.out, new)
 
 
+def refine_t(net, meshes, diam, image, K, R, t, obj_id, iters: int = 1) -> np.ndarray:
+    """t (3,) mm after `iters` refiner steps from the pose (R, t) of obj_id in image (H,W,3) RGB."""
+    import torch
+    for _ in range(iters):
+        roi = hyp_roi(K, t, diam[obj_id])
+        x = np.dstack([roi.crop(image), silhouette_roi(meshes[obj_id], K, R, t, roi)])[None]
+        with torch.no_grad():
+            v = net(torch.from_numpy(x).permute(0, 3, 1, 2).float() / 255.0, torch.tensor([OBJS.index(obj_id)]))
+        t = apply(K, t, v.numpy()[0].astype(np.float64) * SCALE, roi)
+    return t
+
+
+def bop_with_refiner(ckpt: str, sixd_args: list[str]) -> None:
+    """`sixd bop SIXD_ARGS` with PoseEstimator.refine preceded by the refiner (env REFINER_ITERS, default 1)."""
+    import os
+    import sys
+
+    import torch
+    import sixd_infer.estimator as es
+    from sixd_cli.main import app
+    torch.set_num_threads(2)
+    net = network(pretrained=False)
+    net.load_state_dict(torch.load(ckpt, weights_only=False)["net"])
+    net.eval()
+    meshes, diam = load_meshes()
+    iters, edges = int(os.environ.get("REFINER_ITERS", "1")), es.PoseEstimator.refine
+
+    def refine(self, image, pose, mask=None):
+        t = np.asarray(pose.t, np.float64)
+        if np.isfinite(t).all() and t[2] > 1:
+            pose.t = refine_t(net, meshes, diam, image, pose.K, pose.R, t, int(pose.obj_id), iters)
+        return edges(self, image, pose, mask)
+
+    es.PoseEstimator.refine = refine
+    sys.argv = ["sixd", "bop", *sixd_args]
+    app()
+
+
 def stat(a):
     ds = BopDataset(a.split)
     for path in a.csv:
@@ -269,7 +309,10 @@ def main():
     p = sub.add_parser("apply"); p.add_argument("split"); p.add_argument("inp"); p.add_argument("ckpt"); p.add_argument("out")
     p.add_argument("--iters", type=int, default=2); p.add_argument("--depth-only", action="store_true")
     s = sub.add_parser("stat"); s.add_argument("split"); s.add_argument("csv", nargs="+")
+    b = sub.add_parser("bop"); b.add_argument("ckpt"); b.add_argument("sixd_args", nargs=argparse.REMAINDER)
     a = ap.parse_args()
+    if a.cmd == "bop":
+        return bop_with_refiner(a.ckpt, a.sixd_args)
     {"gen": generate, "train": train, "apply": refine_results, "stat": stat}[a.cmd](a)
 
 
