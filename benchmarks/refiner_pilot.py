@@ -24,6 +24,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -31,10 +33,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from sixd_infer.bop.inout import BopDataset
+from sixd_infer.bop.inout import BopDataset, load_models_info
 from sixd_infer.bop.results import read_results, write_results
 from sixd_infer.edges import load_edge_model
 from sixd_infer.images import read_rgb
+from sixd_infer.pnp import project, rotation_error_deg
 from sixd_infer.roi import Roi
 
 OBJS = [1, 5, 6, 8, 9, 10, 11, 12]
@@ -48,9 +51,8 @@ MODELS = ROOT.parent / "shared" / "data" / "lmo" / "models"
 
 def load_meshes():
     """{obj_id: EdgeModel} of the bundle's decimated meshes, {obj_id: diameter mm}."""
-    info = json.loads((MODELS / "models_info.json").read_text())
-    return ({o: load_edge_model(BUNDLE / f"edges_obj_{o:06d}.npz") for o in OBJS},
-            {o: float(info[str(o)]["diameter"]) for o in OBJS})
+    info = load_models_info(MODELS / "models_info.json")
+    return ({o: load_edge_model(BUNDLE / f"edges_obj_{o:06d}.npz") for o in OBJS}, {o: info[o].diameter for o in OBJS})
 
 
 def hyp_roi(K, t, diameter) -> Roi:
@@ -61,12 +63,13 @@ def hyp_roi(K, t, diameter) -> Roi:
 
 
 def silhouette_roi(mesh, K, R, t, roi: Roi) -> np.ndarray:
-    """(SIZE,SIZE) uint8 0-255 silhouette of the mesh at (R, t) in roi (cv2.fillPoly, 1/16 px, anti-aliased)."""
-    X = mesh.vertices @ R.T + t
-    uv = X[:, :2] / np.maximum(X[:, 2:3], 1e-6) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-    tri = np.round(roi.image_to_roi(uv)[mesh.faces] * 16).astype(np.int32)
+    """(SIZE,SIZE) uint8 0-255 silhouette of the mesh at (R, t) in roi (cv2.fillPoly, 1/16 px, anti-aliased;
+    empty where a vertex is not in front of the camera)."""
+    uv = project(mesh.vertices, R, t, K)
     img = np.zeros((SIZE, SIZE), np.uint8)
-    cv2.fillPoly(img, list(tri), 255, lineType=cv2.LINE_AA, shift=4)
+    if np.isfinite(uv).all():
+        tri = np.round(roi.image_to_roi(uv)[mesh.faces] * 16).astype(np.int32)
+        cv2.fillPoly(img, list(tri), 255, lineType=cv2.LINE_AA, shift=4)
     return img
 
 
@@ -97,7 +100,7 @@ def perturb(rng, R, t, K, diameter):
 
 
 def generate(a):
-    from sixd_models.datasets import load_instances, occlusion_cut, paste_occluder, photometric_augment
+    from sixd_models.datasets import load_instances, occlusion_cut, paste_occluder, photometric_augment, texture_patch
     meshes, diam = load_meshes()
     by_img: dict = {}
     for it in load_instances([Path(r) for r in a.roots], OBJS, min_visib=0.15):
@@ -119,10 +122,7 @@ def generate(a):
             if rng.random() < 0.3:
                 _, plane = occlusion_cut(it.bbox, rng)
                 src = read_rgb(everyone[int(rng.integers(len(everyone)))]) if rng.random() < 0.5 else img
-                H, W = src.shape[:2]
-                s = int(min(H, W, SIZE * rng.uniform(0.5, 1.5)))
-                x0, y0 = int(rng.integers(0, W - s + 1)), int(rng.integers(0, H - s + 1))
-                crop = paste_occluder(crop, roi, plane, cv2.resize(src[y0:y0 + s, x0:x0 + s], (SIZE, SIZE)), rng)
+                crop = paste_occluder(crop, roi, plane, texture_patch(src, rng, SIZE), rng)
             X[k, :, :, :3] = photometric_augment(crop, rng)
             X[k, :, :, 3] = silhouette_roi(meshes[o], it.K, Rh, th, roi)
             Y[k], O[k] = targets(it.K, th, it.t, roi), it.obj
@@ -138,6 +138,9 @@ def network(pretrained: bool = True):
     import torch
     import torch.nn as nn
     from sixd_models.efficientnet import EfficientNetLite, load_pretrained
+
+    mean = torch.tensor([0.485, 0.456, 0.406, 0.5]).view(1, 4, 1, 1)     # ImageNet's; the silhouette's 0.5
+    std = torch.tensor([0.229, 0.224, 0.225, 0.5]).view(1, 4, 1, 1)
 
     class Refiner(nn.Module):
         """(B,4,128,128) RGB + silhouette in [0, 1], obj (B,) index -> (B,3) v / SCALE."""
@@ -156,8 +159,6 @@ def network(pretrained: bool = True):
             self.fc = nn.Sequential(nn.Linear(64 * 8 * 8, 256), nn.ReLU(inplace=True), nn.Linear(256, 3 * len(OBJS)))
 
         def forward(self, x, obj):
-            mean = torch.tensor([0.485, 0.456, 0.406, 0.5]).view(1, 4, 1, 1)     # ImageNet's; the silhouette's 0.5
-            std = torch.tensor([0.229, 0.224, 0.225, 0.5]).view(1, 4, 1, 1)
             y = self.reduce(self.trunk((x - mean) / std)).flatten(1)
             return self.fc(y).view(-1, len(OBJS), 3)[torch.arange(len(obj)), obj]
 
@@ -210,13 +211,31 @@ def train(a):
             ck.with_suffix(".tmp").replace(ck)
 
 
-def refine_results(a):
+def load_refiner(ckpt):
+    """The trained refiner of a `train` checkpoint, in eval mode, on 2 threads."""
     import torch
     torch.set_num_threads(2)
-    ds, (meshes, diam) = BopDataset(a.split), load_meshes()
     net = network(pretrained=False)
-    net.load_state_dict(torch.load(a.ckpt, weights_only=False)["net"])
-    net.eval()
+    net.load_state_dict(torch.load(ckpt, weights_only=False)["net"])
+    return net.eval()
+
+
+def refine_step(net, meshes, diam, image, K, poses, depth_only: bool = False) -> list:
+    """One refiner step for the poses [(R, t mm, obj_id)] of image (H,W,3) RGB -> their new t, one batch."""
+    import torch
+    rois = [hyp_roi(K, t, diam[o]) for _, t, o in poses]
+    x = np.stack([np.dstack([r.crop(image), silhouette_roi(meshes[o], K, R, t, r)]) for (R, t, o), r in zip(poses, rois)])
+    with torch.no_grad():
+        v = net(torch.from_numpy(x).permute(0, 3, 1, 2).float() / 255.0,
+                torch.tensor([OBJS.index(o) for _, _, o in poses])).numpy()
+    v = (v * SCALE).astype(np.float64)
+    if depth_only:
+        v[:, :2] = 0
+    return [apply(K, t, vj, r) for (_, t, _), vj, r in zip(poses, v, rois)]
+
+
+def refine_results(a):
+    ds, (meshes, diam), net = BopDataset(a.split), load_meshes(), load_refiner(a.ckpt)
     ests = read_results(a.inp, check_times=False)
     groups: dict = {}
     for i, e in enumerate(ests):
@@ -225,52 +244,27 @@ def refine_results(a):
     for (s, im), idx in groups.items():
         img, K = read_rgb(ds.image_path(s, im)), ds.K(s, im)
         ts = [ests[i].t.astype(np.float64) for i in idx]
-        o = torch.tensor([OBJS.index(ests[i].obj_id) for i in idx])
         for _ in range(a.iters):
-            rois = [hyp_roi(K, t, diam[ests[i].obj_id]) for i, t in zip(idx, ts)]
-            x = np.stack([np.dstack([r.crop(img), silhouette_roi(meshes[ests[i].obj_id], K, ests[i].R, t, r)])
-                          for i, t, r in zip(idx, ts, rois)])
-            with torch.no_grad():
-                v = net(torch.from_numpy(x).permute(0, 3, 1, 2).float() / 255.0, o).numpy() * SCALE
-            if a.depth_only:
-                v[:, :2] = 0
-            ts = [apply(K, t, vj, r) for t, vj, r in zip(ts, v.astype(np.float64), rois)]
+            ts = refine_step(net, meshes, diam, img, K, [(ests[i].R, t, ests[i].obj_id) for i, t in zip(idx, ts)],
+                             a.depth_only)
         for i, t in zip(idx, ts):
             new[i] = replace(ests[i], t=t)
     write_results(a.out, new)
 
 
-def refine_t(net, meshes, diam, image, K, R, t, obj_id, iters: int = 1) -> np.ndarray:
-    """t (3,) mm after `iters` refiner steps from the pose (R, t) of obj_id in image (H,W,3) RGB."""
-    import torch
-    for _ in range(iters):
-        roi = hyp_roi(K, t, diam[obj_id])
-        x = np.dstack([roi.crop(image), silhouette_roi(meshes[obj_id], K, R, t, roi)])[None]
-        with torch.no_grad():
-            v = net(torch.from_numpy(x).permute(0, 3, 1, 2).float() / 255.0, torch.tensor([OBJS.index(obj_id)]))
-        t = apply(K, t, v.numpy()[0].astype(np.float64) * SCALE, roi)
-    return t
-
-
 def bop_with_refiner(ckpt: str, sixd_args: list[str]) -> None:
     """`sixd bop SIXD_ARGS` with PoseEstimator.refine preceded by the refiner (env REFINER_ITERS, default 1)."""
-    import os
-    import sys
-
-    import torch
     import sixd_infer.estimator as es
     from sixd_cli.main import app
-    torch.set_num_threads(2)
-    net = network(pretrained=False)
-    net.load_state_dict(torch.load(ckpt, weights_only=False)["net"])
-    net.eval()
-    meshes, diam = load_meshes()
+    net, (meshes, diam) = load_refiner(ckpt), load_meshes()
     iters, edges = int(os.environ.get("REFINER_ITERS", "1")), es.PoseEstimator.refine
 
     def refine(self, image, pose, mask=None):
         t = np.asarray(pose.t, np.float64)
         if np.isfinite(t).all() and t[2] > 1:
-            pose.t = refine_t(net, meshes, diam, image, pose.K, pose.R, t, int(pose.obj_id), iters)
+            for _ in range(iters):
+                t = refine_step(net, meshes, diam, image, pose.K, [(pose.R, t, int(pose.obj_id))])[0]
+            pose.t = t
         return edges(self, image, pose, mask)
 
     es.PoseEstimator.refine = refine
@@ -289,7 +283,7 @@ def stat(a):
             g = min(gts, key=lambda g: np.linalg.norm(g.t - e.t))
             K = ds.K(e.scene_id, e.im_id)
             pe, pg = K @ e.t, K @ g.t
-            rot = np.degrees(np.arccos(np.clip((np.trace(g.R.T @ e.R) - 1) / 2, -1, 1)))
+            rot = rotation_error_deg(e.R, g.R)
             rows.append((e.obj_id, 100 * np.log(e.t[2] / g.t[2]), np.linalg.norm(pe[:2] / pe[2] - pg[:2] / pg[2]), rot))
         r = np.array(rows)
         good = r[:, 3] < 30

@@ -353,11 +353,16 @@ class RoiSampler:
     def _texture(self, rng: np.random.Generator, size: int) -> np.ndarray:
         """(size,size,3) uint8: a random square of a random training image (its objects, clutter and
         background), 0.5-1.5 times the size, for an occluder's surface."""
-        img = self.image(self.inst[int(rng.integers(len(self.inst)))].image)
-        H, W = img.shape[:2]
-        s = int(min(H, W, size * rng.uniform(0.5, 1.5)))
-        x0, y0 = int(rng.integers(0, W - s + 1)), int(rng.integers(0, H - s + 1))
-        return cv2.resize(img[y0:y0 + s, x0:x0 + s], (size, size), interpolation=cv2.INTER_LINEAR)
+        return texture_patch(self.image(self.inst[int(rng.integers(len(self.inst)))].image), rng, size)
+
+
+def texture_patch(img: np.ndarray, rng: np.random.Generator, size: int) -> np.ndarray:
+    """(size,size,3) uint8: a random square of img (H,W,3) of side 0.5-1.5 times size px (at most the
+    image's), resized to size: an occluder's surface for paste_occluder."""
+    H, W = img.shape[:2]
+    s = int(min(H, W, size * rng.uniform(0.5, 1.5)))
+    x0, y0 = int(rng.integers(0, W - s + 1)), int(rng.integers(0, H - s + 1))
+    return cv2.resize(img[y0:y0 + s, x0:x0 + s], (size, size), interpolation=cv2.INTER_LINEAR)
 
 
 def object_meta(models_dir: str | Path, obj_id: int) -> dict:
