@@ -4,16 +4,22 @@ read the depth of hidden objects better than the size head? (docs/EXPERIMENTS.md
 
 Input: the ROI around a hypothesis (R_h, t_h), centred at the projection of t_h, side SIDE_K f D / z_h
 (D the model's diameter), 128 px, and the hypothesis's silhouette in it (the bundle's edge meshes, filled
-by OpenCV, anti-aliased): 4 channels. Network: ImageNet EfficientNet-Lite0 to stride 16 (its stem given a
+by OpenCV, anti-aliased): 4 channels; with `gen --render`, also the LM-O model itself drawn at the hypothesis
+in that ROI (its vertex colours under a fixed light, moderngl; MegaPose's and DeepIM's rendered half): 7 channels,
+so that the network can compare the visible part's texture at scale, not only the outline. Network: ImageNet EfficientNet-Lite0 to stride 16 (its stem given a
 fourth, zero-initialised input channel), a 1x1 conv to 64, flattened, two linear layers, one (3,) output
 per object: v = (2 (u_g - u_h) / side, 2 (v_g - v_h) / side, ln(z_h / z_g)), u the projection of t
-(CosyPose's parametrisation); t_new = z_h e^(-v_z) K^-1 (u_h + v_xy side / 2, 1).
+(CosyPose's parametrisation); `train --init CKPT` starts from a 4-channel checkpoint, the new channels' stem
+weights zero; from ImageNet a 7-channel stem starts as the RGB weights on the photo and their negation on the render; t_new = z_h e^(-v_z) K^-1 (u_h + v_xy side / 2, 1).
 Training pairs: GT poses of training renders perturbed (ln z ~ N(0, 0.04) or U(+-0.15); centre N(0, 0.04)
 or U(+-0.12) of f D / z; rotation |N(0, 12 deg)| or U(0, 45 deg) about a random axis), the stage-1
 data's occluder paste (p 0.3) and photometric augmentation, written once to .npy files.
 
     python benchmarks/refiner_pilot.py gen OUT --seed 1 --part 0 --parts 2 /work/data/tt9 /work/data/tt9c /work/data/tl /work/data/tto
+    python benchmarks/refiner_pilot.py gen OUT7 --render --seed 3 --part 0 --parts 2 ROOTS...   # 7 channels
     python benchmarks/refiner_pilot.py train RUN --iters 5000 OUT            # batch 32, AdamW 3e-4, cosine
+    python benchmarks/refiner_pilot.py train RUN7 --iters 5000 --init RUN/ckpt.pt --lr 1.5e-4 OUT7
+    python benchmarks/refiner_pilot.py train RUN4 --iters 5000 --init RUN/ckpt.pt --lr 1.5e-4 --channels 4 OUT7  # control
     python benchmarks/refiner_pilot.py apply SPLIT IN.csv RUN/ckpt.pt OUT.csv --iters 2 [--depth-only]
     python benchmarks/refiner_pilot.py stat SPLIT A.csv [B.csv ...]          # depth / centre errors against GT
     python benchmarks/refiner_pilot.py bop RUN/ckpt.pt SPLIT --detections D.json --out r.csv   # `sixd bop` with
@@ -60,6 +66,21 @@ def hyp_roi(K, t, diameter) -> Roi:
     f = float(np.sqrt(K[0, 0] * K[1, 1]))
     uvw = K @ t
     return Roi(cx=float(uvw[0] / uvw[2]), cy=float(uvw[1] / uvw[2]), side=SIDE_K * f * diameter / float(t[2]), size=SIZE)
+
+
+class HypothesisRenderer:
+    """The LM-O models (full PLYs, vertex colours) drawn at a hypothesis in its ROI: (SIZE,SIZE,3) uint8 RGB,
+    black background, the renderer's default light (moderngl EGL; the numpy renderer where EGL is missing)."""
+
+    def __init__(self):
+        from sixd_models.render import load_mesh, make_renderer
+        self.meshes = {o: load_mesh(MODELS / f"obj_{o:06d}.ply") for o in OBJS}
+        self.renderer = make_renderer(SIZE, SIZE)
+
+    def __call__(self, obj_id, K, R, t, roi: Roi) -> np.ndarray:
+        s, c = roi.scale, (SIZE - 1) / 2
+        A = np.array([[s, 0, c - s * roi.cx], [0, s, c - s * roi.cy], [0, 0, 1.0]])    # image -> ROI px
+        return self.renderer.render([(self.meshes[obj_id], R, t)], A @ K).rgb
 
 
 def silhouette_roi(mesh, K, R, t, roi: Roi) -> np.ndarray:
@@ -109,8 +130,9 @@ def generate(a):
     imgs = everyone[a.part::a.parts]
     rng = np.random.default_rng(a.seed * 100 + a.part)
     n = sum(len(by_img[i]) for i in imgs)
+    render = HypothesisRenderer() if a.render else None
     a.out.mkdir(parents=True, exist_ok=True)
-    X = np.lib.format.open_memmap(a.out / f"x{a.part}.npy", "w+", np.uint8, (n, SIZE, SIZE, 4))
+    X = np.lib.format.open_memmap(a.out / f"x{a.part}.npy", "w+", np.uint8, (n, SIZE, SIZE, 7 if render else 4))
     Y, O, k = np.zeros((n, 3), np.float32), np.zeros(n, np.int64), 0
     for ii, path in enumerate(imgs):
         img = read_rgb(path)
@@ -125,6 +147,8 @@ def generate(a):
                 crop = paste_occluder(crop, roi, plane, texture_patch(src, rng, SIZE), rng)
             X[k, :, :, :3] = photometric_augment(crop, rng)
             X[k, :, :, 3] = silhouette_roi(meshes[o], it.K, Rh, th, roi)
+            if render:
+                X[k, :, :, 4:] = render(o, it.K, Rh, th, roi)
             Y[k], O[k] = targets(it.K, th, it.t, roi), it.obj
             k += 1
         if ii % 500 == 0:
@@ -134,26 +158,30 @@ def generate(a):
     np.save(a.out / f"o{a.part}.npy", O[:k])
 
 
-def network(pretrained: bool = True):
+def network(pretrained: bool = True, channels: int = 4):
     import torch
     import torch.nn as nn
     from sixd_models.efficientnet import EfficientNetLite, load_pretrained
 
-    mean = torch.tensor([0.485, 0.456, 0.406, 0.5]).view(1, 4, 1, 1)     # ImageNet's; the silhouette's 0.5
-    std = torch.tensor([0.229, 0.224, 0.225, 0.5]).view(1, 4, 1, 1)
+    rgb_m, rgb_s = [0.485, 0.456, 0.406], [0.229, 0.224, 0.225]          # ImageNet's; the silhouette's 0.5
+    mean = torch.tensor((rgb_m + [0.5] + rgb_m)[:channels]).view(1, channels, 1, 1)
+    std = torch.tensor((rgb_s + [0.5] + rgb_s)[:channels]).view(1, channels, 1, 1)
 
     class Refiner(nn.Module):
-        """(B,4,128,128) RGB + silhouette in [0, 1], obj (B,) index -> (B,3) v / SCALE."""
+        """(B,C,128,128) RGB + silhouette [+ the hypothesis's render RGB] in [0, 1], obj (B,) index -> (B,3) v / SCALE."""
 
         def __init__(self):
             super().__init__()
+            self.channels = channels
             self.trunk = EfficientNetLite("efficientnet_lite0", n_blocks=11)
             if pretrained:
                 load_pretrained(self.trunk)
             w = self.trunk._conv_stem.weight.data
-            stem = nn.Conv2d(4, w.shape[0], 3, 2, padding=1, bias=False)
+            stem = nn.Conv2d(channels, w.shape[0], 3, 2, padding=1, bias=False)
             stem.weight.data.zero_()
             stem.weight.data[:, :3] = w
+            if channels == 7:               # from ImageNet, the stem first sees photo - render (a difference image)
+                stem.weight.data[:, 4:] = -w
             self.trunk._conv_stem = stem
             self.reduce = nn.Sequential(nn.Conv2d(self.trunk.out_channels, 64, 1), nn.BatchNorm2d(64), nn.ReLU(inplace=True))
             self.fc = nn.Sequential(nn.Linear(64 * 8 * 8, 256), nn.ReLU(inplace=True), nn.Linear(256, 3 * len(OBJS)))
@@ -177,19 +205,29 @@ def train(a):
             X.append(np.load(p.with_name("x" + p.name[1:]), mmap_mode="r")[:len(y)])
             Y.append(y)
             O.append(np.load(p.with_name("o" + p.name[1:])))
+    if a.channels:                                             # the first C channels only (a control)
+        X = [x[..., :a.channels] for x in X]
+    channels = {x.shape[-1] for x in X}
+    if len(channels) != 1:
+        raise SystemExit(f"the data mix {sorted(channels)} channels; give pairs of one kind")
     print("samples", sum(len(y) for y in Y), flush=True)
-    net = network()
-    opt = torch.optim.AdamW(net.parameters(), lr=3e-4, weight_decay=1e-4)
+    net = network(channels=channels.pop())
+    opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=1e-4)
     a.run.mkdir(parents=True, exist_ok=True)
     ck, start = a.run / "ckpt.pt", 0
     if ck.exists():                                            # resume
         s = torch.load(ck, weights_only=False)
         net.load_state_dict(s["net"]); opt.load_state_dict(s["opt"]); start = s["it"]
+    elif a.init:                                               # another run's weights; new stem channels zero
+        sd = torch.load(a.init, weights_only=False)["net"]
+        w, k = sd["trunk._conv_stem.weight"], net.trunk._conv_stem.weight.shape[1]
+        sd["trunk._conv_stem.weight"] = torch.cat([w, w.new_zeros(w.shape[0], k - w.shape[1], *w.shape[2:])], 1)
+        net.load_state_dict(sd)
     rng, scale = np.random.default_rng(start + 1), torch.from_numpy(SCALE)
     net.train()
     log, t0, run = open(a.run / "log.jsonl", "a"), time.time(), []
     for it in range(start, a.iters):
-        lr = 3e-4 * (it + 1) / 200 if it < 200 else 1.5e-4 * (1 + math.cos(math.pi * it / a.iters))
+        lr = a.lr * (it + 1) / 200 if it < 200 else a.lr / 2 * (1 + math.cos(math.pi * it / a.iters))
         for g in opt.param_groups:
             g["lr"] = lr
         parts = rng.integers(len(X), size=32)
@@ -215,8 +253,11 @@ def load_refiner(ckpt):
     """The trained refiner of a `train` checkpoint, in eval mode, on 2 threads."""
     import torch
     torch.set_num_threads(2)
-    net = network(pretrained=False)
-    net.load_state_dict(torch.load(ckpt, weights_only=False)["net"])
+    sd = torch.load(ckpt, weights_only=False)["net"]
+    net = network(pretrained=False, channels=int(sd["trunk._conv_stem.weight"].shape[1]))
+    net.load_state_dict(sd)
+    if net.channels == 7:
+        net.render = HypothesisRenderer()
     return net.eval()
 
 
@@ -224,7 +265,9 @@ def refine_step(net, meshes, diam, image, K, poses, depth_only: bool = False) ->
     """One refiner step for the poses [(R, t mm, obj_id)] of image (H,W,3) RGB -> their new t, one batch."""
     import torch
     rois = [hyp_roi(K, t, diam[o]) for _, t, o in poses]
-    x = np.stack([np.dstack([r.crop(image), silhouette_roi(meshes[o], K, R, t, r)]) for (R, t, o), r in zip(poses, rois)])
+    x = np.stack([np.dstack([r.crop(image), silhouette_roi(meshes[o], K, R, t, r)]
+                            + ([net.render(o, K, R, t, r)] if net.channels == 7 else []))
+                  for (R, t, o), r in zip(poses, rois)])
     with torch.no_grad():
         v = net(torch.from_numpy(x).permute(0, 3, 1, 2).float() / 255.0,
                 torch.tensor([OBJS.index(o) for _, _, o in poses])).numpy()
@@ -299,7 +342,10 @@ def main():
     sub = ap.add_subparsers(dest="cmd", required=True)
     g = sub.add_parser("gen"); g.add_argument("out", type=Path); g.add_argument("roots", nargs="+")
     g.add_argument("--seed", type=int, default=1); g.add_argument("--part", type=int, default=0); g.add_argument("--parts", type=int, default=1)
+    g.add_argument("--render", action="store_true", help="add the model drawn at the hypothesis: 7 channels")
     t = sub.add_parser("train"); t.add_argument("run", type=Path); t.add_argument("data", nargs="+"); t.add_argument("--iters", type=int, default=5000)
+    t.add_argument("--lr", type=float, default=3e-4); t.add_argument("--init", help="a checkpoint to start from (not resumed)")
+    t.add_argument("--channels", type=int, choices=(4, 7), help="train on the pairs' first C channels only")
     p = sub.add_parser("apply"); p.add_argument("split"); p.add_argument("inp"); p.add_argument("ckpt"); p.add_argument("out")
     p.add_argument("--iters", type=int, default=2); p.add_argument("--depth-only", action="store_true")
     s = sub.add_parser("stat"); s.add_argument("split"); s.add_argument("csv", nargs="+")
