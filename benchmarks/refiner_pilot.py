@@ -1,6 +1,7 @@
 """A pilot of a learned render-and-compare translation refiner (DeepIM, Li et al. ECCV 2018; CosyPose's
 refiner, Labbe et al. ECCV 2020), t only: does a network that sees a pose hypothesis beside the photo
-read the depth of hidden objects better than the size head? (docs/EXPERIMENTS.md, stop 49: it does not.)
+read the depth of hidden objects better than the size head? (docs/EXPERIMENTS.md, stop 49: it does not; stop 50:
+nor with the model's render as well, which a warm-started run leaves unused.)
 
 Input: the ROI around a hypothesis (R_h, t_h), centred at the projection of t_h, side SIDE_K f D / z_h
 (D the model's diameter), 128 px, and the hypothesis's silhouette in it (the bundle's edge meshes, filled
