@@ -7,11 +7,12 @@ Input: the ROI around a hypothesis (R_h, t_h), centred at the projection of t_h,
 (D the model's diameter), 128 px, and the hypothesis's silhouette in it (the bundle's edge meshes, filled
 by OpenCV, anti-aliased): 4 channels; with `gen --render`, also the LM-O model itself drawn at the hypothesis
 in that ROI (its vertex colours under a fixed light, moderngl; MegaPose's and DeepIM's rendered half): 7 channels,
-so that the network can compare the visible part's texture at scale, not only the outline. Network: ImageNet EfficientNet-Lite0 to stride 16 (its stem given a
-fourth, zero-initialised input channel), a 1x1 conv to 64, flattened, two linear layers, one (3,) output
-per object: v = (2 (u_g - u_h) / side, 2 (v_g - v_h) / side, ln(z_h / z_g)), u the projection of t
-(CosyPose's parametrisation); `train --init CKPT` starts from a 4-channel checkpoint, the new channels' stem
-weights zero; from ImageNet a 7-channel stem starts as the RGB weights on the photo and their negation on the render; t_new = z_h e^(-v_z) K^-1 (u_h + v_xy side / 2, 1).
+so that the network can compare the visible part's texture at scale, not only the outline. Network: ImageNet
+EfficientNet-Lite0 to stride 16 (its stem given a fourth, zero-initialised input channel; with 7 channels the
+render's stem weights start as the negated RGB weights, a difference image), a 1x1 conv to 64, flattened, two
+linear layers, one (3,) output per object: v = (2 (u_g - u_h) / side, 2 (v_g - v_h) / side, ln(z_h / z_g)),
+u the projection of t (CosyPose's parametrisation); t_new = z_h e^(-v_z) K^-1 (u_h + v_xy side / 2, 1).
+`train --init CKPT` starts from another run's checkpoint, stem channels it lacks at zero.
 Training pairs: GT poses of training renders perturbed (ln z ~ N(0, 0.04) or U(+-0.15); centre N(0, 0.04)
 or U(+-0.12) of f D / z; rotation |N(0, 12 deg)| or U(0, 45 deg) about a random axis), the stage-1
 data's occluder paste (p 0.3) and photometric augmentation, written once to .npy files.
@@ -79,8 +80,7 @@ class HypothesisRenderer:
         self.renderer = make_renderer(SIZE, SIZE)
 
     def __call__(self, obj_id, K, R, t, roi: Roi) -> np.ndarray:
-        s, c = roi.scale, (SIZE - 1) / 2
-        A = np.array([[s, 0, c - s * roi.cx], [0, s, c - s * roi.cy], [0, 0, 1.0]])    # image -> ROI px
+        A = np.vstack([roi.affine(), [0.0, 0.0, 1.0]])                                # image -> ROI px
         return self.renderer.render([(self.meshes[obj_id], R, t)], A @ K).rgb
 
 
